@@ -139,51 +139,58 @@ def _plausible_classic(b, i, big, snaplen, n):
 
 @nb.njit(cache=True)
 def _walk_classic(b, pos, big, nanos, snaplen, max_packets, fill, o_off, o_ts, o_cap, o_orig, sk):
+    """Walk classic records; after damage, resync on a plausible header.
+
+    A resync candidate must have sane lengths and a timestamp within a day of the
+    last good record (or, before any, be followed by another sane header).
+    """
     n = len(b)
     k = 0
+    last_sec = -1
+    frac_limit = 1000000000 if nanos else 1000000
     while pos + 16 <= n and k < max_packets:
-        frac_limit = 1000000000 if nanos else 1000000
         incl = u32(b, pos + 8, big)
         orig = u32(b, pos + 12, big)
         frac = u32(b, pos + 4, big)
+        sec = u32(b, pos, big)
         ok = incl <= snaplen and incl <= orig and orig <= MAX_RECORD and frac < frac_limit
+        if ok and last_sec >= 0 and abs(sec - last_sec) > 86400:
+            ok = False
         if ok and pos + 16 + incl > n:
             sk[_SK_TRUNC] += 1
             sk[_SK_GARBAGE] += n - pos
-            return pos, k, True
-        if ok:
-            nxt = pos + 16 + incl
-            # the following header must look sane too, unless this is the last record
-            if nxt + 16 <= n and not _plausible_classic(b, nxt, big, snaplen, n):
-                ok = False
+            return n, k
         if not ok:
             sk[_SK_RESYNC] += 1
             j = pos + 1
             while j + 16 <= n:
-                if _plausible_classic(b, j, big, snaplen, n):
+                if _plausible_classic(b, j, big, snaplen, n) and u32(b, j + 4, big) < frac_limit:
                     nj = j + 16 + u32(b, j + 8, big)
-                    if nj == n or (nj + 16 <= n and _plausible_classic(b, nj, big, snaplen, n)):
+                    if last_sec >= 0:
+                        if abs(u32(b, j, big) - last_sec) <= 86400 and nj <= n:
+                            break
+                    elif nj == n or (nj + 16 <= n and _plausible_classic(b, nj, big, snaplen, n)):
                         break
                 j += 1
             if j + 16 > n:
                 sk[_SK_GARBAGE] += n - pos
-                return n, k, True
+                return n, k
             sk[_SK_GARBAGE] += j - pos
             pos = j
             continue
         if fill:
-            sec = u32(b, pos, big)
             o_off[k] = pos + 16
             o_ts[k] = sec * 1000000000 + (frac if nanos else frac * 1000)
             o_cap[k] = incl
             o_orig[k] = orig
+        last_sec = sec
         k += 1
         pos += 16 + incl
     if k < max_packets and pos < n:
         sk[_SK_TRUNC] += 1
         sk[_SK_GARBAGE] += n - pos
         pos = n
-    return pos, k, pos >= n
+    return pos, k
 
 
 @nb.njit(cache=True)
@@ -203,11 +210,6 @@ def _walk_ng(b, pos, big, max_blocks, fill, o_pos, o_type, sk):
     k = 0
     while pos + 12 <= n and k < max_blocks:
         if not _block_ok(b, pos, big, n):
-            length = u32(b, pos + 4, big)
-            if length >= 12 and length % 4 == 0 and pos + length > n and pos + 12 <= n:
-                sk[_SK_TRUNC] += 1
-                sk[_SK_GARBAGE] += n - pos
-                return n, k
             sk[_SK_RESYNC] += 1
             j = pos + 4
             while j + 12 <= n:
@@ -216,6 +218,9 @@ def _walk_ng(b, pos, big, max_blocks, fill, o_pos, o_type, sk):
                     break
                 j += 4
             if j + 12 > n:
+                t = u32(b, pos, big)
+                if t == 6 or t == 1 or t == 3 or t == 5:
+                    sk[_SK_TRUNC] += 1
                 sk[_SK_GARBAGE] += n - pos
                 return n, k
             sk[_SK_GARBAGE] += j - pos
@@ -347,14 +352,14 @@ def scan(buf, state: ScanState, pos: int, max_packets: int = 1 << 62) -> tuple[P
     sk = np.zeros(4, np.int64)
     if state.flavour == "pcap":
         empty = np.empty(0, np.int64)
-        _, count, _ = _walk_classic(b, pos, state.big_endian, state.nanosecond, state.snaplen,
+        _, count = _walk_classic(b, pos, state.big_endian, state.nanosecond, state.snaplen,
                                     max_packets, False, empty, empty, empty, empty, sk.copy())
         off = np.empty(count, np.int64)
         ts = np.empty(count, np.int64)
         cap = np.empty(count, np.int64)
         orig = np.empty(count, np.int64)
-        end, _, _ = _walk_classic(b, pos, state.big_endian, state.nanosecond, state.snaplen,
-                                  count, True, off, ts, cap, orig, sk)
+        end, _ = _walk_classic(b, pos, state.big_endian, state.nanosecond, state.snaplen,
+                                  max_packets, True, off, ts, cap, orig, sk)
         link = np.full(count, state.linktype, np.int64)
         return _transport(b, off, cap, link, orig, ts, _skips_from(sk)), int(end)
     return _scan_ng(b, state, pos, max_packets, sk)
@@ -366,7 +371,7 @@ def _scan_ng(b, state: ScanState, pos: int, max_packets: int, sk) -> tuple[Packe
     _, nblocks = _walk_ng(b, pos, big, max_packets, False, empty, empty, sk.copy())
     bpos = np.empty(nblocks, np.int64)
     btype = np.empty(nblocks, np.int64)
-    end, _ = _walk_ng(b, pos, big, nblocks, True, bpos, btype, sk)
+    end, _ = _walk_ng(b, pos, big, max_packets, True, bpos, btype, sk)
     ends = "<" if not big else ">"
     u4 = np.dtype(ends + "u4")
     skipped = _skips_from(sk)

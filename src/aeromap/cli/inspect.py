@@ -1,0 +1,56 @@
+"""``aeromap inspect FILE... [--json]``."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import typer
+from rich.table import Table
+
+from aeromap.cli.common import console
+from aeromap.errors import AeromapError
+from aeromap.pipeline.inspect import inspect_file
+from aeromap.timebase import format_gps
+
+
+def inspect_cmd(files: list[Path] = typer.Argument(..., help="Raw files (pcap, MIP, NovAtel, RTKLIB .pos, NMEA)."),
+                as_json: bool = typer.Option(False, "--json", help="One JSON object per file, one per line.")):
+    """Autodetect the format of raw files and print what they hold."""
+    failed = 0
+    for path in files:
+        try:
+            summary = inspect_file(path)
+        except AeromapError as e:
+            failed += 1
+            if as_json:
+                typer.echo(json.dumps({"file": str(path), "format": None, "error": str(e)}))
+            else:
+                console.print(f"[red]error:[/red] {e}", highlight=False)
+            continue
+        if as_json:
+            typer.echo(json.dumps(summary))
+        else:
+            _print(summary)
+    if failed:
+        raise typer.Exit(2)
+
+
+def _print(s: dict) -> None:
+    table = Table(title=f"{s['file']}  [{s['format']}]", show_header=False, title_justify="left")
+    table.add_column(style="bold")
+    table.add_column()
+    table.add_row("records", str(s["records"]))
+    table.add_row("errors", f"{s['errors']}  {s.get('skipped') or ''}")
+    if s.get("t_start_gps") is not None:
+        table.add_row("time span", f"{format_gps(s['t_start_gps'])} .. {format_gps(s['t_end_gps'])}"
+                      f"  ({s['t_end_gps'] - s['t_start_gps']:.3f} s)")
+    for key, value in s.items():
+        if key in ("file", "format", "records", "errors", "skipped", "t_start_gps", "t_end_gps"):
+            continue
+        if isinstance(value, float):
+            value = f"{value:.6g}"
+        table.add_row(key.replace("_", " "), str(value))
+    from rich.console import Console
+
+    Console().print(table)

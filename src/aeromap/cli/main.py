@@ -1,0 +1,32 @@
+"""The ``aeromap`` command."""
+
+from __future__ import annotations
+
+import typer
+
+from aeromap import __version__
+from aeromap.cli import demo, inspect, lidar
+
+app = typer.Typer(name="aeromap", no_args_is_help=True, add_completion=False,
+                  help="Lidar mapping from a multicopter: record raw sensor data, reconstruct the "
+                       "trajectory, build georeferenced point clouds.")
+
+
+def _version(value: bool):
+    if value:
+        typer.echo(f"aeromap {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def main(version: bool = typer.Option(False, "--version", callback=_version, is_eager=True,
+                                      help="Print the version and exit.")):
+    """aeromap: record, localize, map."""
+
+
+app.command("inspect")(inspect.inspect_cmd)
+app.command("demo")(demo.demo_cmd)
+app.add_typer(lidar.app, name="lidar")
+
+if __name__ == "__main__":
+    app()

@@ -1,0 +1,1 @@
+"""Pipeline: files, streaming, caching and products over the format and math layers."""

@@ -1,0 +1,50 @@
+"""Recognise a raw file's format from its first bytes (and its name as a hint)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from aeromap.errors import UnknownFormatError
+from aeromap.formats import mip, nmea, novatel, pcap
+
+FORMATS = ("pcap", "mip", "novatel", "rtklib_pos", "nmea")
+_PROBE = 65536
+
+
+def detect(path, head: np.ndarray | None = None) -> str:
+    """One of :data:`FORMATS`; raises :class:`UnknownFormatError` otherwise."""
+    path = Path(path)
+    if head is None:
+        with open(path, "rb") as f:
+            head = np.frombuffer(f.read(_PROBE), np.uint8)
+    if len(head) == 0:
+        raise UnknownFormatError("a non-empty file", found="0 bytes", path=str(path))
+    try:
+        pcap.open_capture(head)
+        return "pcap"
+    except Exception:
+        pass
+    text = head.tobytes()
+    _, _, mip_len, _ = mip.frame(head)
+    mip_bytes = int((mip_len + 6).sum())
+    nov_bytes = int(novatel.parse(head).frames["length"].sum())
+    if mip_bytes or nov_bytes:
+        return "mip" if mip_bytes > nov_bytes else "novatel"
+    lines = [ln for ln in text.splitlines()[:200] if ln.strip()]
+    if any(ln.startswith(b"%") for ln in lines[:50]) and _looks_like_pos(lines):
+        return "rtklib_pos"
+    content = [ln.strip() for ln in lines if not ln.startswith(b"#")]
+    if content and sum(ln.startswith(b"$") for ln in content) * 2 >= len(content) \
+            and any(nmea.parse_sentence(ln) is not None for ln in content):
+        return "nmea"
+    if _looks_like_pos(lines) and path.suffix.lower() == ".pos":
+        return "rtklib_pos"
+    raise UnknownFormatError("pcap, MIP, NovAtel OEM, RTKLIB .pos or NMEA", found=f"{text[:16]!r}...",
+                             offset=0, path=str(path))
+
+
+def _looks_like_pos(lines) -> bool:
+    data = [ln for ln in lines if not ln.startswith(b"%")][:20]
+    return bool(data) and all(len(ln.split()) >= 15 for ln in data)

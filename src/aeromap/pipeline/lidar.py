@@ -1,0 +1,224 @@
+"""Velodyne captures: stream a pcap in chunks, decode returns, date them, write tables."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Iterator
+
+import numpy as np
+
+from aeromap import timebase
+from aeromap.errors import ConfigError, PcapError, Vlp16Error
+from aeromap.formats import pcap, vlp16
+from aeromap.formats.skips import SkipCounts
+from aeromap.pipeline.files import map_file
+
+DEFAULT_CHUNK_PACKETS = 20000  # ~25 MB of capture, ~7.7 M returns at most
+
+
+@dataclass
+class LidarChunk:
+    """One chunk of a capture: its data and position packets (offsets into ``buf``)."""
+
+    data: pcap.Packets
+    position: pcap.Packets
+    end: int  # capture byte position after the chunk
+
+
+@dataclass
+class TimeReference:
+    """UTC dating of the lidar clock from the position packets' RMC sentences.
+
+    ``ts_ns`` (capture time) and ``rmc_unix`` of every position packet whose
+    RMC carries a date and time, plus PPS/validity columns for every position packet.
+    """
+
+    ts_ns: np.ndarray
+    rmc_unix: np.ndarray
+    position: dict
+    position_ts_ns: np.ndarray
+    skipped: SkipCounts = field(default_factory=SkipCounts)
+
+    @property
+    def dated(self) -> bool:
+        return len(self.ts_ns) > 0
+
+    def ref_unix_for(self, ts_ns: np.ndarray) -> np.ndarray:
+        """The RMC UTC time nearest in capture time to each of ``ts_ns``."""
+        i = np.searchsorted(self.ts_ns, ts_ns)
+        lo = np.clip(i - 1, 0, len(self.ts_ns) - 1)
+        hi = np.clip(i, 0, len(self.ts_ns) - 1)
+        pick = np.where(np.abs(self.ts_ns[hi] - ts_ns) < np.abs(self.ts_ns[lo] - ts_ns), hi, lo)
+        return self.rmc_unix[pick]
+
+
+class LidarCapture:
+    """A Velodyne pcap opened for streaming (memory-mapped; nothing loaded whole)."""
+
+    def __init__(self, path, *, data_port: int = vlp16.DATA_PORT, position_port: int = vlp16.POSITION_PORT):
+        self.path = Path(path)
+        self.buf = map_file(self.path)
+        try:
+            self.state, self.first = pcap.open_capture(self.buf)
+        except PcapError as e:
+            raise e.with_path(str(self.path)) from None
+        self.data_port = data_port
+        self.position_port = position_port
+        self.skipped = SkipCounts()
+
+    @property
+    def size(self) -> int:
+        return len(self.buf)
+
+    def chunks(self, max_packets: int = DEFAULT_CHUNK_PACKETS) -> Iterator[LidarChunk]:
+        """Successive chunks of at most ``max_packets`` captured packets."""
+        state, pos = pcap.open_capture(self.buf)
+        self.skipped = SkipCounts()
+        while pos < len(self.buf):
+            packets, pos = pcap.scan(self.buf, state, pos, max_packets)
+            self.skipped.merge(packets.skipped)
+            udp = packets.proto == pcap.PROTO_UDP
+            is_data = udp & (packets.dst_port == self.data_port) & (packets.payload_len == vlp16.DATA_PACKET_SIZE)
+            is_pos = udp & (packets.dst_port == self.position_port) & (packets.payload_len == vlp16.POSITION_PACKET_SIZE)
+            self.skipped.add("other_packet", int((~is_data & ~is_pos).sum()))
+            yield LidarChunk(packets.select(is_data), packets.select(is_pos), pos)
+            if len(packets) == 0:
+                break
+
+    def time_reference(self, max_packets: int = DEFAULT_CHUNK_PACKETS) -> TimeReference:
+        """Read every position packet (small) to date the lidar clock."""
+        cols, ts, skipped = [], [], SkipCounts()
+        for chunk in self.chunks(max_packets):
+            if len(chunk.position):
+                c, sk = vlp16.decode_position(self.buf, chunk.position.payload_offset)
+                cols.append(c)
+                ts.append(chunk.position.ts_ns)
+                skipped.merge(sk)
+        if cols:
+            position = {k: np.concatenate([c[k] for c in cols]) for k in cols[0]}
+            ts_all = np.concatenate(ts)
+        else:
+            position = {k: np.zeros(0) for k in ("t_toh", "pps", "nmea_ok", "rmc", "rmc_valid", "rmc_unix")}
+            ts_all = np.zeros(0, np.int64)
+        dated = np.isfinite(position["rmc_unix"]) & position["rmc"].astype(bool)
+        order = np.argsort(ts_all[dated], kind="stable")
+        return TimeReference(ts_all[dated][order], position["rmc_unix"][dated][order], position, ts_all, skipped)
+
+    def detect_model(self) -> vlp16.LaserTable:
+        """The laser table for this capture, from its first data packets."""
+        for chunk in self.chunks(4000):
+            if len(chunk.data) >= 2:
+                hdr = vlp16.packet_header(self.buf, chunk.data.payload_offset[:200])
+                period = float(np.median(np.diff(hdr["toh_us"].astype(np.int64)))) if len(hdr["toh_us"]) > 1 else None
+                return vlp16.model_for(int(np.bincount(hdr["product_id"]).argmax()), period)
+        raise Vlp16Error("Velodyne data packets (1206-byte UDP payloads to port "
+                         f"{self.data_port})", found="none", path=str(self.path))
+
+
+def resolve_model(capture: LidarCapture, model: str) -> vlp16.LaserTable:
+    if model == "auto":
+        return capture.detect_model()
+    if model not in vlp16.MODELS:
+        raise ConfigError(f"lidar model must be auto or one of {', '.join(vlp16.MODELS)}, got {model!r}")
+    return vlp16.MODELS[model]
+
+
+@dataclass
+class DecodeSummary:
+    packets: int = 0
+    returns: int = 0
+    time_column: str = "t_toh"
+    model: str = ""
+    skipped: SkipCounts = field(default_factory=SkipCounts)
+
+
+OUTPUT_COLUMNS = ("x", "y", "z", "distance", "azimuth", "elevation", "intensity", "laser_id", "ring", "return_type")
+
+
+def decode_capture(capture: LidarCapture, *, model: str = "auto", time_ref: str = "auto",
+                   min_range: float = 0.0, max_range: float = 1e9, keep_zero: bool = False,
+                   chunk_packets: int = DEFAULT_CHUNK_PACKETS,
+                   progress: Callable[[int], None] | None = None) -> Iterator[tuple[dict, DecodeSummary]]:
+    """Decode a capture chunk by chunk, yielding output tables (sensor frame).
+
+    ``time_ref``: ``auto`` (the RMC sentences of the position packets when present,
+    else seconds past the hour), ``nmea`` (required), ``host`` (the capture clock
+    taken as UTC) or ``none``. The time column is ``t_gps`` when dated, else ``t_toh``.
+    """
+    table = resolve_model(capture, model)
+    if time_ref not in ("auto", "nmea", "host", "none"):
+        raise ConfigError(f"time reference must be auto, nmea, host or none, got {time_ref!r}")
+    ref = capture.time_reference(chunk_packets) if time_ref in ("auto", "nmea") else None
+    if time_ref == "nmea" and not ref.dated:
+        raise Vlp16Error("position packets with a dated GPRMC sentence", found="none", path=str(capture.path))
+    dated = time_ref == "host" or (ref is not None and ref.dated)
+    summary = DecodeSummary(time_column="t_gps" if dated else "t_toh", model=table.name)
+    if ref is not None:
+        summary.skipped.merge(ref.skipped)
+    for chunk in capture.chunks(chunk_packets):
+        cols, sk = vlp16.decode_data(capture.buf, chunk.data.payload_offset, table, min_range=min_range,
+                                     max_range=max_range, keep_zero=keep_zero)
+        summary.skipped.merge(sk)
+        summary.packets += len(chunk.data)
+        summary.returns += len(cols["x"])
+        out = {}
+        if dated:
+            pkt_ts = chunk.data.ts_ns[cols["packet"]]
+            ref_unix = pkt_ts / 1e9 if time_ref == "host" else ref.ref_unix_for(pkt_ts)
+            out["t_gps"] = timebase.toh_to_gps(cols["t_toh"], ref_unix)
+        else:
+            out["t_toh"] = cols["t_toh"]
+        for k in OUTPUT_COLUMNS:
+            out[k] = cols[k]
+        if progress is not None:
+            progress(chunk.end)
+        yield out, summary
+    summary.skipped.merge(capture.skipped)
+
+
+def write_decoded(capture: LidarCapture, out_path, **options) -> DecodeSummary:
+    """Decode a capture into ``out_path`` (.parquet, .csv, .las or .laz), atomically."""
+    from aeromap.pipeline.tables import TableWriter, table_kind
+
+    kind = table_kind(out_path)
+    if kind in ("las", "laz"):
+        return _write_las(capture, out_path, kind == "laz", **options)
+    summary = DecodeSummary()
+    with TableWriter(out_path, kind) as writer:
+        for cols, summary in decode_capture(capture, **options):
+            writer.write(cols)
+    return summary
+
+
+def _write_las(capture: LidarCapture, out_path, compress: bool, **options) -> DecodeSummary:
+    import laspy
+
+    from aeromap.formats import las
+    from aeromap.pipeline.files import atomic_path
+
+    summary = DecodeSummary()
+    with atomic_path(out_path) as tmp:
+        header = None
+        writer = None
+        try:
+            for cols, summary in decode_capture(capture, **options):
+                if header is None:
+                    header = las.make_header([0.0, 0.0, 0.0], gps_time_standard=summary.time_column == "t_gps")
+                    writer = laspy.open(tmp, mode="w", header=header, do_compress=compress,
+                                        laz_backend=laspy.LazBackend.LazrsParallel if compress else None)
+                t = cols.get("t_gps")
+                gps_time = t - las.ADJUSTED_GPS_OFFSET if t is not None else cols["t_toh"]
+                rt = cols["return_type"]
+                rec = las.points(header, cols["x"], cols["y"], cols["z"], gps_time=gps_time,
+                                 intensity=cols["intensity"], return_number=np.where(rt == vlp16.RETURN_LAST, 2, 1),
+                                 number_of_returns=np.where(rt == vlp16.RETURN_STRONGEST, 1, 2),
+                                 scan_angle_deg=np.degrees(cols["elevation"]),
+                                 extra={"ring": cols["ring"], "laser_id": cols["laser_id"]})
+                writer.write_points(rec)
+        finally:
+            if writer is not None:
+                writer.close()
+        if writer is None:
+            raise Vlp16Error("Velodyne data packets", found="none", path=str(capture.path))
+    return summary

@@ -1,0 +1,1 @@
+"""Virtual rig: simulated sensors writing the real raw formats."""
