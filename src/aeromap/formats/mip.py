@@ -157,11 +157,16 @@ def _frame(b, fill, o_start, o_set, o_len, sk):
             i += 1
             continue
         if i + 4 > n:
+            if garbage_from < 0:
+                garbage_from = i
             break
         plen = np.int64(b[i + 3])
         total = plen + 6
-        if i + total > n:
-            break
+        if i + total > n:  # a cut-off packet, or a damaged length: look further
+            if garbage_from < 0:
+                garbage_from = i
+            i += 1
+            continue
         ca = 0
         cb = 0
         for j in range(i, i + total - 2):
@@ -198,13 +203,13 @@ def _frame(b, fill, o_start, o_set, o_len, sk):
             o_len[k] = plen
         k += 1
         i += total
-    if garbage_from < 0:
+    if garbage_from < 0 and i < n:
         garbage_from = i
-    if garbage_from < n:
-        tail = n - garbage_from
-        if n - i >= 2 and b[i] == SYNC1 and b[i + 1] == SYNC2:
+    if garbage_from >= 0:
+        g = garbage_from
+        if n - g >= 2 and b[g] == SYNC1 and b[g + 1] == SYNC2 and (n - g < 4 or g + np.int64(b[g + 3]) + 6 > n):
             sk[_SK_TRUNC] += 1
-        sk[_SK_GARBAGE] += tail
+        sk[_SK_GARBAGE] += n - g
     return k
 
 

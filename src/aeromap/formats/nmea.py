@@ -130,6 +130,7 @@ def parse_sentence(raw: bytes) -> Sentence | None:
 def format_rmc(unix: float, lat_deg: float, lon_deg: float, *, valid: bool = True, speed_mps: float = 0.0,
                course_deg: float = 0.0, talker: str = "GP", decimals: int = 0) -> bytes:
     """An RMC sentence with checksum and CR LF for a UTC POSIX time and position."""
+    unix = round(float(unix), decimals)
     t = np.datetime64(int(np.floor(unix)), "s")
     day = str(t.astype("datetime64[D]"))
     hms = str(t)[11:19].replace(":", "")

@@ -3,7 +3,7 @@
 Data packets (1206-byte payload, port 2368) decode into per-return arrays;
 position packets (512-byte payload, port 8308) into time, PPS status and the
 embedded NMEA sentence. Layout, timing and geometry follow
-``docs/formats.md`` (from the VLP-16 manual, velodyne_decoder and the ROS driver).
+``docs/formats.md`` (our decisions; sources: the VLP-16 manual, velodyne_decoder, the ROS driver).
 
 Sensor frame (as the ROS driver and velodyne_decoder): x towards azimuth 0,
 y left, z up; ``x = R cos(w) cos(a)``, ``y = -R cos(w) sin(a)``,

@@ -12,9 +12,9 @@ from aeromap import timebase
 from aeromap.errors import ConfigError, PcapError, Vlp16Error
 from aeromap.formats import pcap, vlp16
 from aeromap.formats.skips import SkipCounts
-from aeromap.pipeline.files import map_file
+from aeromap.pipeline.files import MappedFile
 
-DEFAULT_CHUNK_PACKETS = 20000  # ~25 MB of capture, ~7.7 M returns at most
+DEFAULT_CHUNK_PACKETS = 5000  # ~6 MB of capture, ~1.9 M returns (~90 MB of columns) at most
 
 
 @dataclass
@@ -58,7 +58,8 @@ class LidarCapture:
 
     def __init__(self, path, *, data_port: int = vlp16.DATA_PORT, position_port: int = vlp16.POSITION_PORT):
         self.path = Path(path)
-        self.buf = map_file(self.path)
+        self._file = MappedFile(self.path)
+        self.buf = self._file.buf
         try:
             self.state, self.first = pcap.open_capture(self.buf)
         except PcapError as e:
@@ -83,6 +84,7 @@ class LidarCapture:
             is_pos = udp & (packets.dst_port == self.position_port) & (packets.payload_len == vlp16.POSITION_PACKET_SIZE)
             self.skipped.add("other_packet", int((~is_data & ~is_pos).sum()))
             yield LidarChunk(packets.select(is_data), packets.select(is_pos), pos)
+            self._file.release(int(packets.offset[0]) if len(packets) else pos)
             if len(packets) == 0:
                 break
 
