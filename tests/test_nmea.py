@@ -63,3 +63,9 @@ def test_garbage_and_flips(seed):
     stream, intact = with_flipped(_lines(), rng)
     _, r, skipped = nmea.parse_log(stream)
     assert len(r["t_gps"]) >= len(intact)
+
+
+def test_gga_dated_like_the_rmc_of_the_same_epoch(data_dir):
+    g, r, _ = nmea.parse_log((data_dir / "nmea/gpsd_skytraq-dgps.log").read_bytes())
+    assert np.isfinite(g["t_gps"]).all()  # the first GGA precedes the first RMC
+    assert np.allclose(g["t_gps"], r["t_gps"])  # one GGA and one RMC per epoch in this log

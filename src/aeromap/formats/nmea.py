@@ -164,7 +164,7 @@ def parse_log(data: bytes) -> tuple[dict, dict, SkipCounts]:
 
     RMC columns: ``t_gps`` (from its date and time), ``valid``, ``lat_deg``, ``lon_deg``,
     ``speed_mps``, ``course_deg``. GGA columns: ``t_utc_tod`` (s of the UTC day),
-    ``t_gps`` (dated from the nearest preceding RMC; NaN before any), ``quality``,
+    ``t_gps`` (dated from the preceding RMC, or the first one; NaN without any), ``quality``,
     ``satellites``, ``hdop``, ``lat_deg``, ``lon_deg``, ``h`` (ellipsoidal = MSL + geoid separation).
     Lines starting with ``#`` (gpsd comments) are skipped silently; others are counted.
     """
@@ -216,9 +216,13 @@ def parse_log(data: bytes) -> tuple[dict, dict, SkipCounts]:
     }
     tod = np.array([s.tod_s for s, _ in gga], np.float64)
     date = np.array([d for _, d in gga], np.float64)
+    # GGAs before the first dated RMC take the date of the first one
+    first_date = next((s.unix - s.tod_s for s in rmc if s.unix is not None), np.nan)
+    date = np.where(np.isnan(date), first_date, date)
     unix = date + tod
     # a GGA just after midnight dated by an RMC from before it belongs to the next day
-    unix = np.where(np.isfinite(unix) & (tod < 3600) & (unix < np.roll(unix, 1) - 43200), unix + 86400, unix)
+    prev = np.concatenate([[np.nan], unix[:-1]])
+    unix = np.where(np.isfinite(unix) & (tod < 3600) & (unix < prev - 43200), unix + 86400, unix)
     gga_cols = {
         "t_utc_tod": tod,
         "t_gps": np.where(np.isfinite(unix), utc_to_gps(np.nan_to_num(unix)), np.nan),

@@ -93,7 +93,9 @@ def parse(text: bytes | str) -> PosFile:
         else:
             bad += 1
     skipped.add("wrong_field_count", bad)
-    arr = np.array(rows, dtype=object).reshape(len(rows), width) if rows else np.empty((0, width), object)
+    if not rows:
+        raise RtklibPosError(f"{width}-field solution lines ({layout})", found=f"{len(data)} lines of other widths")
+    arr = np.array(rows, dtype=object).reshape(len(rows), width)
     t_gps, time_ok = _times(arr[:, 0], arr[:, 1], calendar, scale)
     body = arr[:, 2:]
     numeric, num_ok = _floats(body)
