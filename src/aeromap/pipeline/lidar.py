@@ -94,6 +94,7 @@ class LidarCapture:
         for chunk in self.chunks(max_packets):
             if len(chunk.position):
                 c, sk = vlp16.decode_position(self.buf, chunk.position.payload_offset)
+                c.pop("sentence")  # 128 B a packet: not needed for dating
                 cols.append(c)
                 ts.append(chunk.position.ts_ns)
                 skipped.merge(sk)
