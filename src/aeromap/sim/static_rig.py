@@ -32,8 +32,11 @@ class StaticRig:
     seed: int = 1
 
 
-def lidar_capture(rig: StaticRig, duration_s: float) -> bytes:
-    """A pcap of VLP-16 data packets (strongest return) and position packets, in arrival order."""
+def lidar_capture(rig: StaticRig, duration_s: float, pps_lost_s: tuple[float, float] | None = None) -> bytes:
+    """A pcap of VLP-16 data packets (strongest return) and position packets, in arrival order.
+
+    ``pps_lost_s``: a window (s from the start) in which the position packets report PPS absent.
+    """
     rng = np.random.default_rng(rig.seed)
     table = vlp16.MODELS["VLP-16"]
     packet_us = 24 * table.sequence_us
@@ -62,7 +65,10 @@ def lidar_capture(rig: StaticRig, duration_s: float) -> bytes:
     pos_unix = rig.start_unix + pos_t_rel_us * 1e-6
     sentences = [nmea.format_rmc(np.floor(u) - 0.0, rig.lat_deg, rig.lon_deg) for u in pos_unix]
     pos_toh = np.round(toh0_us + pos_t_rel_us).astype(np.int64) % 3_600_000_000
-    position = vlp16.serialize_position(pos_toh, vlp16.PPS_LOCKED, sentences)
+    pps = np.full(len(pos_toh), vlp16.PPS_LOCKED)
+    if pps_lost_s is not None:
+        pps[(pos_t_rel_us >= pps_lost_s[0] * 1e6) & (pos_t_rel_us < pps_lost_s[1] * 1e6)] = 0
+    position = vlp16.serialize_position(pos_toh, pps, sentences)
     host_ns_data = np.round((rig.start_unix * 1e6 + t_rel_us + 400.0) * 1e3).astype(np.int64)
     host_ns_pos = np.round((rig.start_unix * 1e6 + pos_t_rel_us + 400.0) * 1e3).astype(np.int64)
     order = np.argsort(np.concatenate([host_ns_data, host_ns_pos]), kind="stable")

@@ -1,0 +1,156 @@
+"""``aeromap stats``: after landing, is there enough valid data? (thesis 3.3.4)
+
+Reads each raw file of a flight folder (never writes to it), counts records and valid
+records, rates, gaps and key quantities, and matches the valid intervals: all three
+sensors together (lidar with PPS lock and valid GPRMC, IMU with GPS time, GNSS with a
+computed solution), and IMU + GNSS alone (enough for a trajectory).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from aeromap import intervals, timebase
+from aeromap.errors import AeromapError
+from aeromap.formats import mip, novatel, rtklib_pos, vlp16
+from aeromap.pipeline.files import map_file
+from aeromap.pipeline.lidar import LidarCapture
+
+GAP_FACTOR = 5.0  # a sensor is invalid across a step longer than this many nominal periods
+
+
+def _rate(t) -> float | None:
+    t = np.asarray(t, np.float64)
+    t = t[np.isfinite(t)]
+    if len(t) < 2:
+        return None
+    step = float(np.median(np.diff(np.sort(t))))
+    return 1.0 / step if step > 0 else None
+
+
+def _sample_intervals(t, rate):
+    return intervals.from_samples(t, GAP_FACTOR / rate) if rate else np.empty((0, 2))
+
+
+def _lo_mean_hi(x) -> dict:
+    x = np.asarray(x, np.float64)
+    x = x[np.isfinite(x)]
+    if len(x) == 0:
+        return {"min": None, "mean": None, "max": None}
+    return {"min": float(x.min()), "mean": float(x.mean()), "max": float(x.max())}
+
+
+def lidar_stats(path: Path) -> tuple[dict, np.ndarray, tuple]:
+    cap = LidarCapture(path)
+    ref = cap.time_reference()
+    pos = ref.position
+    span = (np.nan, np.nan)
+    valid_iv = np.empty((0, 2))
+    if ref.dated:
+        t_pos = timebase.toh_to_gps(pos["t_toh"], ref.ref_unix_for(ref.position_ts_ns))
+        order = np.argsort(t_pos, kind="stable")
+        t_pos = t_pos[order]
+        ok = ((pos["pps"] == vlp16.PPS_LOCKED) & pos["rmc_valid"].astype(bool))[order]
+        pair = ok[:-1] & ok[1:]
+        valid_iv = intervals.merge(np.stack([t_pos[:-1][pair], t_pos[1:][pair]], axis=1))
+    n_data = n_valid = 0
+    t_first, t_last, times = None, None, []
+    for chunk in cap.chunks():
+        if not len(chunk.data):
+            continue
+        toh = vlp16.packet_header(cap.buf, chunk.data.payload_offset)["toh_us"] * 1e-6
+        if ref.dated:
+            t = timebase.toh_to_gps(toh, ref.ref_unix_for(chunk.data.ts_ns))
+        else:
+            t = timebase.utc_to_gps(chunk.data.ts_ns / 1e9)
+        n_data += len(t)
+        if len(valid_iv):
+            k = np.searchsorted(valid_iv[:, 0], t, side="right") - 1
+            n_valid += int(((k >= 0) & (t <= valid_iv[np.maximum(k, 0), 1])).sum())
+        t_first = t.min() if t_first is None else min(t_first, t.min())
+        t_last = t.max() if t_last is None else max(t_last, t.max())
+        times.append(t[:: max(1, len(t) // 100)])
+    if t_first is not None:
+        span = (float(t_first), float(t_last))
+    rate = (n_data - 1) / (span[1] - span[0]) if n_data > 1 and span[1] > span[0] else None
+    entry = {"file": str(path), "records": n_data + len(pos["pps"]), "data_packets": n_data,
+             "position_packets": int(len(pos["pps"])), "valid": n_valid, "rate_hz": rate,
+             "pps_locked_fraction": float((pos["pps"] == vlp16.PPS_LOCKED).mean()) if len(pos["pps"]) else 0.0,
+             "gprmc_valid_fraction": float(pos["rmc_valid"].mean()) if len(pos["pps"]) else 0.0,
+             "time_source": "gprmc" if ref.dated else "host_clock",
+             "valid_intervals": valid_iv.tolist()}
+    return entry, valid_iv, span
+
+
+def imu_stats(path: Path) -> tuple[dict, np.ndarray, tuple]:
+    data = mip.parse(map_file(path))
+    imu = data.tables.get("imu")
+    if imu is None or "t_gps" not in imu:
+        raise AeromapError(f"{path}: no IMU packets with GPS timestamps (0x80/0x12)")
+    has_meas = imu.get("has_scaled_accel", False) & imu.get("has_scaled_gyro", False)
+    ok = np.isfinite(imu["t_gps"]) & has_meas
+    t = imu["t_gps"][ok]
+    rate = _rate(t)
+    acc = np.sqrt(imu["acc_x"] ** 2 + imu["acc_y"] ** 2 + imu["acc_z"] ** 2)[ok]
+    gyro = np.sqrt(imu["gyro_x"] ** 2 + imu["gyro_y"] ** 2 + imu["gyro_z"] ** 2)[ok]
+    iv = _sample_intervals(t, rate)
+    entry = {"file": str(path), "records": int(len(imu["t_gps"])), "valid": int(ok.sum()), "rate_hz": rate,
+             "errors": data.skipped.total, "gaps": int(max(len(iv) - 1, 0)),
+             "specific_force_norm_mps2": _lo_mean_hi(acc), "angular_rate_norm_radps": _lo_mean_hi(gyro),
+             "valid_intervals": iv.tolist()}
+    return entry, iv, (float(np.nanmin(t)), float(np.nanmax(t))) if len(t) else (np.nan, np.nan)
+
+
+def gnss_stats(path: Path) -> tuple[dict, np.ndarray, tuple]:
+    if path.suffix == ".pos":
+        c = rtklib_pos.parse(path.read_bytes()).columns
+        t, ok, sd = c["t_gps"], (c["q"] >= 1) & (c["q"] <= 6), np.hypot(c.get("sdn", 0), c.get("sde", 0))
+        quality = {rtklib_pos.Q_NAMES.get(int(q), str(q)): int(n) for q, n in zip(*np.unique(c["q"], return_counts=True))}
+        errors = 0
+    else:
+        data = novatel.parse(map_file(path))
+        bp = data.logs["bestpos"]
+        t = bp["t_gps"]
+        ok = (bp["sol_status"] == 0) & (bp["pos_type"] != 0) & np.isfinite(t)
+        sd = np.hypot(bp["sd_lat"], bp["sd_lon"])
+        quality = {novatel.POSITION_TYPE.get(int(q), str(q)): int(n)
+                   for q, n in zip(*np.unique(bp["pos_type"], return_counts=True))}
+        errors = data.skipped.total
+    rate = _rate(t[ok])
+    iv = _sample_intervals(t[ok], rate)
+    entry = {"file": str(path), "records": int(len(t)), "valid": int(ok.sum()), "rate_hz": rate, "errors": errors,
+             "gaps": int(max(len(iv) - 1, 0)), "solution_types": quality,
+             "sd_horizontal_m": _lo_mean_hi(sd[ok]), "valid_intervals": iv.tolist()}
+    tv = t[np.isfinite(t)]
+    return entry, iv, (float(tv.min()), float(tv.max())) if len(tv) else (np.nan, np.nan)
+
+
+def flight_stats(flight) -> dict:
+    """Statistics of a flight folder's ``raw/`` files (see the module docstring)."""
+    flight = Path(flight)
+    raw = flight / "raw"
+    if not raw.is_dir():
+        raise AeromapError(f"{flight}: not a flight folder (no raw/ inside)")
+    sensors, valid, spans = {}, {}, []
+    gnss_file = raw / "gnss.novatel" if (raw / "gnss.novatel").exists() else raw / "gnss.pos"
+    for name, path, fn in (("lidar", raw / "lidar.pcap", lidar_stats), ("imu", raw / "imu.mip", imu_stats),
+                           ("gnss", gnss_file, gnss_stats)):
+        if not path.exists():
+            sensors[name] = {"file": str(path), "records": 0, "valid": 0, "rate_hz": None, "missing": True}
+            valid[name] = np.empty((0, 2))
+            continue
+        sensors[name], valid[name], span = fn(path)
+        spans.append(span)
+    starts = [s[0] for s in spans if np.isfinite(s[0])]
+    ends = [s[1] for s in spans if np.isfinite(s[1])]
+    t0, t1 = (min(starts), max(ends)) if starts else (np.nan, np.nan)
+    duration = float(t1 - t0) if starts else 0.0
+    traj = intervals.intersect(valid["imu"], valid["gnss"])
+    both = intervals.intersect(traj, valid["lidar"])
+    return {"flight": str(flight), "t_start_gps": float(t0) if starts else None,
+            "t_end_gps": float(t1) if starts else None, "duration_s": duration, "sensors": sensors,
+            "all_valid_fraction": intervals.total(both) / duration if duration > 0 else 0.0,
+            "trajectory_valid_fraction": intervals.total(traj) / duration if duration > 0 else 0.0,
+            "all_valid_intervals": both.tolist(), "trajectory_valid_intervals": traj.tolist()}
