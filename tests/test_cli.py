@@ -114,10 +114,10 @@ def test_decode_capture_without_lidar_packets(data_dir, tmp_path):
 
 
 def test_demo_runs_end_to_end(tmp_path):
-    result = runner.invoke(app, ["demo", "--out", str(tmp_path / "demo"), "--duration", "1"])
+    result = runner.invoke(app, ["demo", "--out", str(tmp_path / "demo"), "--duration", "3"])
     assert result.exit_code == 0, result.output
-    assert (tmp_path / "demo/raw/lidar.pcap").exists() and (tmp_path / "demo/lidar.parquet").exists()
-    assert "ground returns" in result.stdout
+    assert (tmp_path / "demo/flight/raw/lidar.pcap").exists() and (tmp_path / "demo/lidar.parquet").exists()
+    assert "georeferenced" in result.stdout and "ground" in result.stdout
 
 
 def test_decoded_pcap_round_trips_packets(tmp_path):

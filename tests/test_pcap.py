@@ -100,3 +100,11 @@ def test_truncated_tail(flavour, cut):
     packets, _ = pcap.read_all(header + stream)
     assert pcap.payloads(header + stream, packets) == [payloads[i] for i in keep]
     assert packets.skipped.counts["truncated"] == 1
+
+
+@pytest.mark.parametrize("flavour", ["pcap", "pcapng"])
+def test_empty_capture_round_trips(flavour):
+    data = pcap.serialize_udp([], np.zeros((0, 10), np.uint8), 1, 2, flavour=flavour)
+    packets, _ = pcap.read_all(data)
+    assert len(packets) == 0 and packets.skipped.total == 0
+    assert pcap.serialize_udp([], [], 1, 2, header=False) == b""

@@ -1,4 +1,4 @@
-"""``aeromap demo``: make raw files of a static rig, inspect them, decode the lidar."""
+"""``aeromap demo``: simulate a short survey flight, inspect its raw files, decode and check the lidar."""
 
 from __future__ import annotations
 
@@ -9,44 +9,50 @@ import typer
 from rich.console import Console
 
 from aeromap.cli.inspect import _print
+from aeromap.cloud.georef import georeference
 from aeromap.pipeline.inspect import inspect_file
 from aeromap.pipeline.lidar import LidarCapture, write_decoded
+from aeromap.pipeline.simulate import SimulationSpec, run
+from aeromap.pipeline.stats import flight_stats
 from aeromap.pipeline.tables import read_table
-from aeromap.sim import static_rig
+from aeromap.rig import load_flight_toml
+from aeromap.sim.scene import SURFACES, Scene, distance_to_scene
 
 
 def demo_cmd(out: Path = typer.Option(Path("demo-out"), "--out", help="Folder for the demo's files."),
-             duration: float = typer.Option(5.0, help="Recording length (s)."),
+             duration: float = typer.Option(30.0, help="Seconds of survey flight to simulate."),
              seed: int = typer.Option(1, help="Random seed.")):
-    """End-to-end demo: a simulated static rig's raw files, inspected and decoded.
-
-    Writes raw/lidar.pcap, raw/imu.mip, raw/gnss.novatel and raw/gnss.pos the way a rig
-    records them, inspects each, decodes the lidar to lidar.parquet and checks the
-    decoded ground against the simulated truth.
-    """
+    """End to end: a simulated survey flight of the thesis's hexacopter, its raw files inspected,
+    the lidar decoded and georeferenced with the true trajectory, and checked against the scene."""
     con = Console()
-    rig = static_rig.StaticRig(seed=seed)
-    raw = out / "raw"
-    raw.mkdir(parents=True, exist_ok=True)
-    (raw / "lidar.pcap").write_bytes(static_rig.lidar_capture(rig, duration))
-    (raw / "imu.mip").write_bytes(static_rig.imu_stream(rig, duration))
-    novatel_bytes, pos_text = static_rig.gnss_solutions(rig, duration)
-    (raw / "gnss.novatel").write_bytes(novatel_bytes)
-    (raw / "gnss.pos").write_bytes(pos_text)
-    con.print(f"[bold]1.[/bold] wrote {duration:g} s of a static rig (VLP-16 {rig.height} m above flat ground "
-              f"inside a {rig.wall_radius} m wall, IMU at rest, RTK-fixed GNSS) to {raw}/")
+    flight_dir = out / "flight"
+    result = run(SimulationSpec(duration_s=duration, seed=seed), flight_dir)
+    c = result.counts
+    con.print(f"[bold]1.[/bold] simulated {duration:g} s of a lawnmower survey at 30 m in wind (seed {seed}) "
+              f"-> {flight_dir}/ ({c['imu_samples']} IMU samples, {c['gnss_epochs']} GNSS epochs, "
+              f"{c['lidar_data_packets']} lidar packets)")
     con.print("[bold]2.[/bold] inspecting the raw files")
     for name in ("lidar.pcap", "imu.mip", "gnss.novatel", "gnss.pos"):
-        _print(inspect_file(raw / name))
+        _print(inspect_file(flight_dir / "raw" / name))
+    s = flight_stats(flight_dir)
+    con.print(f"[bold]3.[/bold] after-landing check: all sensors valid {100 * s['all_valid_fraction']:.1f} % of "
+              f"the flight, IMU + GNSS {100 * s['trajectory_valid_fraction']:.1f} %")
     decoded = out / "lidar.parquet"
-    summary = write_decoded(LidarCapture(raw / "lidar.pcap"), decoded)
+    summary = write_decoded(LidarCapture(flight_dir / "raw/lidar.pcap"), decoded)
     cols = read_table(decoded)
-    ground = cols["intensity"] == 40
-    dz = cols["z"][ground] + rig.height
-    con.print(f"[bold]3.[/bold] decoded {summary.returns} returns ({summary.time_column}) -> {decoded}")
-    con.print(f"   ground returns: {ground.sum()}, height error mean {dz.mean() * 1000:+.2f} mm, "
-              f"RMS {np.sqrt(np.mean(dz ** 2)) * 1000:.2f} mm (range noise {rig.range_noise_m * 1000:.0f} mm)")
-    wall_r = np.hypot(cols["x"][~ground], cols["y"][~ground])
-    con.print(f"   wall returns: {(~ground).sum()}, radius {np.median(wall_r):.3f} m "
-              f"(truth {rig.wall_radius} m)")
-    con.print("Not yet in the demo: flight simulation, trajectory filtering, georeferenced clouds.")
+    truth = read_table(flight_dir / "truth/trajectory.parquet")
+    rig = load_flight_toml(flight_dir / "flight.toml")[0]
+    pts = georeference(cols["t_gps"], np.stack([cols["x"], cols["y"], cols["z"]], 1), truth["t_gps"],
+                       np.stack([truth["n"], truth["e"], truth["d"]], 1),
+                       np.stack([truth["roll"], truth["pitch"], truth["yaw"]], 1),
+                       rig.lidar.mounting.C_sensor_to_body, rig.lidar.mounting.lever_arm_m)
+    dist, surface = distance_to_scene(Scene.from_json((flight_dir / "truth/scene.json").read_text()), pts)
+    con.print(f"[bold]4.[/bold] decoded {summary.returns} returns ({summary.time_column}) -> {decoded}; "
+              f"georeferenced with the true trajectory:")
+    for sid in np.unique(surface):
+        sel = surface == sid
+        con.print(f"   {SURFACES[int(sid)]:>6}: {sel.sum():>9} points, distance to the true surface RMS "
+                  f"{np.sqrt(np.mean(dist[sel] ** 2)) * 100:.1f} cm")
+    con.print(f"   all: RMS {np.sqrt(np.mean(dist ** 2)) * 100:.1f} cm (lidar range noise "
+              f"{rig.lidar.range_noise_sd_m * 100:.0f} cm)")
+    con.print("Not yet in the demo: trajectory filtering (kf12, kf18, ins), clouds from filtered trajectories.")

@@ -5,7 +5,7 @@ from __future__ import annotations
 import typer
 
 from aeromap import __version__
-from aeromap.cli import demo, inspect, lidar, stats
+from aeromap.cli import demo, inspect, lidar, simulate, stats
 
 app = typer.Typer(name="aeromap", no_args_is_help=True, add_completion=False,
                   help="Lidar mapping from a multicopter: record raw sensor data, reconstruct the "
@@ -27,6 +27,7 @@ def main(version: bool = typer.Option(False, "--version", callback=_version, is_
 app.command("inspect")(inspect.inspect_cmd)
 app.command("demo")(demo.demo_cmd)
 app.command("stats")(stats.stats_cmd)
+app.command("simulate")(simulate.simulate_cmd)
 app.add_typer(lidar.app, name="lidar")
 
 if __name__ == "__main__":

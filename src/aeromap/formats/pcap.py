@@ -616,6 +616,8 @@ def serialize_udp(ts_ns, payload_list, src_port, dst_port, *, src_ip: str = "192
     ts_ns = np.asarray(ts_ns, np.int64).reshape(-1)
     n = len(ts_ns)
     if isinstance(payload_list, np.ndarray) and payload_list.ndim == 2:
+        if len(payload_list) != n:
+            raise ValueError(f"{n} timestamps but {len(payload_list)} payloads")
         data = np.ascontiguousarray(payload_list, dtype=np.uint8).reshape(-1)
         data_len = np.full(n, payload_list.shape[1], np.int64)
     else:
@@ -623,6 +625,9 @@ def serialize_udp(ts_ns, payload_list, src_port, dst_port, *, src_ip: str = "192
         data = np.frombuffer(b"".join(payload_list), np.uint8)
     if len(data_len) != n:
         raise ValueError(f"{n} timestamps but {len(data_len)} payloads")
+    head = capture_header(flavour, big_endian=big_endian, nanosecond=nanosecond) if header else b""
+    if n == 0:
+        return head
     if (data_len > 65507).any():
         raise ValueError("a UDP payload over 65507 bytes cannot be captured")
     data_off = np.concatenate([[0], np.cumsum(data_len)[:-1]]).astype(np.int64)
@@ -635,5 +640,4 @@ def serialize_udp(ts_ns, payload_list, src_port, dst_port, *, src_ip: str = "192
     sip = np.full(n, ip_to_int(src_ip), np.int64)
     dip = np.full(n, ip_to_int(dst_ip), np.int64)
     _fill_udp(out, rec_off, big_endian, nanosecond, ng, ts_ns, data, data_off, data_len, sip, dip, sport, dport)
-    head = capture_header(flavour, big_endian=big_endian, nanosecond=nanosecond) if header else b""
     return head + out.tobytes()

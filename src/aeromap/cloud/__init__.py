@@ -1,0 +1,1 @@
+"""Point clouds: georeferencing and evaluation (pure math on arrays)."""

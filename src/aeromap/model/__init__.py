@@ -1,0 +1,1 @@
+"""Multicopter model: parameters, nonlinear dynamics, linearization, regulator (thesis ch. 4)."""

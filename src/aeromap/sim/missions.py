@@ -1,0 +1,141 @@
+"""Missions: reference trajectories (NED position, velocity, yaw) at the simulation rate.
+
+Each leg between waypoints is flown with a trapezoidal speed profile (accelerate,
+cruise, decelerate to a stop), so a survey's corners are turned from rest, as a survey
+autopilot does. Missions start in hover at the first waypoint; the circuit closes with a
+leg back to it, so a flight longer than one circuit repeats it without a jump.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from aeromap.errors import ConfigError
+
+
+@dataclass(frozen=True)
+class Mission:
+    name: str
+    waypoints_ned: np.ndarray  # (k, 3) m
+    yaw: float  # rad, held for the whole mission
+    speed: float = 5.0  # m/s
+    accel: float = 1.0  # m/s²
+    hold_s: float = 2.0  # hover before the first leg and after the last
+    motors_off: bool = False
+
+
+def survey(width: float = 60.0, length: float = 80.0, spacing: float = 15.0, altitude: float = 30.0,
+           speed: float = 5.0, yaw_deg: float = 0.0) -> Mission:
+    """Lawnmower pattern at constant heading, lines along north (thesis fig. 5.7)."""
+    east = np.arange(0.0, width + 1e-9, spacing) - width / 2
+    pts = []
+    for i, e in enumerate(east):
+        n0, n1 = (-length / 2, length / 2) if i % 2 == 0 else (length / 2, -length / 2)
+        pts += [(n0, e, -altitude), (n1, e, -altitude)]
+    return Mission("survey", np.asarray(pts), np.radians(yaw_deg), speed)
+
+
+def hover(altitude: float = 30.0) -> Mission:
+    return Mission("hover", np.array([[0.0, 0.0, -altitude]]), 0.0)
+
+
+def static() -> Mission:
+    """On the ground, motors off (noise identification, thesis 5.3.2)."""
+    return Mission("static", np.array([[0.0, 0.0, 0.0]]), 0.0, motors_off=True)
+
+
+def from_file(path) -> Mission:
+    """Waypoints from a CSV (columns n, e, d in m; optional header; ``# yaw_deg=..``, ``# speed=..`` comments)."""
+    path = Path(path)
+    yaw, speed, rows = 0.0, 5.0, []
+    for line in path.read_text().splitlines():
+        line = line.strip()
+        if not line:
+            continue
+        if line.startswith("#"):
+            for key, value in (kv.split("=", 1) for kv in line[1:].replace(" ", "").split(",") if "=" in kv):
+                if key == "yaw_deg":
+                    yaw = np.radians(float(value))
+                elif key == "speed":
+                    speed = float(value)
+            continue
+        try:
+            rows.append([float(v) for v in line.replace(";", ",").split(",")[:3]])
+        except ValueError:
+            if rows:
+                raise ConfigError(f"{path}: waypoint line {line!r} is not three numbers n,e,d") from None
+    if not rows or any(len(r) != 3 for r in rows):
+        raise ConfigError(f"{path}: expected waypoint lines 'n,e,d' (m, NED)")
+    return Mission(path.stem, np.asarray(rows), yaw, speed)
+
+
+def by_name(name: str) -> Mission:
+    if name == "survey":
+        return survey()
+    if name == "hover":
+        return hover()
+    if name == "static":
+        return static()
+    if Path(name).is_file():
+        return from_file(name)
+    raise ConfigError(f"mission must be survey, hover, static or a waypoint file, got {name!r}")
+
+
+def circuit(m: Mission) -> np.ndarray:
+    """The waypoints flown, closed back to the first one."""
+    wp = np.asarray(m.waypoints_ned, np.float64)
+    return np.vstack([wp, wp[:1]]) if len(wp) > 1 else wp
+
+
+def natural_duration(m: Mission) -> float:
+    """Time to fly the circuit once, holds included (s)."""
+    wp = circuit(m)
+    return 2 * m.hold_s + sum(_leg_time(np.linalg.norm(b - a), m.speed, m.accel) for a, b in zip(wp[:-1], wp[1:]))
+
+
+def _leg_time(length: float, v: float, a: float) -> float:
+    if length <= v * v / a:
+        return 2 * np.sqrt(length / a)
+    return length / v + v / a
+
+
+def _leg_profile(t, length, v, a):
+    """Distance along a leg and speed at times t from the leg start."""
+    if length <= v * v / a:
+        v = np.sqrt(length * a)
+    ta = v / a
+    total = _leg_time(length, v, a) if length > v * v / a else 2 * ta
+    t = np.clip(t, 0, total)
+    s = np.where(t < ta, 0.5 * a * t**2,
+                 np.where(t < total - ta, 0.5 * a * ta**2 + v * (t - ta),
+                          length - 0.5 * a * (total - t) ** 2))
+    sp = np.where(t < ta, a * t, np.where(t < total - ta, v, a * (total - t)))
+    return s, sp
+
+
+def reference(m: Mission, t: np.ndarray):
+    """(pos_ned (n, 3), vel_ned (n, 3), yaw (n,)) at times t (s from the mission start); the pattern repeats."""
+    t = np.asarray(t, np.float64)
+    wp = circuit(m)
+    pos = np.repeat(wp[:1], len(t), axis=0).astype(np.float64)
+    vel = np.zeros((len(t), 3))
+    if len(wp) > 1:
+        period = natural_duration(m)
+        tau = np.mod(t, period) - m.hold_s
+        last_leg_end = period - 2 * m.hold_s
+        start = 0.0
+        for a, b in zip(wp[:-1], wp[1:]):
+            length = float(np.linalg.norm(b - a))
+            dur = _leg_time(length, m.speed, m.accel)
+            sel = tau >= start
+            s, sp = _leg_profile(tau[sel] - start, length, m.speed, m.accel)
+            u = (b - a) / max(length, 1e-9)
+            pos[sel] = a + s[:, None] * u
+            vel[sel] = sp[:, None] * u
+            start += dur
+        pos[tau >= last_leg_end] = wp[-1]
+        vel[tau >= last_leg_end] = 0.0
+    return pos, vel, np.full(len(t), m.yaw)

@@ -1,0 +1,109 @@
+"""A synthetic scene in the local NED frame: sloped ground, box buildings, trees, plates.
+
+Surfaces (ids in :data:`SURFACES`): the ground plane ``d = d0 - slope_n n - slope_e e``;
+axis-aligned boxes (walls and roofs); vertical cylinders (trees, partly translucent);
+horizontal rectangular plates on posts (accuracy targets). Stored as JSON so the cloud
+evaluation can read it back.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+
+import numpy as np
+
+SURFACES = {0: "none", 1: "ground", 2: "wall", 3: "roof", 4: "tree", 5: "plate"}
+REFLECTIVITY = {1: 30, 2: 60, 3: 45, 4: 20, 5: 120}
+
+
+@dataclass
+class Scene:
+    ground: tuple = (0.0, 0.02, 0.01)  # (d0 m, slope along north, slope along east): height rises with both
+    boxes: np.ndarray = field(default_factory=lambda: np.zeros((0, 6)))  # n0 n1 e0 e1 d_top d_bottom
+    trees: np.ndarray = field(default_factory=lambda: np.zeros((0, 6)))  # n e radius d_top d_bottom opacity
+    plates: np.ndarray = field(default_factory=lambda: np.zeros((0, 5)))  # n0 n1 e0 e1 d
+
+    def ground_d(self, n, e):
+        d0, sn, se = self.ground
+        return d0 - sn * np.asarray(n) - se * np.asarray(e)
+
+    def to_json(self) -> str:
+        return json.dumps({"frame": "NED (m) at the flight origin", "surfaces": SURFACES,
+                           "ground": {"d0": self.ground[0], "slope_n": self.ground[1], "slope_e": self.ground[2]},
+                           "boxes": self.boxes.tolist(), "trees": self.trees.tolist(), "plates": self.plates.tolist(),
+                           "columns": {"boxes": "n0 n1 e0 e1 d_top d_bottom", "trees": "n e radius d_top d_bottom opacity",
+                                       "plates": "n0 n1 e0 e1 d"}}, indent=1)
+
+    @classmethod
+    def from_json(cls, text: str) -> "Scene":
+        d = json.loads(text)
+        g = d["ground"]
+        return cls((g["d0"], g["slope_n"], g["slope_e"]), np.asarray(d["boxes"], np.float64).reshape(-1, 6),
+                   np.asarray(d["trees"], np.float64).reshape(-1, 6), np.asarray(d["plates"], np.float64).reshape(-1, 5))
+
+    def packed(self):
+        return (np.asarray(self.ground, np.float64), np.ascontiguousarray(self.boxes, np.float64),
+                np.ascontiguousarray(self.trees, np.float64), np.ascontiguousarray(self.plates, np.float64))
+
+
+def survey_scene(seed: int = 0, half_n: float = 70.0, half_e: float = 60.0) -> Scene:
+    """Buildings, trees and plates scattered over the survey area (seeded)."""
+    rng = np.random.default_rng(seed)
+    scene = Scene()
+    boxes = []
+    for cn, ce in ((-25.0, -20.0), (20.0, 15.0), (-5.0, 30.0), (30.0, -30.0)):
+        ln, le, hgt = rng.uniform(8, 16), rng.uniform(6, 12), rng.uniform(4, 12)
+        base = float(scene.ground_d(cn, ce))
+        boxes.append((cn - ln / 2, cn + ln / 2, ce - le / 2, ce + le / 2, base - hgt, base + 3.0))
+    trees = []
+    while len(trees) < 25:
+        n, e = rng.uniform(-half_n, half_n), rng.uniform(-half_e, half_e)
+        if any(b[0] - 3 < n < b[1] + 3 and b[2] - 3 < e < b[3] + 3 for b in boxes):
+            continue
+        base = float(scene.ground_d(n, e))
+        trees.append((n, e, rng.uniform(1.0, 2.5), base - rng.uniform(5, 12), base + 1.0, 0.5))
+    plates = []
+    for n, e in ((0.0, 0.0), (10.0, -10.0), (-15.0, 5.0)):
+        d = float(scene.ground_d(n, e)) - 1.0
+        plates.append((n - 1.0, n + 1.0, e - 1.0, e + 1.0, d))
+    scene.boxes, scene.trees, scene.plates = np.asarray(boxes), np.asarray(trees), np.asarray(plates)
+    return scene
+
+
+def distance_to_scene(scene: Scene, points_ned: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Distance (m) of each point to the nearest scene surface, and that surface's id."""
+    p = np.asarray(points_ned, np.float64)
+    n, e, d = p[:, 0], p[:, 1], p[:, 2]
+    d0, sn, se = scene.ground
+    best = np.abs(d + sn * n + se * e - d0) / np.sqrt(1 + sn * sn + se * se)
+    surf = np.full(len(p), 1, np.int8)
+
+    def take(dist, sid):
+        nonlocal best, surf
+        closer = dist < best
+        best = np.where(closer, dist, best)
+        surf = np.where(closer, sid, surf)
+
+    for n0, n1, e0, e1, dt, db in scene.boxes:
+        # distance to the box surface: outside -> to the box; inside -> to the nearest face
+        qn = np.maximum(np.maximum(n0 - n, n - n1), 0)
+        qe = np.maximum(np.maximum(e0 - e, e - e1), 0)
+        qd = np.maximum(np.maximum(dt - d, d - db), 0)
+        outside = np.sqrt(qn**2 + qe**2 + qd**2)
+        inside = np.minimum.reduce([n - n0, n1 - n, e - e0, e1 - e, d - dt, db - d])
+        dist = np.where(outside > 0, outside, np.abs(inside))
+        # roof when the nearest face is the top
+        to_top = np.abs(d - dt)
+        in_footprint = (n >= n0) & (n <= n1) & (e >= e0) & (e <= e1)
+        roof = in_footprint & (to_top <= dist + 1e-9)
+        take(dist, np.where(roof, 3, 2).astype(np.int8))
+    for tn, te, r, dt, db, _ in scene.trees:
+        radial = np.hypot(n - tn, e - te) - r
+        qd = np.maximum(np.maximum(dt - d, d - db), 0)
+        take(np.hypot(np.abs(radial), qd), np.int8(4))
+    for n0, n1, e0, e1, dp in scene.plates:
+        qn = np.maximum(np.maximum(n0 - n, n - n1), 0)
+        qe = np.maximum(np.maximum(e0 - e, e - e1), 0)
+        take(np.sqrt(qn**2 + qe**2 + (d - dp) ** 2), np.int8(5))
+    return best, surf
