@@ -1,0 +1,1 @@
+"""Navigation: trajectory estimation and the statistics it needs (pure math on arrays)."""
