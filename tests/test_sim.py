@@ -171,3 +171,13 @@ def test_utc_of_simulated_lidar_matches_gps(sim):
     rig, meta = load_flight_toml(sim / "flight.toml")
     assert meta["start_gps"] == pytest.approx(timebase.utc_to_gps(
         np.datetime64(meta["start_utc"].rstrip("Z"), "ms").astype(np.int64) / 1e3))
+
+
+def test_capture_validity_drops_the_lost_pps_window(sim):
+    from aeromap.pipeline.lidar import capture_validity
+
+    result = capture_validity(LidarCapture(sim / "raw/lidar.pcap"), t_u=0.01)
+    assert result.valid.mean() == pytest.approx(10 / 12, abs=0.01)
+    assert result.dropped.get("late", 0) == 0 and result.dropped["lock_lost"] > 0
+    assert len(result.intervals) == 2
+    assert result.intervals[1, 0] - result.intervals[0, 1] == pytest.approx(2.0, abs=0.02)

@@ -225,3 +225,50 @@ def _write_las(capture: LidarCapture, out_path, compress: bool, **options) -> De
         if writer is None:
             raise Vlp16Error("Velodyne data packets", found="none", path=str(capture.path))
     return summary
+
+
+@dataclass
+class ValidityResult:
+    """Per data packet (capture order): ``valid``; the drop counts by reason; valid intervals (GPS s)."""
+
+    valid: np.ndarray
+    dropped: dict
+    intervals: np.ndarray
+    max_buffered: int
+
+
+def capture_validity(capture: LidarCapture, t_u: float = 0.05, chunk_packets: int = DEFAULT_CHUNK_PACKETS
+                     ) -> ValidityResult:
+    """Thesis 3.2.3 over a whole capture, streamed: see :mod:`aeromap.cloud.validity`."""
+    from aeromap.cloud.validity import ValidityFilter
+
+    ref = capture.time_reference(chunk_packets)
+    if not ref.dated:
+        return ValidityResult(np.zeros(0, bool), {"undated": 1}, np.zeros((0, 2)), 0)
+    f = ValidityFilter(t_u=t_u)
+    ids_all, valid_all = [], []
+    n_data = 0
+    for chunk in capture.chunks(chunk_packets):
+        toh = vlp16.packet_header(capture.buf, chunk.data.payload_offset)["toh_us"] * 1e-6
+        t_data = timebase.toh_to_gps(toh, ref.ref_unix_for(chunk.data.ts_ns))
+        pos, _ = vlp16.decode_position(capture.buf, chunk.position.payload_offset)
+        t_pos = timebase.toh_to_gps(pos["t_toh"], ref.ref_unix_for(chunk.position.ts_ns))
+        ok = (pos["pps"] == vlp16.PPS_LOCKED) & pos["rmc_valid"].astype(bool)
+        # restore arrival order inside the chunk
+        ts = np.concatenate([chunk.data.ts_ns, chunk.position.ts_ns])
+        order = np.argsort(ts, kind="stable")
+        nd = len(t_data)
+        t = np.concatenate([t_data, t_pos])[order]
+        is_pos = np.concatenate([np.zeros(nd, bool), np.ones(len(t_pos), bool)])[order]
+        pos_ok = np.concatenate([np.zeros(nd, bool), ok])[order]
+        ids = np.concatenate([n_data + np.arange(nd), np.full(len(t_pos), -1)])[order]
+        i, v = f.push(t, is_pos, pos_ok, ids)
+        ids_all.append(i)
+        valid_all.append(v)
+        n_data += nd
+    i, v = f.finish()
+    ids_all.append(i)
+    valid_all.append(v)
+    valid = np.zeros(n_data, bool)
+    valid[np.concatenate(ids_all)] = np.concatenate(valid_all)
+    return ValidityResult(valid, dict(f.dropped), f.valid_intervals, f.max_pending)
