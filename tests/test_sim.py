@@ -181,3 +181,31 @@ def test_capture_validity_drops_the_lost_pps_window(sim):
     assert result.dropped.get("late", 0) == 0 and result.dropped["lock_lost"] > 0
     assert len(result.intervals) == 2
     assert result.intervals[1, 0] - result.intervals[0, 1] == pytest.approx(2.0, abs=0.02)
+
+
+def test_cloud_from_truth_and_raw_trajectories(sim, tmp_path):
+    import laspy
+    from pyproj import CRS, Transformer
+
+    rig, meta = load_flight_toml(sim / "flight.toml")
+    scene = Scene.from_json((sim / "truth/scene.json").read_text())
+    origin = (np.radians(meta["origin_lat_deg"]), np.radians(meta["origin_lon_deg"]), meta["origin_h_m"])
+    rms = {}
+    for which in ("truth", "raw"):
+        out = tmp_path / f"{which}.laz"
+        result = runner.invoke(app, ["cloud", str(sim), "--trajectory", which, "--out", str(out)])
+        assert result.exit_code == 0, result.output
+        cloud = laspy.read(out)
+        crs = cloud.header.parse_crs()
+        assert crs is not None and crs.to_epsg() == 32633  # UTM zone of Prague, from the flight's location
+        summary = json.loads((tmp_path / f"{which}.laz.json").read_text())
+        assert summary["points_out"] == len(cloud.points) and summary["packets_dropped"]["lock_lost"] > 0
+        back = Transformer.from_crs(CRS.from_epsg(32633).to_3d(), "EPSG:4979", always_xy=True)
+        lon, lat, h = back.transform(np.asarray(cloud.x), np.asarray(cloud.y), np.asarray(cloud.z))
+        ned = frames.geodetic_to_ned(np.radians(lat), np.radians(lon), h, *origin)
+        dist, _ = distance_to_scene(scene, ned)
+        rms[which] = float(np.sqrt(np.mean(dist**2)))
+        t = np.asarray(cloud.gps_time) + 1e9
+        assert t.min() >= meta["start_gps"] and t.max() <= meta["start_gps"] + 12
+    assert rms["truth"] < 1.2 * rig.lidar.range_noise_sd_m
+    assert rms["raw"] > 3 * rms["truth"]  # raw GNSS (33 cm noise) + raw attitude smear the cloud

@@ -141,13 +141,14 @@ OUTPUT_COLUMNS = ("x", "y", "z", "distance", "azimuth", "elevation", "intensity"
 
 def decode_capture(capture: LidarCapture, *, model: str = "auto", time_ref: str = "auto",
                    min_range: float = 0.0, max_range: float = 1e9, keep_zero: bool = False,
-                   chunk_packets: int = DEFAULT_CHUNK_PACKETS,
+                   chunk_packets: int = DEFAULT_CHUNK_PACKETS, with_packet: bool = False,
                    progress: Callable[[int], None] | None = None) -> Iterator[tuple[dict, DecodeSummary]]:
     """Decode a capture chunk by chunk, yielding output tables (sensor frame).
 
     ``time_ref``: ``auto`` (the RMC sentences of the position packets when present,
     else seconds past the hour), ``nmea`` (required), ``host`` (the capture clock
     taken as UTC) or ``none``. The time column is ``t_gps`` when dated, else ``t_toh``.
+    ``with_packet`` adds ``packet``: the index of each return's data packet in the capture.
     """
     table = resolve_model(capture, model)
     if time_ref not in ("auto", "nmea", "host", "none"):
@@ -163,6 +164,7 @@ def decode_capture(capture: LidarCapture, *, model: str = "auto", time_ref: str 
         cols, sk = vlp16.decode_data(capture.buf, chunk.data.payload_offset, table, min_range=min_range,
                                      max_range=max_range, keep_zero=keep_zero)
         summary.skipped.merge(sk)
+        first_packet = summary.packets
         summary.packets += len(chunk.data)
         summary.returns += len(cols["x"])
         out = {}
@@ -174,6 +176,8 @@ def decode_capture(capture: LidarCapture, *, model: str = "auto", time_ref: str 
             out["t_toh"] = cols["t_toh"]
         for k in OUTPUT_COLUMNS:
             out[k] = cols[k]
+        if with_packet:
+            out["packet"] = first_packet + cols["packet"]
         if progress is not None:
             progress(chunk.end)
         yield out, summary
