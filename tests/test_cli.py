@@ -11,7 +11,7 @@ from aeromap import __version__
 from aeromap.cli.main import app
 from aeromap.formats import pcap, vlp16
 from aeromap.pipeline.tables import read_table
-from aeromap.sim import static_rig
+import static_rig
 
 runner = CliRunner()
 VLP = "vlp16/veloview_vlp16_90deg_50frames.pcap"

@@ -4,7 +4,7 @@ import pytest
 from typer.testing import CliRunner
 
 from aeromap.cli.main import app
-from aeromap.sim import static_rig
+import static_rig
 
 runner = CliRunner()
 

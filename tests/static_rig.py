@@ -1,7 +1,7 @@
-"""A static rig on flat ground inside a round wall: every sensor's raw bytes, from known truth.
+"""Test fixture: a static rig on flat ground inside a round wall, every sensor's raw bytes from known truth.
 
-The smallest honest end-to-end case (used by ``aeromap demo`` and the tests until
-the full flight simulator exists): a VLP-16 standing ``height`` m above flat
+Faster and simpler than ``aeromap simulate`` where a test needs a capture at a chosen
+UTC instant (hour wrap) or tiny flight folders: a VLP-16 standing ``height`` m above flat
 ground, inside a vertical cylindrical wall of radius ``wall_radius`` m, with PPS
 locked and a valid GPRMC; an IMU at rest (250 Hz MIP); GNSS at 20 Hz as NovAtel
 BESTPOS and as an RTKLIB solution. Ranges carry Gaussian noise (seeded).
