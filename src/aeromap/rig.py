@@ -10,7 +10,7 @@ rates) and the virtual one (noise and fault knobs).
 from __future__ import annotations
 
 import tomllib
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 
 import numpy as np
@@ -171,5 +171,4 @@ def dump_flight_toml(rig: Rig, flight: dict) -> str:
     return tomli_w.dumps({"flight": flight, "rig": rig.to_dict()})
 
 
-__all__ = ["Rig", "ImuConfig", "GnssConfig", "LidarConfig", "Mounting", "load_flight_toml", "dump_flight_toml",
-           "asdict"]
+__all__ = ["Rig", "ImuConfig", "GnssConfig", "LidarConfig", "Mounting", "load_flight_toml", "dump_flight_toml"]

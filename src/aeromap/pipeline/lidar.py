@@ -233,12 +233,14 @@ def _write_las(capture: LidarCapture, out_path, compress: bool, **options) -> De
 
 @dataclass
 class ValidityResult:
-    """Per data packet (capture order): ``valid``; the drop counts by reason; valid intervals (GPS s)."""
+    """Per data packet (capture order): ``valid``; the drop counts by reason; valid intervals and the
+    span of the data packets' device times (GPS s)."""
 
     valid: np.ndarray
     dropped: dict
     intervals: np.ndarray
     max_buffered: int
+    t_span: tuple = (np.nan, np.nan)
 
 
 def capture_validity(capture: LidarCapture, t_u: float = 0.05, chunk_packets: int = DEFAULT_CHUNK_PACKETS
@@ -252,9 +254,12 @@ def capture_validity(capture: LidarCapture, t_u: float = 0.05, chunk_packets: in
     f = ValidityFilter(t_u=t_u)
     ids_all, valid_all = [], []
     n_data = 0
+    t_lo, t_hi = np.inf, -np.inf
     for chunk in capture.chunks(chunk_packets):
         toh = vlp16.packet_header(capture.buf, chunk.data.payload_offset)["toh_us"] * 1e-6
         t_data = timebase.toh_to_gps(toh, ref.ref_unix_for(chunk.data.ts_ns))
+        if len(t_data):
+            t_lo, t_hi = min(t_lo, float(t_data.min())), max(t_hi, float(t_data.max()))
         pos, _ = vlp16.decode_position(capture.buf, chunk.position.payload_offset)
         t_pos = timebase.toh_to_gps(pos["t_toh"], ref.ref_unix_for(chunk.position.ts_ns))
         ok = (pos["pps"] == vlp16.PPS_LOCKED) & pos["rmc_valid"].astype(bool)
@@ -275,4 +280,5 @@ def capture_validity(capture: LidarCapture, t_u: float = 0.05, chunk_packets: in
     valid_all.append(v)
     valid = np.zeros(n_data, bool)
     valid[np.concatenate(ids_all)] = np.concatenate(valid_all)
-    return ValidityResult(valid, dict(f.dropped), f.valid_intervals, f.max_pending)
+    span = (t_lo, t_hi) if n_data else (np.nan, np.nan)
+    return ValidityResult(valid, dict(f.dropped), f.valid_intervals, f.max_pending, span)

@@ -16,7 +16,7 @@ from aeromap import intervals, timebase
 from aeromap.errors import AeromapError
 from aeromap.formats import mip, novatel, rtklib_pos, vlp16
 from aeromap.pipeline.files import map_file
-from aeromap.pipeline.lidar import LidarCapture
+from aeromap.pipeline.lidar import LidarCapture, capture_validity
 
 GAP_FACTOR = 5.0  # a sensor is invalid across a step longer than this many nominal periods
 
@@ -44,44 +44,25 @@ def _lo_mean_hi(x) -> dict:
 
 def lidar_stats(path: Path) -> tuple[dict, np.ndarray, tuple]:
     cap = LidarCapture(path)
-    ref = cap.time_reference()
-    pos = ref.position
-    span = (np.nan, np.nan)
-    valid_iv = np.empty((0, 2))
-    if ref.dated:
-        t_pos = timebase.toh_to_gps(pos["t_toh"], ref.ref_unix_for(ref.position_ts_ns))
-        order = np.argsort(t_pos, kind="stable")
-        t_pos = t_pos[order]
-        ok = ((pos["pps"] == vlp16.PPS_LOCKED) & pos["rmc_valid"].astype(bool))[order]
-        pair = ok[:-1] & ok[1:]
-        valid_iv = intervals.merge(np.stack([t_pos[:-1][pair], t_pos[1:][pair]], axis=1))
-    n_data = n_valid = 0
-    t_first, t_last, times = None, None, []
-    for chunk in cap.chunks():
-        if not len(chunk.data):
-            continue
-        toh = vlp16.packet_header(cap.buf, chunk.data.payload_offset)["toh_us"] * 1e-6
-        if ref.dated:
-            t = timebase.toh_to_gps(toh, ref.ref_unix_for(chunk.data.ts_ns))
-        else:
-            t = timebase.utc_to_gps(chunk.data.ts_ns / 1e9)
-        n_data += len(t)
-        if len(valid_iv):
-            k = np.searchsorted(valid_iv[:, 0], t, side="right") - 1
-            n_valid += int(((k >= 0) & (t <= valid_iv[np.maximum(k, 0), 1])).sum())
-        t_first = t.min() if t_first is None else min(t_first, t.min())
-        t_last = t.max() if t_last is None else max(t_last, t.max())
-        times.append(t[:: max(1, len(t) // 100)])
-    if t_first is not None:
-        span = (float(t_first), float(t_last))
+    pos = cap.time_reference().position
+    validity = capture_validity(cap)  # thesis 3.2.3, the same rule the clouds use
+    n_data, n_valid = len(validity.valid), int(validity.valid.sum())
+    span = validity.t_span
+    time_source = "gprmc"
+    if not n_data:  # undated: span from the capture clock
+        time_source = "host_clock"
+        ts = [chunk.data.ts_ns for chunk in cap.chunks() if len(chunk.data)]
+        if ts:
+            t = timebase.utc_to_gps(np.concatenate(ts) / 1e9)
+            n_data, span = len(t), (float(t.min()), float(t.max()))
     rate = (n_data - 1) / (span[1] - span[0]) if n_data > 1 and span[1] > span[0] else None
     entry = {"file": str(path), "records": n_data + len(pos["pps"]), "data_packets": n_data,
              "position_packets": int(len(pos["pps"])), "valid": n_valid, "rate_hz": rate,
              "pps_locked_fraction": float((pos["pps"] == vlp16.PPS_LOCKED).mean()) if len(pos["pps"]) else 0.0,
              "gprmc_valid_fraction": float(pos["rmc_valid"].mean()) if len(pos["pps"]) else 0.0,
-             "time_source": "gprmc" if ref.dated else "host_clock",
-             "valid_intervals": valid_iv.tolist()}
-    return entry, valid_iv, span
+             "time_source": time_source, "dropped": validity.dropped,
+             "valid_intervals": validity.intervals.tolist()}
+    return entry, validity.intervals, span
 
 
 def imu_stats(path: Path) -> tuple[dict, np.ndarray, tuple]:
