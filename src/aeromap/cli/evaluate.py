@@ -1,0 +1,71 @@
+"""``aeromap evaluate trajectory|cloud``: measured accuracy."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import typer
+from rich.console import Console
+from rich.table import Table
+
+from aeromap.cli.common import reported_errors
+
+app = typer.Typer(no_args_is_help=True, help="Score a trajectory or a point cloud against a truth.")
+
+
+def _public(d: dict) -> dict:
+    return {k: v for k, v in d.items() if not k.startswith("_")}
+
+
+@app.command("trajectory")
+def trajectory_cmd(traj: Path = typer.Argument(..., help="Trajectory table (.parquet/.csv)."),
+                   truth: Path = typer.Option(..., "--truth", help="Truth trajectory table, or with --outages the "
+                                                                   "GNSS solution (.pos) holding the held-out fixes."),
+                   flight: Path = typer.Option(None, "--flight", help="Flight folder of the raw data (default: the "
+                                                                      "one recorded in the trajectory's JSON)."),
+                   outages: str = typer.Option(None, "--outages", help="FIRST:EVERY:LENGTH[:MARGIN]: score on the "
+                                                                       "RTK-fixed epochs withheld in these windows."),
+                   as_json: bool = typer.Option(False, "--json", help="Print JSON."),
+                   plots: Path = typer.Option(None, "--plots", help="Write PNG figures into this folder.")):
+    """Position, velocity and attitude errors, NEES, and the raw data's errors for comparison."""
+    from aeromap.pipeline import evaluate, plots as figures
+    from aeromap.pipeline.trajectory import Outages
+
+    with reported_errors():
+        spec = Outages.parse(outages) if outages else None
+        r = evaluate.evaluate(traj, truth, flight=flight, outages=spec)
+        label = f"{r.get('filter') or traj.stem}{'_forward' if r.get('filter') == 'ins' and r.get('smoothed') is False else ''}"
+        if plots is not None:
+            if spec is not None:
+                r["plots"] = [str(figures.outage_figure(r["_series"], r["windows"], plots / f"{label}_outages.png",
+                                                        label))]
+            else:
+                r["plots"] = [str(p) for p in figures.truth_figures(r["_traj"], r["_truth"], r.get("_raw_series"),
+                                                                   plots, label)]
+    if as_json:
+        typer.echo(json.dumps(_public(r), indent=1))
+        return
+    con = Console()
+    if spec is not None:
+        con.print(f"{label}: {r['held_out_epochs']} held-out fixes in {len(r['windows'])} windows: horizontal RMS "
+                  f"{r['outage_h_rmse_m']:.3f} m, p95 {r['outage_h_p95_m']:.3f} m, max {r['outage_h_max_m']:.3f} m; "
+                  f"vertical RMS {r['outage_v_rmse_m']:.3f} m", highlight=False)
+        return
+    t = Table(title=f"{label} against truth ({r['samples']} samples, {r['duration_s']:.0f} s)")
+    for col in ("quantity", "RMS", "p95", "max", "raw RMS", "ratio"):
+        t.add_column(col, justify="right")
+    for name, unit, raw in [("pos_{}_3d_m", "m", "raw_gnss_pos_{}_3d_m"), ("pos_{}_h_m", "m", "raw_gnss_pos_{}_h_m"),
+                            ("pos_{}_d_m", "m", "raw_gnss_pos_{}_d_m"), ("vel_{}_3d_mps", "m/s", None),
+                            ("roll_{}_deg", "deg", "raw_imu_roll_{}_deg"), ("pitch_{}_deg", "deg", "raw_imu_pitch_{}_deg"),
+                            ("yaw_{}_deg", "deg", "raw_imu_yaw_{}_deg")]:
+        raw_v = r.get(raw.format("rmse")) if raw else None
+        ratio = r[name.format("rmse")] / raw_v if raw_v else None
+        t.add_row(name.format("").replace("__", "_").strip("_") + f" ({unit})", f"{r[name.format('rmse')]:.4f}",
+                  f"{r[name.format('p95')]:.4f}", f"{r[name.format('max')]:.4f}",
+                  f"{raw_v:.4f}" if raw_v else "-", f"{ratio:.3f}" if ratio else "-")
+    con.print(t)
+    if "nees_mean" in r:
+        lo, hi = r["nees_band95"]
+        con.print(f"NEES position {r['nees_mean']:.2f} (3 dof; 95 % band of the mean {lo:.2f}-{hi:.2f} over "
+                  f"{r['nees_samples']} one-second samples), attitude {r['nees_att_mean']:.2f}", highlight=False)

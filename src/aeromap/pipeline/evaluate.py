@@ -1,0 +1,211 @@
+"""``aeromap evaluate trajectory``: score a trajectory against a truth, or against held-out RTK fixes.
+
+Against a truth trajectory (simulated flights): the truth is interpolated at the
+trajectory's times; position errors in the flight's NED frame (horizontal = |(dN, dE)|),
+velocity and Euler-angle errors; NEES of position (3 dof, full covariance) and of
+attitude (3 dof, Euler sds), sampled once per second so that the samples are nearly
+independent, with the chi-square 95 % band of their mean. The raw data of the same
+flight is scored the same way: GNSS antenna positions moved to the body origin with the
+true attitude, and the IMU filter's attitude.
+
+Against held-out fixes (real data, ``--outages``): the RTK-fixed epochs (Q = 1) of a
+solution file inside the outage windows; the estimate is interpolated to each fix time
+and moved to the antenna with the lever arm and its own attitude; errors resolved in the
+local NED frame of each fix.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+from scipy import stats as sps
+
+from aeromap import frames
+from aeromap.errors import ConfigError
+from aeromap.formats import rtklib_pos
+from aeromap.pipeline.navdata import load_gnss, load_imu
+from aeromap.pipeline.tables import read_table
+from aeromap.pipeline.trajectory import Outages, in_windows, sidecars
+from aeromap.rig import load_flight_toml
+
+
+def summary(err) -> dict:
+    a = np.abs(np.asarray(err, np.float64))
+    a = a[np.isfinite(a)]
+    if not len(a):
+        return {"rmse": None, "p95": None, "max": None}
+    return {"rmse": float(np.sqrt(np.mean(a ** 2))), "p95": float(np.percentile(a, 95)), "max": float(a.max())}
+
+
+def load_trajectory_file(path) -> tuple[dict, dict]:
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"{path}: no such trajectory file")
+    cols = read_table(path)
+    missing = {"t_gps", "lat", "lon", "h", "roll", "pitch", "yaw"} - set(cols)
+    if missing:
+        raise ConfigError(f"{path}: not a trajectory table (missing {', '.join(sorted(missing))})")
+    meta_path = sidecars(path)[1]
+    meta = json.loads(meta_path.read_text()) if meta_path.exists() else {}
+    return cols, meta
+
+
+def _interp(t, t_ref, cols, keys, angles=("roll", "pitch", "yaw")):
+    return {k: (np.interp(t, t_ref, np.unwrap(cols[k])) if k in angles else np.interp(t, t_ref, cols[k]))
+            for k in keys}
+
+
+def _ned(cols, origin):
+    return frames.geodetic_to_ned(cols["lat"], cols["lon"], cols["h"], *origin)
+
+
+def nees_band(dof: int, samples: int) -> list:
+    return [float(sps.chi2.ppf(0.025, dof * samples) / samples), float(sps.chi2.ppf(0.975, dof * samples) / samples)]
+
+
+def against_truth(traj: dict, meta: dict, truth: dict, flight: Path | None) -> dict:
+    origin = tuple(meta.get("origin_lat_lon_rad_h_m") or (truth["lat"][0], truth["lon"][0], truth["h"][0]))
+    t = traj["t_gps"]
+    inside = (t >= truth["t_gps"][0]) & (t <= truth["t_gps"][-1])
+    if inside.sum() < 2:
+        raise ConfigError("the trajectory and the truth do not overlap in time")
+    t = t[inside]
+    tr = {k: np.asarray(v)[inside] for k, v in traj.items()}
+    tru = _interp(t, truth["t_gps"], truth, ["lat", "lon", "h", "vn", "ve", "vd", "roll", "pitch", "yaw"])
+    d = _ned(tr, origin) - _ned(tru, origin)
+    out = {"samples": int(len(t)), "duration_s": float(t[-1] - t[0])}
+    parts = {"n": d[:, 0], "e": d[:, 1], "d": d[:, 2], "h": np.hypot(d[:, 0], d[:, 1]), "3d": np.linalg.norm(d, axis=1)}
+    for name, e in parts.items():
+        for stat, v in summary(e).items():
+            out[f"pos_{stat}_{name}_m"] = v
+    out["pos_rmse_v_m"] = out["pos_rmse_d_m"]
+    dv = np.stack([tr["vn"] - tru["vn"], tr["ve"] - tru["ve"], tr["vd"] - tru["vd"]], 1)
+    for stat, v in summary(np.linalg.norm(dv, axis=1)).items():
+        out[f"vel_{stat}_3d_mps"] = v
+    datt = {}
+    for k in ("roll", "pitch", "yaw"):
+        datt[k] = frames.wrap_angle(tr[k] - tru[k])
+        for stat, v in summary(np.degrees(datt[k])).items():
+            out[f"{k}_{stat}_deg"] = v
+    # NEES once per second
+    rate = (len(t) - 1) / max(t[-1] - t[0], 1e-9)
+    pick = np.arange(0, len(t), max(1, int(round(rate))))
+    if {"sd_n", "cov_ne"} <= set(tr):
+        P = np.zeros((len(pick), 3, 3))
+        for a, b, key in [(0, 0, "sd_n"), (1, 1, "sd_e"), (2, 2, "sd_d")]:
+            P[:, a, b] = tr[key][pick] ** 2
+        for a, b, key in [(0, 1, "cov_ne"), (0, 2, "cov_nd"), (1, 2, "cov_ed")]:
+            P[:, a, b] = P[:, b, a] = tr[key][pick]
+        e = d[pick]
+        nees = np.einsum("ni,ni->n", e, np.linalg.solve(P, e[..., None])[..., 0])
+        ea = np.stack([datt[k][pick] / tr[f"sd_{k}"][pick] for k in ("roll", "pitch", "yaw")], 1)
+        out.update(nees_mean=float(np.mean(nees)), nees_dof=3, nees_samples=int(len(pick)),
+                   nees_band95=nees_band(3, len(pick)), nees_att_mean=float(np.mean(np.sum(ea ** 2, 1))),
+                   nees_att_dof=3)
+    if flight is not None:
+        out.update(raw_scores(flight, truth, origin, t[0], t[-1]))
+        for key, raw in [("pos_rmse_3d_m", "raw_gnss_pos_rmse_3d_m"), ("pos_rmse_h_m", "raw_gnss_pos_rmse_h_m"),
+                         ("roll_rmse_deg", "raw_imu_roll_rmse_deg"), ("pitch_rmse_deg", "raw_imu_pitch_rmse_deg"),
+                         ("yaw_rmse_deg", "raw_imu_yaw_rmse_deg")]:
+            if out.get(raw):
+                out[f"ratio_{key}"] = out[key] / out[raw]
+    return out
+
+
+def raw_scores(flight: Path, truth: dict, origin, t0: float, t1: float) -> dict:
+    """The raw GNSS (moved to the body origin with the true attitude) and raw IMU attitude."""
+    rig, _ = load_flight_toml(Path(flight) / "flight.toml")
+    out = {}
+    series = {}
+    g = load_gnss(flight, rig)
+    sel = (g.t >= max(t0, truth["t_gps"][0])) & (g.t <= min(t1, truth["t_gps"][-1])) & (g.quality > 0)
+    if sel.any():
+        tru = _interp(g.t[sel], truth["t_gps"], truth, ["lat", "lon", "h", "roll", "pitch", "yaw"])
+        ant = frames.geodetic_to_ned(g.llh[sel, 0], g.llh[sel, 1], g.llh[sel, 2], *origin)
+        C = frames.euler_to_dcm(tru["roll"], tru["pitch"], tru["yaw"])
+        body = ant - C @ g.lever_body
+        d = body - _ned(tru, origin)
+        for name, e in {"n": d[:, 0], "e": d[:, 1], "d": d[:, 2], "h": np.hypot(d[:, 0], d[:, 1]),
+                        "3d": np.linalg.norm(d, axis=1)}.items():
+            for stat, v in summary(e).items():
+                out[f"raw_gnss_pos_{stat}_{name}_m"] = v
+        out["raw_gnss_pos_rmse_v_m"] = out["raw_gnss_pos_rmse_d_m"]
+        out["raw_gnss_epochs"] = int(sel.sum())
+        series.update(gnss_t=g.t[sel], gnss_n=d[:, 0], gnss_e=d[:, 1], gnss_d=d[:, 2], gnss_d_value=body[:, 2])
+    imu = load_imu(flight, rig)
+    if imu.rpy is not None:
+        ok = np.isfinite(imu.rpy[:, 0]) & (imu.t >= max(t0, truth["t_gps"][0])) & (imu.t <= min(t1, truth["t_gps"][-1]))
+        tru = _interp(imu.t[ok], truth["t_gps"], truth, ["roll", "pitch", "yaw"])
+        series.update(imu_t=imu.t[ok], imu_roll_value=imu.rpy[ok, 0])
+        for k, col in zip(("roll", "pitch", "yaw"), range(3)):
+            e = np.degrees(frames.wrap_angle(imu.rpy[ok, col] - tru[k]))
+            series[f"imu_{k}"] = e
+            for stat, v in summary(e).items():
+                out[f"raw_imu_{k}_{stat}_deg"] = v
+    out["_raw_series"] = series
+    return out
+
+
+def against_fixes(traj: dict, meta: dict, pos_path: Path, outages: Outages, flight: Path | None) -> dict:
+    """Score on the held-out RTK-fixed epochs inside the outage windows."""
+    sol = rtklib_pos.parse(Path(pos_path).read_bytes()).columns
+    t_fix = sol["t_gps"]
+    windows = outages.windows(t_fix[0], t_fix[-1])
+    held = in_windows(t_fix, windows) & (sol["q"] == rtklib_pos.Q_FIX)
+    held &= (t_fix >= traj["t_gps"][0]) & (t_fix <= traj["t_gps"][-1])
+    if not held.any():
+        raise ConfigError(f"{pos_path}: no RTK-fixed epoch inside the outage windows and the trajectory's span")
+    lever = np.zeros(3)
+    if flight is not None:
+        lever = np.asarray(load_flight_toml(Path(flight) / "flight.toml")[0].gnss.antenna.lever_arm_m, np.float64)
+    t = t_fix[held]
+    est = _interp(t, traj["t_gps"], traj, ["lat", "lon", "h", "roll", "pitch", "yaw"])
+    C = frames.euler_to_dcm(est["roll"], est["pitch"], est["yaw"])
+    fix_lat, fix_lon = np.radians(sol["lat_deg"][held]), np.radians(sol["lon_deg"][held])
+    fix_ecef = frames.geodetic_to_ecef(fix_lat, fix_lon, sol["h"][held])
+    body_ecef = frames.geodetic_to_ecef(est["lat"], est["lon"], est["h"])
+    R = _ecef_to_ned_rotation(fix_lat, fix_lon)
+    body_ned = np.einsum("nij,nj->ni", R, body_ecef - fix_ecef)
+    est_ant = body_ned + C @ lever
+    err = est_ant  # estimate minus fix, NED at the fix
+    h = np.hypot(err[:, 0], err[:, 1])
+    out = {"outages": outages.text(), "held_out_epochs": int(held.sum()),
+           "outage_h_rmse_m": summary(h)["rmse"], "outage_h_p95_m": summary(h)["p95"],
+           "outage_h_max_m": summary(h)["max"], "outage_v_rmse_m": summary(err[:, 2])["rmse"],
+           "outage_v_max_m": summary(err[:, 2])["max"], "windows": []}
+    for a, b in windows:
+        w = (t >= a) & (t < b)
+        if w.any():
+            out["windows"].append({"start_s": float(a - t_fix[0]), "end_s": float(b - t_fix[0]), "epochs": int(w.sum()),
+                                   "h_rmse_m": summary(h[w])["rmse"], "h_max_m": summary(h[w])["max"],
+                                   "v_rmse_m": summary(err[w, 2])["rmse"]})
+    out["_series"] = {"t": t, "h": h, "v": err[:, 2]}
+    return out
+
+
+def _ecef_to_ned_rotation(lat, lon):
+    sl, cl, so, co = np.sin(lat), np.cos(lat), np.sin(lon), np.cos(lon)
+    return np.stack([np.stack([-sl * co, -sl * so, cl], -1), np.stack([-so, co, np.zeros_like(lat)], -1),
+                     np.stack([-cl * co, -cl * so, -sl], -1)], -2)
+
+
+def evaluate(traj_path, truth_path, *, flight=None, outages: Outages | None = None) -> dict:
+    traj, meta = load_trajectory_file(traj_path)
+    flight = Path(flight) if flight else (Path(meta["flight"]) if meta.get("flight") else None)
+    if flight is not None and not (flight / "flight.toml").exists():
+        flight = None
+    truth_path = Path(truth_path)
+    base = {"trajectory": str(traj_path), "truth": str(truth_path), "flight": str(flight) if flight else None,
+            "filter": meta.get("filter"), "smoothed": meta.get("smoothed")}
+    if outages is not None:
+        return {**base, **against_fixes(traj, meta, truth_path, outages, flight)}
+    if not truth_path.is_file():
+        raise ConfigError(f"{truth_path}: no such truth file")
+    truth = read_table(truth_path)
+    if not {"t_gps", "lat", "lon", "h", "roll", "pitch", "yaw"} <= set(truth):
+        raise ConfigError(f"{truth_path}: not a trajectory table; to score against a GNSS solution give --outages")
+    result = {**base, **against_truth(traj, meta, truth, flight)}
+    result["_traj"], result["_truth"] = traj, truth
+    return result

@@ -1,0 +1,139 @@
+"""Internal IMU and GNSS tables of a flight folder, in the body frame, on the GPS time scale.
+
+IMU: ``raw/imu.mip`` (gyro rate and specific force, MIP 0x80, rotated from the sensor axes
+into FRD body axes with the rig's mounting; the IMU filter's Euler angles (0x82) with
+their reported sd when present). GNSS: the post-processed solution ``raw/gnss.pos``
+(RTKLIB) when present, else NovAtel BESTPOS (+ BESTVEL) from ``raw/gnss.novatel``, else
+NMEA GGA from ``raw/gnss.nmea``. Solution qualities are mapped onto RTKLIB's Q codes
+(1 fix, 2 float, 4 DGNSS, 5 single, 0 none).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from aeromap.errors import ConfigError
+from aeromap.formats import mip, nmea, novatel, rtklib_pos
+from aeromap.pipeline.files import map_file
+from aeromap.rig import Rig
+
+
+@dataclass
+class ImuTable:
+    t: np.ndarray  # GPS s
+    gyro_body: np.ndarray  # rad/s, FRD body axes
+    accel_body: np.ndarray  # m/s² specific force, FRD body axes
+    lever_body: np.ndarray  # IMU position in the body frame (m)
+    rpy: np.ndarray | None  # (n, 3) IMU-filter roll/pitch/yaw at ``t`` (rad), NaN where absent
+    rpy_sd: np.ndarray | None  # (n, 3) rad
+    source: str
+
+
+@dataclass
+class GnssTable:
+    t: np.ndarray  # GPS s
+    llh: np.ndarray  # (n, 3) antenna lat, lon (rad), h (m, ellipsoidal)
+    sd_ned: np.ndarray  # (n, 3) reported 1-sigma (m)
+    quality: np.ndarray  # RTKLIB Q codes
+    vel_ned: np.ndarray  # (n, 3) m/s, NaN when the source has none
+    vel_sd_ned: np.ndarray  # (n, 3) m/s
+    lever_body: np.ndarray  # antenna position in the body frame (m)
+    source: str
+
+
+def load_imu(flight: Path, rig: Rig) -> ImuTable:
+    path = Path(flight) / "raw/imu.mip"
+    if not path.exists():
+        raise ConfigError(f"{flight}: no raw/imu.mip")
+    data = mip.parse(map_file(path))
+    imu = data.tables.get("imu", {})
+    if not {"gyro_x", "acc_x", "t_gps"} <= set(imu):
+        raise ConfigError(f"{path}: needs gyro, accelerometer and GPS-time fields in its IMU packets")
+    t = imu["t_gps"]
+    ok = np.isfinite(t)
+    gyro = np.stack([imu["gyro_x"], imu["gyro_y"], imu["gyro_z"]], 1)[ok].astype(np.float64)
+    acc = np.stack([imu["acc_x"], imu["acc_y"], imu["acc_z"]], 1)[ok].astype(np.float64)
+    t = t[ok]
+    order = np.argsort(t, kind="stable")
+    t, gyro, acc = t[order], gyro[order], acc[order]
+    keep = np.concatenate([[True], np.diff(t) > 0])
+    t, gyro, acc = t[keep], gyro[keep], acc[keep]
+    R = rig.imu.mounting.C_sensor_to_body
+    rpy = rpy_sd = None
+    ef = data.tables.get("filter", {})
+    if "roll" in ef and "t_gps" in ef:
+        te = ef["t_gps"]
+        good = np.isfinite(te) & (np.asarray(ef.get("euler_valid", np.ones(len(te)))) > 0)
+        if good.sum() >= 2:
+            te = te[good]
+            ang = np.unwrap(np.stack([ef["roll"], ef["pitch"], ef["yaw"]], 1)[good].astype(np.float64), axis=0)
+            rpy = np.stack([np.interp(t, te, ang[:, k], left=np.nan, right=np.nan) for k in range(3)], 1)
+            rpy[:, 2] = (rpy[:, 2] + np.pi) % (2 * np.pi) - np.pi
+            if "sd_roll" in ef:
+                sd = np.stack([ef["sd_roll"], ef["sd_pitch"], ef["sd_yaw"]], 1)[good].astype(np.float64)
+                rpy_sd = np.stack([np.interp(t, te, sd[:, k]) for k in range(3)], 1)
+    return ImuTable(t, gyro @ R.T, acc @ R.T, np.asarray(rig.imu.mounting.lever_arm_m, np.float64), rpy, rpy_sd,
+                    str(path))
+
+
+def _novatel_quality(pos_type: np.ndarray) -> np.ndarray:
+    q = np.full(len(pos_type), rtklib_pos.Q_SINGLE)
+    q[np.isin(pos_type, list(novatel.QUALITY_FIXED))] = rtklib_pos.Q_FIX
+    q[np.isin(pos_type, list(novatel.QUALITY_FLOAT))] = rtklib_pos.Q_FLOAT
+    q[np.isin(pos_type, list(novatel.QUALITY_DGNSS))] = rtklib_pos.Q_DGPS
+    q[pos_type == 0] = 0
+    return q
+
+
+GGA_TO_Q = {0: 0, 1: rtklib_pos.Q_SINGLE, 2: rtklib_pos.Q_DGPS, 4: rtklib_pos.Q_FIX, 5: rtklib_pos.Q_FLOAT}
+
+
+def load_gnss(flight: Path, rig: Rig, source: str = "auto") -> GnssTable:
+    """The flight's GNSS solution (``source``: auto | pos | novatel | nmea)."""
+    raw = Path(flight) / "raw"
+    lever = np.asarray(rig.gnss.antenna.lever_arm_m, np.float64)
+    candidates = ["pos", "novatel", "nmea"] if source == "auto" else [source]
+    for kind in candidates:
+        if kind == "pos" and (raw / "gnss.pos").exists():
+            c = rtklib_pos.parse((raw / "gnss.pos").read_bytes()).columns
+            n = len(c["t_gps"])
+            vel = np.stack([c["vn"], c["ve"], -c["vu"]], 1) if "vn" in c else np.full((n, 3), np.nan)
+            vsd = np.stack([c["sdvn"], c["sdve"], c["sdvu"]], 1) if "sdvn" in c else np.full((n, 3), 0.1)
+            return GnssTable(c["t_gps"], np.stack([np.radians(c["lat_deg"]), np.radians(c["lon_deg"]), c["h"]], 1),
+                             np.stack([c["sdn"], c["sde"], c["sdu"]], 1), c["q"].astype(np.int64), vel, vsd, lever,
+                             str(raw / "gnss.pos"))
+        if kind == "novatel" and (raw / "gnss.novatel").exists():
+            logs = novatel.parse(map_file(raw / "gnss.novatel")).logs
+            if "bestpos" not in logs:
+                continue
+            bp = logs["bestpos"]
+            t = bp["t_gps"]
+            vel = np.full((len(t), 3), np.nan)
+            if "bestvel" in logs:
+                bv = logs["bestvel"]
+                k = np.clip(np.searchsorted(bv["t_gps"], t), 0, len(bv["t_gps"]) - 1)
+                same = np.abs(bv["t_gps"][k] - t) < 1e-3
+                trk = np.radians(bv["track_deg"][k])
+                vel[same] = np.stack([bv["hor_speed"][k] * np.cos(trk), bv["hor_speed"][k] * np.sin(trk),
+                                      -bv["vert_speed"][k]], 1)[same]
+            q = _novatel_quality(bp["pos_type"].astype(np.int64))
+            q[bp["sol_status"] != 0] = 0
+            return GnssTable(t, np.stack([np.radians(bp["lat_deg"]), np.radians(bp["lon_deg"]), bp["h"]], 1),
+                             np.stack([bp["sd_lat"], bp["sd_lon"], bp["sd_h"]], 1), q, vel, np.full((len(t), 3), 0.05),
+                             lever,
+                             str(raw / "gnss.novatel"))
+        if kind == "nmea" and (raw / "gnss.nmea").exists():
+            gga, _, _ = nmea.parse_log((raw / "gnss.nmea").read_bytes())
+            q = np.array([GGA_TO_Q.get(int(v), rtklib_pos.Q_SINGLE) for v in gga["quality"]], np.int64)
+            hdop = np.where(np.isfinite(gga["hdop"]), gga["hdop"], 1.0)
+            sd_h = np.where(q == rtklib_pos.Q_FIX, 0.02, np.where(q == rtklib_pos.Q_FLOAT, 0.3, 2.0)) * hdop
+            sd = np.stack([sd_h, sd_h, 2 * sd_h], 1)
+            n = len(q)
+            return GnssTable(gga["t_gps"], np.stack([np.radians(gga["lat_deg"]), np.radians(gga["lon_deg"]),
+                                                      gga["h"]], 1), sd, q, np.full((n, 3), np.nan),
+                             np.full((n, 3), np.nan), lever,
+                             str(raw / "gnss.nmea"))
+    raise ConfigError(f"{flight}: no GNSS solution in raw/ (gnss.pos, gnss.novatel with BESTPOS, or gnss.nmea)")
