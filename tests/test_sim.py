@@ -52,7 +52,7 @@ def _regenerated(meta, rig):
     m = missions.by_name(meta["mission"])
     truth = flight.fly(m, meta["duration_s"], env=Environment(), seed=meta["seed"])
     rng = np.random.default_rng(meta["seed"])
-    imu = sensors.imu(truth, rig.imu, rng)
+    imu = sensors.imu(truth, rig.imu, rng, lat_rad=np.radians(meta["origin_lat_deg"]))
     gnss = sensors.gnss(truth, rig.gnss, rng)
     return truth, imu, gnss
 

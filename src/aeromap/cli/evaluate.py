@@ -67,5 +67,6 @@ def trajectory_cmd(traj: Path = typer.Argument(..., help="Trajectory table (.par
     con.print(t)
     if "nees_mean" in r:
         lo, hi = r["nees_band95"]
-        con.print(f"NEES position {r['nees_mean']:.2f} (3 dof; 95 % band of the mean {lo:.2f}-{hi:.2f} over "
-                  f"{r['nees_samples']} one-second samples), attitude {r['nees_att_mean']:.2f}", highlight=False)
+        con.print(f"NEES position {r['nees_mean']:.2f} (3 dof; 95 % band of the mean {lo:.2f}-{hi:.2f} for "
+                  f"{r['nees_effective_samples']:.0f} independent of {r['nees_samples']} one-second samples), "
+                  f"attitude {r['nees_att_mean']:.2f}", highlight=False)

@@ -6,7 +6,8 @@ NED frame (m/s), attitude as the DCM C_body_to_ned. One step integrates two IMU 
 estimates) over dt with Earth rotation, transport rate, Coriolis and normal gravity
 (Somigliana with the free-air height term). Attitude is updated with exact Rodrigues
 rotations for the body increment and the navigation-frame rotation; velocity uses the
-specific force rotated to the middle of the step (first-order sculling term).
+specific force rotated to the middle of the step, where both the body (first-order
+sculling term) and the NED frame have turned by half their step.
 """
 
 from __future__ import annotations
@@ -79,7 +80,8 @@ def mechanize(pos, vel, C, gyro0, gyro1, acc0, acc1, dt):
     dv_body = 0.5 * (acc0 + acc1) * dt
     dv_body = dv_body + 0.5 * np.cross(dtheta, dv_body)  # rotation of the velocity increment
     w_ie, w_en = rates(pos[0], pos[2], vel)
-    f_ned = (C @ dv_body) / dt
+    dv_ned = C @ dv_body
+    f_ned = (dv_ned - 0.5 * np.cross((w_ie + w_en) * dt, dv_ned)) / dt  # C at mid-step: the NED frame turns too
     g = gravity(pos[0], pos[2])
     cor = np.cross(2.0 * w_ie + w_en, vel)
     v_old = vel.copy()

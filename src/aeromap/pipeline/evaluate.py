@@ -61,8 +61,25 @@ def _ned(cols, origin):
     return frames.geodetic_to_ned(cols["lat"], cols["lon"], cols["h"], *origin)
 
 
-def nees_band(dof: int, samples: int) -> list:
+def nees_band(dof: int, samples: float) -> list:
+    """95 % band of the mean of ``samples`` independent chi-square(dof) values."""
     return [float(sps.chi2.ppf(0.025, dof * samples) / samples), float(sps.chi2.ppf(0.975, dof * samples) / samples)]
+
+
+def effective_samples(x) -> float:
+    """Independent samples in a correlated series: N / (1 + 2 Σ ρ_k), summed to the first ρ_k ≤ 0."""
+    x = np.asarray(x, np.float64) - np.mean(x)
+    n = len(x)
+    var = np.dot(x, x)
+    if n < 4 or var == 0:
+        return float(n)
+    total = 0.0
+    for k in range(1, n // 2):
+        rho = np.dot(x[:-k], x[k:]) / var
+        if rho <= 0:
+            break
+        total += rho
+    return float(n / (1.0 + 2.0 * total))
 
 
 def against_truth(traj: dict, meta: dict, truth: dict, flight: Path | None) -> dict:
@@ -101,8 +118,9 @@ def against_truth(traj: dict, meta: dict, truth: dict, flight: Path | None) -> d
         e = d[pick]
         nees = np.einsum("ni,ni->n", e, np.linalg.solve(P, e[..., None])[..., 0])
         ea = np.stack([datt[k][pick] / tr[f"sd_{k}"][pick] for k in ("roll", "pitch", "yaw")], 1)
+        n_eff = effective_samples(nees)
         out.update(nees_mean=float(np.mean(nees)), nees_dof=3, nees_samples=int(len(pick)),
-                   nees_band95=nees_band(3, len(pick)), nees_att_mean=float(np.mean(np.sum(ea ** 2, 1))),
+                   nees_effective_samples=n_eff, nees_band95=nees_band(3, n_eff), nees_att_mean=float(np.mean(np.sum(ea ** 2, 1))),
                    nees_att_dof=3)
     if flight is not None:
         out.update(raw_scores(flight, truth, origin, t[0], t[-1]))

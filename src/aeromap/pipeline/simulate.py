@@ -72,7 +72,7 @@ def run(spec: SimulationSpec, out, progress: Callable[[float], None] | None = No
     origin = (np.radians(spec.origin_lat_deg), np.radians(spec.origin_lon_deg), spec.origin_h_m)
     scene = survey_scene(spec.seed)
     counts = {}
-    imu = sensors.imu(truth, spec.rig.imu, rng)
+    imu = sensors.imu(truth, spec.rig.imu, rng, lat_rad=np.radians(spec.origin_lat_deg))
     _write_bytes(out / "raw/imu.mip", _mip_stream(imu, spec.rig, start_gps))
     counts["imu_samples"] = len(imu.t)
     gnss = sensors.gnss(truth, spec.rig.gnss, rng)

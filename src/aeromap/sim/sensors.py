@@ -41,10 +41,16 @@ class ImuSamples:
     euler_sd: float
 
 
-def imu(truth: FlightTruth, cfg: ImuConfig, rng: np.random.Generator) -> ImuSamples:
+OMEGA_EARTH = 7.292115e-5  # rad/s
+
+
+def imu(truth: FlightTruth, cfg: ImuConfig, rng: np.random.Generator, lat_rad: float | None = None) -> ImuSamples:
     """Gyro rate and specific force at the IMU's lever arm, in its axes, with bias and noise.
 
     f_imu = R^T (f_b + α × r + ω × (ω × r)), ω_imu = R^T ω, R = IMU-to-body rotation.
+    With ``lat_rad`` the simulated NED frame is the local level of a rotating Earth: the
+    gyro also senses Earth rotation, ω_b += C^T ω_ie, and the accelerometer the Coriolis
+    term, f_b += C^T (2 ω_ie × v) (transport rate is negligible over a survey site).
     """
     idx = sample_indices(truth, cfg.rate_hz)
     b = body_truth(truth, idx)
@@ -54,6 +60,11 @@ def imu(truth: FlightTruth, cfg: ImuConfig, rng: np.random.Generator) -> ImuSamp
     R = cfg.mounting.C_sensor_to_body
     w, a = b["omega_body"], b["alpha_body"]
     f_at_imu = b["f_body"] + np.cross(a, r) + np.cross(w, np.cross(w, r))
+    if lat_rad is not None:
+        w_ie = OMEGA_EARTH * np.array([np.cos(lat_rad), 0.0, -np.sin(lat_rad)])
+        Ct = np.swapaxes(b["C_body_to_ned"], 1, 2)
+        w = w + Ct @ w_ie
+        f_at_imu = f_at_imu + np.einsum("nij,nj->ni", Ct, np.cross(2.0 * w_ie, b["vel_ned"]))
     gyro_bias = rng.normal(0, cfg.gyro_bias_sd, 3) + np.cumsum(rng.normal(0, cfg.gyro_bias_walk * np.sqrt(dt), (n, 3)), 0)
     accel_bias = rng.normal(0, cfg.accel_bias_sd, 3) + np.cumsum(rng.normal(0, cfg.accel_bias_walk * np.sqrt(dt), (n, 3)), 0)
     gyro = w @ R + gyro_bias + rng.normal(0, cfg.gyro_noise_sd, (n, 3))
