@@ -295,3 +295,43 @@ def test_evaluate_plots(survey, tmp_path):
     plots = json.loads(r.output)["plots"]
     assert len(plots) == 3 and all(open(p, "rb").read(8) == b"\x89PNG\r\n\x1a\n" for p in plots)
     assert evaluate.nees_band(3, 100)[0] < 3 < evaluate.nees_band(3, 100)[1]
+
+
+def test_chain_decomposition_equals_the_full_matrix_filter():
+    """kf18 run as six 3-state chains gives the numbers of the 18-state matrix filter (eq. 5.3-5.4)."""
+    rng = np.random.default_rng(1)
+    opt = linear_kf.KfOptions(intensity=linear_kf.KF18_DEFAULT, gate_chi2=1e30)
+    L = linear_kf.KF18
+    x0 = rng.normal(0, 0.1, 18)
+    P0 = rng.uniform(0.01, 1.0, 18)
+    lever = np.array([0.1, -0.2, -0.3])
+    kf = linear_kf.StreamingKf("kf18", x0, P0, opt, lever, g=9.81)
+    F, Q = linear_kf.model("kf18", 1.0 / opt.predict_rate_hz, np.asarray(opt.intensity))
+    x, P = x0.copy(), np.diag(P0)
+
+    def update(x, P, z, H, R):
+        S = H @ P @ H.T + R
+        K = P @ H.T @ np.linalg.inv(S)
+        return x + K @ (z - H @ x), (np.eye(18) - K @ H) @ P
+
+    for k in range(300):
+        gyro, acc = rng.normal(0, 0.2, 3), np.array([0, 0, -9.81]) + rng.normal(0, 0.5, 3)
+        rpy = rng.normal(0, 0.1, 3)
+        gnss = (k * 0.002, rng.normal(0, 1, 3), np.full(3, 0.1), 1) if k % 25 == 0 else None
+        kf.step(imu=(gyro, acc), gnss=gnss, rpy=rpy)
+        x, P = F @ x, F @ P @ F.T + Q
+        r, p = rpy[0], rpy[1]
+        W = np.array([[1, np.sin(r) * np.tan(p), np.cos(r) * np.tan(p)], [0, np.cos(r), -np.sin(r)],
+                      [0, np.sin(r) / np.cos(p), np.cos(r) / np.cos(p)]])
+        a_ned = frames.euler_to_dcm(*rpy) @ acc + np.array([0, 0, 9.81])
+        for sl, z, var in ((L["rate"], W @ gyro, opt.gyro_var * np.sum(W ** 2, 1)),
+                           (L["lin_acc"], a_ned, np.full(3, opt.accel_var)),
+                           (L["euler"], rpy, np.full(3, opt.euler_var))):
+            H = np.eye(18)[sl]
+            x, P = update(x, P, z, H, np.diag(var))
+        if gnss is not None:
+            z = gnss[1] - frames.euler_to_dcm(*rpy) @ lever
+            x, P = update(x, P, z, np.eye(18)[L["pos"]], np.diag(gnss[2]))
+    est = kf.estimate()
+    for name, sl in L.items():
+        assert np.allclose(est[name], x[sl], rtol=1e-8, atol=1e-10), name

@@ -20,6 +20,9 @@ Departures from the text, for correct physics (``../shared/docs/seed-notes.md``)
   use the IMU filter's attitude when present, else the state's.
 - R for GNSS comes from each epoch's reported sd inflated by quality, with the same chi-
   square gate and flags as the INS (:mod:`aeromap.nav.gating`); the thesis used constant R.
+- R is diagonal, as the thesis chose (5.3.2); the gyro's noise mapped through W keeps its
+  diagonal, σ²·Σ_j W_ij². With block-diagonal F and Q this makes the filter six independent
+  chains, which is how it runs (same numbers as the full-matrix filter, a fraction of the cost).
 """
 
 from __future__ import annotations
@@ -99,23 +102,85 @@ def model(which: str, T: float, intensity) -> tuple[np.ndarray, np.ndarray]:
     return F, Q
 
 
-@njit(cache=True)
-def predict(x, P, F, Q):
-    x[:] = F @ x
-    P[:, :] = F @ P @ F.T + Q
+# Every chain is independent: F and Q are block-diagonal per axis, each measurement observes
+# one state of one chain, and R is diagonal (thesis 5.3.2). So the 18-state (12-state) filter
+# is exactly six 3-state (2-state) filters, run here chain by chain: state x[c, level],
+# covariance P[c, level, level], c = 0-2 angular x/y/z, 3-5 linear N/E/D; level 0 is the
+# highest derivative. Results equal the full-matrix filter (checked against filterpy).
 
 
 @njit(cache=True)
-def update(x, P, nu, H, R):
-    S = H @ P @ H.T + R
-    K = np.linalg.solve(S, H @ P).T
-    x += K @ nu
-    IKH = np.eye(len(x)) - K @ H
-    P[:, :] = IKH @ P @ IKH.T + K @ R @ K.T
+def _predict(x, P, Fc, Qc, intensity):
+    """x = F x, P = F P Fᵀ + q Q per chain, written out for the 2- and 3-level chains (F is
+    lower-triangular Toeplitz: 1, T, T²/2); generic loops and BLAS calls cost several times more."""
+    m = Fc.shape[0]
+    T = Fc[1, 0]
+    for c in range(6):
+        q = intensity[c]
+        if m == 2:
+            x[c, 1] += T * x[c, 0]
+            p00, p01, p11 = P[c, 0, 0], P[c, 0, 1], P[c, 1, 1]
+            n01 = T * p00 + p01
+            n11 = T * (T * p00 + p01) + T * p01 + p11
+            P[c, 0, 0] = p00 + q * Qc[0, 0]
+            P[c, 0, 1] = P[c, 1, 0] = n01 + q * Qc[0, 1]
+            P[c, 1, 1] = n11 + q * Qc[1, 1]
+        else:
+            h = Fc[2, 0]
+            x[c, 2] += T * x[c, 1] + h * x[c, 0]
+            x[c, 1] += T * x[c, 0]
+            p00, p01, p02 = P[c, 0, 0], P[c, 0, 1], P[c, 0, 2]
+            p11, p12, p22 = P[c, 1, 1], P[c, 1, 2], P[c, 2, 2]
+            a10, a11, a12 = T * p00 + p01, T * p01 + p11, T * p02 + p12
+            a20, a21, a22 = h * p00 + T * p01 + p02, h * p01 + T * p11 + p12, h * p02 + T * p12 + p22
+            n = (p00, T * p00 + p01, h * p00 + T * p01 + p02, T * a10 + a11, h * a10 + T * a11 + a12,
+                 h * a20 + T * a21 + a22)
+            P[c, 0, 0] = n[0] + q * Qc[0, 0]
+            P[c, 0, 1] = P[c, 1, 0] = n[1] + q * Qc[0, 1]
+            P[c, 0, 2] = P[c, 2, 0] = n[2] + q * Qc[0, 2]
+            P[c, 1, 1] = n[3] + q * Qc[1, 1]
+            P[c, 1, 2] = P[c, 2, 1] = n[4] + q * Qc[1, 2]
+            P[c, 2, 2] = n[5] + q * Qc[2, 2]
+
+
+@njit(cache=True)
+def _scalar_update(x, P, c, level, z, var, wrap, K, row):
+    """One measured state of chain ``c``: y = z − x[level], K = P[:, level] / S, P −= K P[level, :]."""
+    y = z - x[c, level]
+    if wrap:
+        y = _wrap(y)
+    S = P[c, level, level] + var
+    m = x.shape[1]
+    if m == 3:
+        r0, r1, r2 = P[c, level, 0], P[c, level, 1], P[c, level, 2]
+        k0, k1, k2 = r0 / S, r1 / S, r2 / S
+        x[c, 0] += k0 * y
+        x[c, 1] += k1 * y
+        x[c, 2] += k2 * y
+        P[c, 0, 0] -= k0 * r0
+        P[c, 1, 1] -= k1 * r1
+        P[c, 2, 2] -= k2 * r2
+        v01, v02, v12 = P[c, 0, 1] - k0 * r1, P[c, 0, 2] - k0 * r2, P[c, 1, 2] - k1 * r2
+        P[c, 0, 1] = P[c, 1, 0] = v01
+        P[c, 0, 2] = P[c, 2, 0] = v02
+        P[c, 1, 2] = P[c, 2, 1] = v12
+        return y, S
+    for r in range(m):
+        row[r] = P[c, level, r]
+        K[r] = row[r] / S  # P is symmetric: column = row
+    for r in range(m):
+        x[c, r] += K[r] * y
+        for col in range(r, m):
+            v = P[c, r, col] - K[r] * row[col]
+            P[c, r, col] = v
+            P[c, col, r] = v
+    return y, S
 
 
 @njit(cache=True)
 def _wrap(a):
+    if -np.pi <= a < np.pi:
+        return a
     return (a + np.pi) % (2.0 * np.pi) - np.pi
 
 
@@ -128,74 +193,63 @@ def _euler_dcm(r, p, y):
 
 
 @njit(cache=True)
-def imu_update(x, P, gyro, accel, rpy_meas, i_rate, i_vel, i_euler, i_lacc, gyro_var, accel_var, euler_var, g):
+def imu_update(x, P, gyro, accel, rpy_meas, order, gyro_var, accel_var, euler_var, g, K, row):
     """Gyro (-> Euler rates), accelerometer (-> NED acceleration, kf18) and Euler angles."""
     have_att = np.isfinite(rpy_meas[0])
-    att = rpy_meas if have_att else x[i_euler:i_euler + 3]
-    r, p = att[0], att[1]
-    W = np.array([[1.0, np.sin(r) * np.tan(p), np.cos(r) * np.tan(p)],
-                  [0.0, np.cos(r), -np.sin(r)],
-                  [0.0, np.sin(r) / np.cos(p), np.cos(r) / np.cos(p)]])
-    rows = 3 + (3 if i_lacc >= 0 else 0) + (3 if have_att else 0)
-    n = len(x)
-    H = np.zeros((rows, n))
-    z = np.zeros(rows)
-    R = np.zeros((rows, rows))
-    z[:3] = W @ gyro
-    wscale = W @ W.T
-    for a in range(3):
-        H[a, i_rate + a] = 1.0
-    R[:3, :3] = wscale * gyro_var
-    row = 3
-    if i_lacc >= 0:
-        a_ned = _euler_dcm(att[0], att[1], att[2]) @ accel
-        a_ned[2] += g
-        for a in range(3):
-            z[row + a] = a_ned[a]
-            H[row + a, i_lacc + a] = 1.0
-            R[row + a, row + a] = accel_var
-        row += 3
+    top = order - 1  # the Euler-angle / position level
+    if have_att:
+        r, p, yw = rpy_meas[0], rpy_meas[1], rpy_meas[2]
+    else:
+        r, p, yw = x[0, top], x[1, top], x[2, top]
+    sr, cr, sp, cp = np.sin(r), np.cos(r), np.sin(p), np.cos(p)
+    tp = sp / cp
+    wx, wy, wz = gyro[0], gyro[1], gyro[2]
+    rate_level = order - 2
+    _scalar_update(x, P, 0, rate_level, wx + sr * tp * wy + cr * tp * wz, gyro_var * (1.0 + tp * tp), False, K, row)
+    _scalar_update(x, P, 1, rate_level, cr * wy - sr * wz, gyro_var, False, K, row)
+    _scalar_update(x, P, 2, rate_level, (sr * wy + cr * wz) / cp, gyro_var / (cp * cp), False, K, row)
+    if order == 3:
+        sy, cy = np.sin(yw), np.cos(yw)
+        fx, fy, fz = accel[0], accel[1], accel[2]
+        an = cp * cy * fx + (sr * sp * cy - cr * sy) * fy + (cr * sp * cy + sr * sy) * fz
+        ae = cp * sy * fx + (sr * sp * sy + cr * cy) * fy + (cr * sp * sy - sr * cy) * fz
+        ad = -sp * fx + sr * cp * fy + cr * cp * fz + g
+        _scalar_update(x, P, 3, 0, an, accel_var, False, K, row)
+        _scalar_update(x, P, 4, 0, ae, accel_var, False, K, row)
+        _scalar_update(x, P, 5, 0, ad, accel_var, False, K, row)
     if have_att:
         for a in range(3):
-            z[row + a] = rpy_meas[a]
-            H[row + a, i_euler + a] = 1.0
-            R[row + a, row + a] = euler_var
-    nu = z - H @ x
-    if have_att:
-        nu[row + 2] = _wrap(nu[row + 2])
-    update(x, P, nu, H, R)
-    x[i_euler + 2] = _wrap(x[i_euler + 2])
+            _scalar_update(x, P, a, top, rpy_meas[a], euler_var, a == 2, K, row)
+    x[2, top] = _wrap(x[2, top])
 
 
 @njit(cache=True)
-def gnss_update(x, P, ant_ned, var, lever, i_euler, i_pos, rpy_meas, t, quality, gate, reset_after, run):
-    """Antenna position -> body origin (measured attitude, else the state's); gated."""
-    att = rpy_meas if np.isfinite(rpy_meas[0]) else x[i_euler:i_euler + 3]
+def gnss_update(x, P, ant_ned, var, lever, order, rpy_meas, t, quality, gate, reset_after, run, K, row):
+    """Antenna position -> body origin (measured attitude, else the state's); gated on the 3-dof NIS."""
+    top = order - 1
+    att = rpy_meas if np.isfinite(rpy_meas[0]) else np.array([x[0, top], x[1, top], x[2, top]])
     z = ant_ned - _euler_dcm(att[0], att[1], att[2]) @ lever
-    n = len(x)
-    H = np.zeros((3, n))
+    nu = np.empty(3)
+    nis = 0.0
     for a in range(3):
-        H[a, i_pos + a] = 1.0
-    R = np.diag(var)
-    nu = z - H @ x
-    S = H @ P @ H.T + R
-    nis = nu @ np.linalg.solve(S, nu)
+        nu[a] = z[a] - x[3 + a, top]
+        nis += nu[a] ** 2 / (P[3 + a, top, top] + var[a])
     flag = gate_decision(nis, t, quality, gate, reset_after, run)
     if flag == RESET:
         for a in range(3):
-            for b in range(n):
-                P[i_pos + a, b] = 0.0
-                P[b, i_pos + a] = 0.0
-            P[i_pos + a, i_pos + a] = nu[a] ** 2 + var[a]
+            P[3 + a, top, :] = 0.0
+            P[3 + a, :, top] = 0.0
+            P[3 + a, top, top] = nu[a] ** 2 + var[a]
     if flag == ACCEPTED or flag == RESET:
-        update(x, P, nu, H, R)
+        for a in range(3):
+            _scalar_update(x, P, 3 + a, top, z[a], var[a], False, K, row)
     return nu, nis, flag
 
 
 @njit(cache=True)
-def _run(t_grid, x, P, F, Q, t_imu, gyro, accel, rpy, t_g, ant_g, var_g, qual_g, use_g, lever, idx, gyro_var,
-         accel_var, euler_var, g, gate, reset_after, out_x, out_P, ep_innov, ep_nis, ep_flag):
-    i_rate, i_vel, i_euler, i_pos, i_lacc = idx[0], idx[1], idx[2], idx[3], idx[4]
+def _run(t_grid, x, P, Fc, Qc, intensity, t_imu, gyro, accel, rpy, t_g, ant_g, var_g, qual_g, use_g, lever,
+         gyro_var, accel_var, euler_var, g, gate, reset_after, out_x, out_var, ep_innov, ep_nis, ep_flag):
+    order = Fc.shape[0]
     n_imu = len(t_imu)
     m = len(t_g)
     i = 0
@@ -207,40 +261,56 @@ def _run(t_grid, x, P, F, Q, t_imu, gyro, accel, rpy, t_g, ant_g, var_g, qual_g,
             ep_flag[j] = OUTSIDE
         j += 1
     run = np.array([np.nan, -1.0, 0.0])
+    K, row = np.empty(order), np.empty(order)
     for k in range(len(t_grid)):
         if k > 0:
-            predict(x, P, F, Q)
+            _predict(x, P, Fc, Qc, intensity)
         tk = t_grid[k]
         last = -1
         while i < n_imu and t_imu[i] <= tk:
             last = i
             i += 1
         if last >= 0:
-            imu_update(x, P, gyro[last], accel[last], rpy[last], i_rate, i_vel, i_euler, i_lacc, gyro_var, accel_var,
-                       euler_var, g)
+            imu_update(x, P, gyro[last], accel[last], rpy[last], order, gyro_var, accel_var, euler_var, g, K, row)
         while j < m and t_g[j] <= tk:
             if use_g[j]:
-                nu, nis, flag = gnss_update(x, P, ant_g[j], var_g[j], lever, i_euler, i_pos, rpy[max(i - 1, 0)],
-                                            t_g[j], qual_g[j], gate, reset_after, run)
+                nu, nis, flag = gnss_update(x, P, ant_g[j], var_g[j], lever, order, rpy[max(i - 1, 0)], t_g[j],
+                                            qual_g[j], gate, reset_after, run, K, row)
                 ep_innov[j] = nu
                 ep_nis[j] = nis
                 ep_flag[j] = flag
             j += 1
-        out_x[k] = x
-        for a in range(3):
-            for b in range(3):
-                out_P[k, a, b] = P[i_pos + a, i_pos + b]
-                out_P[k, 3 + a, 3 + b] = P[i_euler + a, i_euler + b]
+        for c in range(6):
+            for level in range(order):
+                out_x[k, c, level] = x[c, level]
+                out_var[k, c, level] = P[c, level, level]
     while j < m:
         if use_g[j]:
             ep_flag[j] = OUTSIDE
         j += 1
 
 
-def state_index(which: str) -> np.ndarray:
-    L = LAYOUTS[which]
-    return np.array([L["rate"].start, L["vel"].start, L["euler"].start, L["pos"].start,
-                     L["lin_acc"].start if "lin_acc" in L else -1], np.int64)
+def chain_model(which: str, T: float) -> tuple[np.ndarray, np.ndarray]:
+    """(F, Q per unit intensity) of one chain, highest derivative first."""
+    from math import factorial
+
+    order = 3 if which == "kf18" else 2
+    F = np.eye(order)
+    for r in range(order):
+        for c in range(r):
+            F[r, c] = T ** (r - c) / factorial(r - c)
+    return F, chain_noise(order, T)
+
+
+def to_layout(which: str, chains: np.ndarray) -> np.ndarray:
+    """(n, 6, order) chain values -> (n, 18|12) in the layout's order."""
+    order = chains.shape[-1]
+    index = np.empty(6 * order, np.int64)  # layout position -> flat (chain, level)
+    for c in range(6):
+        group, a = divmod(c, 3)
+        for level in range(order):
+            index[(level * 2 + group) * 3 + a] = c * order + level
+    return chains.reshape(len(chains), -1)[:, index]
 
 
 def run_batch(which: str, t_imu, gyro_body, accel_body, rpy, gnss: dict, lever_body, origin, opt: KfOptions,
@@ -251,7 +321,6 @@ def run_batch(which: str, t_imu, gyro_body, accel_body, rpy, gnss: dict, lever_b
     ``t_imu`` (or None); ``init_rpy`` the initial attitude when the IMU has none.
     """
     L = LAYOUTS[which]
-    n = 18 if which == "kf18" else 12
     use = np.flatnonzero(gnss["use"] & (gnss["t"] >= t_imu[0]))
     if len(use) < 2:
         from aeromap.errors import ConfigError
@@ -265,63 +334,76 @@ def run_batch(which: str, t_imu, gyro_body, accel_body, rpy, gnss: dict, lever_b
     i0 = min(int(np.searchsorted(t_imu, t0)), len(t_imu) - 1)
     att0 = rpy[i0] if np.isfinite(rpy[i0]).all() else np.asarray(init_rpy if init_rpy is not None else (0, 0, 0),
                                                                  np.float64)
-    x = np.zeros(n)
+    Fc, Qc = chain_model(which, T)
+    order = len(Fc)
     lever = np.asarray(lever_body, np.float64)
-    x[L["pos"]] = ant_ned[use[0]] - frames.euler_to_dcm(*att0) @ lever
-    x[L["euler"]] = att0
-    P = np.eye(n)
-    P[L["pos"], L["pos"]] = np.diag(gnss["var_ned"][use[0]])
-    P[L["euler"], L["euler"]] = np.eye(3) * max(opt.euler_var, np.radians(2) ** 2)
-    F, Q = model(which, T, np.asarray(opt.intensity, np.float64))
+    x = np.zeros((6, order))
+    P = np.tile(np.eye(order), (6, 1, 1))
+    x[0:3, -1] = att0
+    x[3:6, -1] = ant_ned[use[0]] - frames.euler_to_dcm(*att0) @ lever
+    P[0:3, -1, -1] = max(opt.euler_var, np.radians(2) ** 2)
+    P[3:6, -1, -1] = gnss["var_ned"][use[0]]
     m = len(gnss["t"])
-    out_x = np.zeros((len(t_grid), n))
-    out_P = np.zeros((len(t_grid), 6, 6))
+    out_x = np.zeros((len(t_grid), 6, order))
+    out_var = np.zeros((len(t_grid), 6, order))
     ep_innov = np.full((m, 3), np.nan)
     ep_nis = np.full(m, np.nan)
     ep_flag = np.asarray(gnss["flag"], np.int64).copy()
     g = float(gravity(origin[0], origin[2]))
-    _run(t_grid, x, P, F, Q, np.asarray(t_imu, np.float64), np.ascontiguousarray(gyro_body, np.float64),
-         np.ascontiguousarray(accel_body, np.float64), np.ascontiguousarray(rpy), np.asarray(gnss["t"], np.float64),
-         np.ascontiguousarray(ant_ned), np.ascontiguousarray(gnss["var_ned"], np.float64),
-         np.asarray(gnss["quality"], np.float64), np.asarray(gnss["use"], np.bool_), lever, state_index(which),
-         opt.gyro_var, opt.accel_var, opt.euler_var, g, opt.gate_chi2, opt.reset_after_s, out_x, out_P,
-         ep_innov, ep_nis, ep_flag)
-    up = [(0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2)]
-    pos_cov6 = np.stack([out_P[:, a, b] for a, b in up], 1)
-    rpy_sd = np.sqrt(np.stack([out_P[:, 3 + a, 3 + a] for a in range(3)], 1))
-    return {"t": t_grid, "pos_ned": out_x[:, L["pos"]], "vel_ned": out_x[:, L["vel"]],
-            "rpy": np.column_stack([out_x[:, L["euler"]][:, :2], frames.wrap_angle(out_x[:, L["euler"].stop - 1])]),
-            "pos_cov6": pos_cov6, "rpy_sd": rpy_sd, "state": out_x,
+    _run(t_grid, x, P, Fc, Qc, np.asarray(opt.intensity, np.float64), np.asarray(t_imu, np.float64),
+         np.ascontiguousarray(gyro_body, np.float64), np.ascontiguousarray(accel_body, np.float64),
+         np.ascontiguousarray(rpy), np.asarray(gnss["t"], np.float64), np.ascontiguousarray(ant_ned),
+         np.ascontiguousarray(gnss["var_ned"], np.float64), np.asarray(gnss["quality"], np.float64),
+         np.asarray(gnss["use"], np.bool_), lever, opt.gyro_var, opt.accel_var, opt.euler_var, g, opt.gate_chi2,
+         opt.reset_after_s, out_x, out_var, ep_innov, ep_nis, ep_flag)
+    state = to_layout(which, out_x)
+    var = to_layout(which, out_var)
+    zero = np.zeros(len(t_grid))
+    pos_var = var[:, L["pos"]]
+    pos_cov6 = np.stack([pos_var[:, 0], zero, zero, pos_var[:, 1], zero, pos_var[:, 2]], 1)
+    return {"t": t_grid, "pos_ned": state[:, L["pos"]], "vel_ned": state[:, L["vel"]],
+            "rpy": np.column_stack([state[:, L["euler"]][:, :2], frames.wrap_angle(state[:, L["euler"].stop - 1])]),
+            "pos_cov6": pos_cov6, "rpy_sd": np.sqrt(var[:, L["euler"]]), "state": state,
             "epoch_innov": ep_innov, "epoch_nis": ep_nis, "epoch_flag": ep_flag}
 
 
 class StreamingKf:
     """kf12 / kf18 step by step (on-board use): :meth:`step` predicts one grid step and
-    applies the samples passed to it; :meth:`estimate` reads the state."""
+    applies the samples passed to it; :meth:`estimate` reads the state in the layout."""
 
-    def __init__(self, which: str, x0, P0, opt: KfOptions, lever_body, g: float = 9.81):
+    def __init__(self, which: str, x0, P0_diag, opt: KfOptions, lever_body, g: float = 9.81):
         self.which, self.L, self.opt = which, LAYOUTS[which], opt
-        self.x, self.P = np.asarray(x0, np.float64).copy(), np.asarray(P0, np.float64).copy()
-        self.F, self.Q = model(which, 1.0 / opt.predict_rate_hz, np.asarray(opt.intensity, np.float64))
-        self.idx = state_index(which)
+        self.Fc, self.Qc = chain_model(which, 1.0 / opt.predict_rate_hz)
+        order = len(self.Fc)
+        self.x = np.zeros((6, order))
+        self.P = np.zeros((6, order, order))
+        for c in range(6):
+            group, a = divmod(c, 3)
+            for level in range(order):
+                idx = (level * 2 + group) * 3 + a
+                self.x[c, level] = x0[idx]
+                self.P[c, level, level] = P0_diag[idx]
+        self.intensity = np.asarray(opt.intensity, np.float64)
         self.lever = np.asarray(lever_body, np.float64)
         self.g = g
         self._run = new_run_state()
 
     def step(self, imu=None, gnss=None, rpy=None):
         """imu = (gyro, accel) body; gnss = (t, antenna NED, var NED, quality); rpy = IMU attitude."""
-        predict(self.x, self.P, self.F, self.Q)
+        K, row = np.empty(len(self.Fc)), np.empty(len(self.Fc))
+        _predict(self.x, self.P, self.Fc, self.Qc, self.intensity)
         att = np.full(3, np.nan) if rpy is None else np.asarray(rpy, np.float64)
+        order = len(self.Fc)
         if imu is not None:
-            imu_update(self.x, self.P, np.asarray(imu[0], np.float64), np.asarray(imu[1], np.float64), att,
-                       self.idx[0], self.idx[1], self.idx[2], self.idx[4], self.opt.gyro_var, self.opt.accel_var,
-                       self.opt.euler_var, self.g)
+            imu_update(self.x, self.P, np.asarray(imu[0], np.float64), np.asarray(imu[1], np.float64), att, order,
+                       self.opt.gyro_var, self.opt.accel_var, self.opt.euler_var, self.g, K, row)
         if gnss is not None:
             t, ant, var, q = gnss
             return gnss_update(self.x, self.P, np.asarray(ant, np.float64), np.asarray(var, np.float64), self.lever,
-                               self.idx[2], self.idx[3], att, float(t), float(q), self.opt.gate_chi2,
-                               self.opt.reset_after_s, self._run)
+                               order, att, float(t), float(q), self.opt.gate_chi2, self.opt.reset_after_s, self._run,
+                               K, row)
         return None
 
     def estimate(self) -> dict:
-        return {name: self.x[s].copy() for name, s in self.L.items()}
+        state = to_layout(self.which, self.x[None])[0]
+        return {name: state[s].copy() for name, s in self.L.items()}
