@@ -23,7 +23,7 @@ runner = CliRunner()
 def _propagate(pos, vel, C, gyro, acc, bg, ba, dt):
     pos, vel, C = pos.copy(), vel.copy(), C.copy()
     for i in range(len(gyro) - 1):
-        mechanize(pos, vel, C, gyro[i] - bg, gyro[i + 1] - bg, acc[i] - ba, acc[i + 1] - ba, dt)
+        mechanize(pos, vel, C, gyro[i], gyro[i + 1], acc[i], acc[i + 1], bg, ba, dt)
     return pos, vel, C
 
 
@@ -47,7 +47,7 @@ def test_error_transition_matches_perturbed_mechanization():
     for block in range(10):
         f_sum = np.zeros(3)
         for i in range(block * 25, (block + 1) * 25):
-            f_sum += mechanize(pos, vel, C, gyro[i], gyro[i + 1], acc[i], acc[i + 1], dt) * dt
+            f_sum += mechanize(pos, vel, C, gyro[i], gyro[i + 1], acc[i], acc[i + 1], np.zeros(3), np.zeros(3), dt) * dt
         Phi, _ = ins.transition(C, f_sum / 0.1, pos, vel, 0.1, np.zeros(4))
         x = Phi @ x
     assert np.allclose(x[:9], actual, rtol=0.02, atol=2e-5)

@@ -293,16 +293,18 @@ def _forward(t, gyro, acc, i0, pos, vel, C, bg, ba, P, qc, node_dt,
     next_nhc = t[i0]
     for i in range(i0 + 1, n):
         dt = t[i] - t[i - 1]
-        f_ned = mechanize(pos, vel, C, gyro[i - 1] - bg, gyro[i] - bg, acc[i - 1] - ba, acc[i] - ba, dt)
+        f_ned = mechanize(pos, vel, C, gyro[i - 1], gyro[i], acc[i - 1], acc[i], bg, ba, dt)
         if i % 256 == 0:
             orthonormalize(C)
-        fn_sum += f_ned * dt
-        w_sum += gyro[i]
+        for a in range(3):
+            fn_sum[a] += f_ned[a] * dt
+            w_sum[a] += gyro[i, a]
+            out_llh[i, a] = pos[a]
+            out_vel[i, a] = vel[a]
+            for b in range(3):
+                out_C[i, a, b] = C[a, b]
         n_sum += 1
         dt_sum += dt
-        out_llh[i] = pos
-        out_vel[i] = vel
-        out_C[i] = C
         gnss_due = j < m and t_g[j] <= t[i]
         att_due = att_every > 0 and i % att_every == 0 and np.isfinite(att_rpy[i, 0])
         if not (gnss_due or att_due or dt_sum >= node_dt or i == n - 1):
@@ -553,8 +555,7 @@ class StreamingIns:
     def push_imu(self, t: float, gyro, accel) -> None:
         gyro, accel = np.asarray(gyro, np.float64), np.asarray(accel, np.float64)
         dt = t - self.t
-        f_ned = mechanize(self.pos, self.vel, self.C, self.gyro - self.bg, gyro - self.bg, self.accel - self.ba,
-                          accel - self.ba, dt)
+        f_ned = mechanize(self.pos, self.vel, self.C, self.gyro, gyro, self.accel, accel, self.bg, self.ba, dt)
         self._fn += f_ned * dt
         self._dt += dt
         self.t, self.gyro, self.accel = t, gyro, accel

@@ -53,11 +53,45 @@ def skew(v):
 @njit(cache=True)
 def rodrigues(rv):
     """Rotation matrix exp([rv×]) of a rotation vector (rad)."""
-    angle = np.sqrt(rv[0] ** 2 + rv[1] ** 2 + rv[2] ** 2)
-    K = skew(rv)
-    if angle < 1e-9:
-        return np.eye(3) + K + 0.5 * K @ K
-    return np.eye(3) + np.sin(angle) / angle * K + (1.0 - np.cos(angle)) / angle ** 2 * K @ K
+    x, y, z = rv[0], rv[1], rv[2]
+    angle2 = x * x + y * y + z * z
+    if angle2 < 1e-18:
+        a, b = 1.0, 0.5
+    else:
+        angle = np.sqrt(angle2)
+        a, b = np.sin(angle) / angle, (1.0 - np.cos(angle)) / angle2
+    R = np.empty((3, 3))
+    R[0, 0] = 1.0 - b * (y * y + z * z)
+    R[1, 1] = 1.0 - b * (x * x + z * z)
+    R[2, 2] = 1.0 - b * (x * x + y * y)
+    R[0, 1] = -a * z + b * x * y
+    R[1, 0] = a * z + b * x * y
+    R[0, 2] = a * y + b * x * z
+    R[2, 0] = -a * y + b * x * z
+    R[1, 2] = -a * x + b * y * z
+    R[2, 1] = a * x + b * y * z
+    return R
+
+
+@njit(cache=True)
+def mul33(A, B):
+    out = np.empty((3, 3))
+    for i in range(3):
+        for j in range(3):
+            out[i, j] = A[i, 0] * B[0, j] + A[i, 1] * B[1, j] + A[i, 2] * B[2, j]
+    return out
+
+
+@njit(cache=True)
+def mul3(A, v):
+    return np.array([A[0, 0] * v[0] + A[0, 1] * v[1] + A[0, 2] * v[2],
+                     A[1, 0] * v[0] + A[1, 1] * v[1] + A[1, 2] * v[2],
+                     A[2, 0] * v[0] + A[2, 1] * v[1] + A[2, 2] * v[2]])
+
+
+@njit(cache=True)
+def cross(a, b):
+    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
 
 
 @njit(cache=True)
@@ -70,33 +104,56 @@ def rates(lat, h, vel):
 
 
 @njit(cache=True)
-def mechanize(pos, vel, C, gyro0, gyro1, acc0, acc1, dt):
+def mechanize(pos, vel, C, gyro0, gyro1, acc0, acc1, bg, ba, dt):
     """One strapdown step in place; returns the specific force in NED (m/s²) of the step.
 
-    ``pos`` = (lat, lon, h), ``vel`` NED, ``C`` body->NED; gyro/acc are the two bias-corrected
-    samples bounding the step (trapezoidal increments).
+    ``pos`` = (lat, lon, h), ``vel`` NED, ``C`` body->NED; gyro/acc are the two samples bounding
+    the step (trapezoidal increments), ``bg``/``ba`` the bias estimates removed from them. Written with scalars: this runs once
+    per IMU sample and temporaries would cost more than the arithmetic.
     """
-    dtheta = 0.5 * (gyro0 + gyro1) * dt
-    dv_body = 0.5 * (acc0 + acc1) * dt
-    dv_body = dv_body + 0.5 * np.cross(dtheta, dv_body)  # rotation of the velocity increment
-    w_ie, w_en = rates(pos[0], pos[2], vel)
-    dv_ned = C @ dv_body
-    f_ned = (dv_ned - 0.5 * np.cross((w_ie + w_en) * dt, dv_ned)) / dt  # C at mid-step: the NED frame turns too
-    g = gravity(pos[0], pos[2])
-    cor = np.cross(2.0 * w_ie + w_en, vel)
-    v_old = vel.copy()
-    vel[0] += (f_ned[0] - cor[0]) * dt
-    vel[1] += (f_ned[1] - cor[1]) * dt
-    vel[2] += (f_ned[2] - cor[2] + g) * dt
-    rn, re = radii(pos[0])
-    vm = 0.5 * (v_old + vel)
-    h_mid = pos[2] - 0.5 * vm[2] * dt
-    lat_mid = pos[0] + 0.5 * vm[0] / (rn + h_mid) * dt
-    pos[0] += vm[0] / (rn + h_mid) * dt
-    pos[1] += vm[1] / ((re + h_mid) * np.cos(lat_mid)) * dt
-    pos[2] -= vm[2] * dt
-    C[:, :] = rodrigues(-(w_ie + w_en) * dt) @ C @ rodrigues(dtheta)
-    return f_ned
+    tx = (0.5 * (gyro0[0] + gyro1[0]) - bg[0]) * dt
+    ty = (0.5 * (gyro0[1] + gyro1[1]) - bg[1]) * dt
+    tz = (0.5 * (gyro0[2] + gyro1[2]) - bg[2]) * dt
+    ux = (0.5 * (acc0[0] + acc1[0]) - ba[0]) * dt
+    uy = (0.5 * (acc0[1] + acc1[1]) - ba[1]) * dt
+    uz = (0.5 * (acc0[2] + acc1[2]) - ba[2]) * dt
+    # rotation of the velocity increment during the step (first-order sculling)
+    ux, uy, uz = ux + 0.5 * (ty * uz - tz * uy), uy + 0.5 * (tz * ux - tx * uz), uz + 0.5 * (tx * uy - ty * ux)
+    lat, h = pos[0], pos[2]
+    vn, ve, vd = vel[0], vel[1], vel[2]
+    sl, cl = np.sin(lat), np.cos(lat)
+    d = 1.0 - WGS84_E2 * sl * sl
+    rn, re = WGS84_A * (1.0 - WGS84_E2) / d ** 1.5, WGS84_A / np.sqrt(d)
+    ie_n, ie_d = OMEGA_IE * cl, -OMEGA_IE * sl
+    en_n, en_e, en_d = ve / (re + h), -vn / (rn + h), -ve * sl / cl / (re + h)
+    in_n, in_e, in_d = ie_n + en_n, en_e, ie_d + en_d
+    an = C[0, 0] * ux + C[0, 1] * uy + C[0, 2] * uz
+    ae = C[1, 0] * ux + C[1, 1] * uy + C[1, 2] * uz
+    ad = C[2, 0] * ux + C[2, 1] * uy + C[2, 2] * uz
+    # C at mid-step: the NED frame turns by half its step too
+    hx, hy, hz = 0.5 * in_n * dt, 0.5 * in_e * dt, 0.5 * in_d * dt
+    fn = (an - (hy * ad - hz * ae)) / dt
+    fe = (ae - (hz * an - hx * ad)) / dt
+    fd = (ad - (hx * ae - hy * an)) / dt
+    g = gravity(lat, h)
+    cx, cy, cz = 2.0 * ie_n + en_n, en_e, 2.0 * ie_d + en_d
+    vel[0] = vn + (fn - (cy * vd - cz * ve)) * dt
+    vel[1] = ve + (fe - (cz * vn - cx * vd)) * dt
+    vel[2] = vd + (fd - (cx * ve - cy * vn) + g) * dt
+    mn, me, md = 0.5 * (vn + vel[0]), 0.5 * (ve + vel[1]), 0.5 * (vd + vel[2])
+    h_mid = h - 0.5 * md * dt
+    lat_mid = lat + 0.5 * mn / (rn + h_mid) * dt
+    pos[0] = lat + mn / (rn + h_mid) * dt
+    pos[1] += me / ((re + h_mid) * np.cos(lat_mid)) * dt
+    pos[2] = h - md * dt
+    theta = np.empty(3)
+    theta[0], theta[1], theta[2] = tx, ty, tz
+    nav = np.empty(3)
+    nav[0], nav[1], nav[2] = -in_n * dt, -in_e * dt, -in_d * dt
+    C[:, :] = mul33(rodrigues(nav), mul33(C, rodrigues(theta)))
+    f = np.empty(3)
+    f[0], f[1], f[2] = fn, fe, fd
+    return f
 
 
 @njit(cache=True)
