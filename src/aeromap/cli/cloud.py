@@ -1,4 +1,4 @@
-"""``aeromap cloud FLIGHT --out cloud.laz``."""
+"""``aeromap cloud FLIGHT|PCAP --out cloud.laz``."""
 
 from __future__ import annotations
 
@@ -11,20 +11,37 @@ from aeromap.cli.common import byte_progress, reported_errors
 from aeromap.pipeline.cloud import build_cloud
 
 
-def cloud_cmd(flight: Path = typer.Argument(..., help="Flight folder."),
+def cloud_cmd(source: Path = typer.Argument(..., help="Flight folder, or a bare capture (.pcap/.pcapng)."),
               out: Path = typer.Option(..., "--out", help="cloud.las or cloud.laz (plus cloud.laz.json)."),
-              trajectory: str = typer.Option("truth", help="raw (GNSS + IMU attitude), truth (simulated flights) "
-                                                          "or a trajectory file; kf12/kf18/ins are not built yet."),
-              crs: str = typer.Option(None, help="utm (default: the flight's zone), ned, or any EPSG code."),
+              trajectory: str = typer.Option("ins", help="ins, kf18, kf12 (computed, or reused from the flight's "
+                                                         "products/), raw (GNSS + IMU attitude), truth (simulated "
+                                                         "flights) or a trajectory file."),
+              crs: str = typer.Option(None, help="utm (default: the flight's zone), ned, or any EPSG code / CRS "
+                                                 "string (ellipsoidal heights unless it has a vertical CRS)."),
               t_u: float = typer.Option(0.05, "--confirm-window", help="Reorder confirmation window t_u (s)."),
               min_range: float = typer.Option(0.5, help="Drop returns nearer than this (m)."),
-              max_range: float = typer.Option(130.0, help="Drop returns farther than this (m).")):
-    """Georeference a flight's valid lidar returns along a trajectory and write LAS/LAZ with its CRS."""
+              max_range: float = typer.Option(130.0, help="Drop returns farther than this (m)."),
+              returns: str = typer.Option("all", help="all, strongest or last (dual-return captures)."),
+              chunk_seconds: float = typer.Option(None, help="Capture seconds per processing chunk (memory)."),
+              pose: str = typer.Option(None, help="Bare capture: static pose N,E,D,ROLL,PITCH,YAW (m, deg) "
+                                                  "into a local frame; default: the sensor frame.")):
+    """Georeference valid lidar returns along a trajectory and write LAS/LAZ with its CRS
+    (a bare capture: in the sensor frame or with a static pose)."""
     with reported_errors():
-        size = (flight / "raw/lidar.pcap").stat().st_size if (flight / "raw/lidar.pcap").exists() else 0
+        pcap = source / "raw/lidar.pcap" if source.is_dir() else source
+        size = pcap.stat().st_size if pcap.exists() else 0
         with byte_progress(size, "cloud") as bar:
             task = bar.add_task("cloud", total=size)
-            s = build_cloud(flight, out, trajectory=trajectory, crs=crs, t_u=t_u, min_range=min_range,
-                            max_range=max_range, progress=lambda pos: bar.update(task, completed=pos))
-    Console().print(f"{s['points_out']} of {s['points_in']} returns -> {out} ({s['crs']}, trajectory "
-                    f"{s['trajectory']}); packets dropped {s['packets_dropped']}; summary {out}.json", highlight=False)
+            s = build_cloud(source, out, trajectory=trajectory, crs=crs, t_u=t_u, min_range=min_range,
+                            max_range=max_range, returns=returns, chunk_seconds=chunk_seconds, pose=pose,
+                            progress=lambda pos: bar.update(task, completed=pos))
+    con = Console()
+    if "trajectory" in s:
+        con.print(f"{s['points_out']} of {s['points_in']} returns -> {out} ({s['crs']}, trajectory "
+                  f"{s['trajectory']}, {s['flight_lines']} flight lines); packets dropped {s['packets_dropped']}; "
+                  f"summary {out}.json", highlight=False)
+    else:
+        con.print(f"{s['points_out']} of {s['points_in']} returns -> {out} ({s['frame']} frame, no CRS; times: "
+                  f"{s['time']}); summary {out}.json", highlight=False)
+        for w in s["warnings"]:
+            con.print(f"[yellow]warning:[/yellow] {w}", highlight=False)

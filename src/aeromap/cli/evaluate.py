@@ -70,3 +70,33 @@ def trajectory_cmd(traj: Path = typer.Argument(..., help="Trajectory table (.par
         con.print(f"NEES position {r['nees_mean']:.2f} (3 dof; 95 % band of the mean {lo:.2f}-{hi:.2f} for "
                   f"{r['nees_effective_samples']:.0f} independent of {r['nees_samples']} one-second samples), "
                   f"attitude {r['nees_att_mean']:.2f}", highlight=False)
+
+
+@app.command("cloud")
+def cloud_cmd(cloud: Path = typer.Argument(..., help="Point cloud (.las/.laz) written by aeromap cloud."),
+              scene: Path = typer.Option(None, "--scene", help="True scene (a simulated flight's truth/scene.json)."),
+              flight: Path = typer.Option(None, "--flight", help="Flight folder (default: the cloud's summary)."),
+              as_json: bool = typer.Option(False, "--json", help="Print JSON.")):
+    """Distance of the points to the true surfaces (per surface type), plane thickness, strip offsets."""
+    from aeromap.pipeline.cloud_accuracy import evaluate_cloud
+
+    with reported_errors():
+        r = evaluate_cloud(cloud, scene, flight=flight)
+    if as_json:
+        typer.echo(json.dumps(r, indent=1))
+        return
+    con = Console()
+    if "dist_rmse_m" in r:
+        t = Table(title=f"{cloud.name}: {r['points']} points against the scene")
+        for col in ("surface", "points", "RMS (m)", "p95 (m)", "max (m)"):
+            t.add_column(col, justify="right")
+        for name, s in r["per_surface"].items():
+            t.add_row(name, str(s["points"]), f"{s['rmse_m']:.4f}", f"{s['p95_m']:.4f}", f"{s['max_m']:.3f}")
+        t.add_row("all", str(r["points"]), f"{r['dist_rmse_m']:.4f}", f"{r['dist_p95_m']:.4f}", f"{r['dist_max_m']:.3f}")
+        con.print(t)
+    pt = r.get("plane_thickness_rmse_m")
+    so = r.get("strip_offset_rmse_m")
+    con.print(f"plane thickness RMS {pt:.4f} m over {r['planar_cells']} planar cells" if pt is not None
+              else "no planar patch found", highlight=False)
+    con.print(f"flight-line offset RMS {so:.4f} m over {r['strip_pairs']} overlapping patches" if so is not None
+              else "no overlap between flight lines on planar patches", highlight=False)

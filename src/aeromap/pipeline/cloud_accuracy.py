@@ -1,0 +1,86 @@
+"""``aeromap evaluate cloud``: how far a cloud's points lie from the true scene, and truth-free metrics.
+
+Reads the LAS/LAZ in chunks; points are brought back to the flight's NED frame (the CRS in
+the file's header, the origin from the cloud's JSON summary or ``--flight``) to be compared
+with the scene (simulated flights: ``truth/scene.json``). The truth-free metrics (plane
+thickness, strip offsets, :mod:`aeromap.cloud.accuracy`) work in the file's own coordinates.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from aeromap import frames
+from aeromap.cloud.accuracy import plane_thickness, strip_offsets
+from aeromap.errors import ConfigError, LasError
+from aeromap.rig import load_flight_toml
+from aeromap.sim.scene import SURFACES, Scene, distance_to_scene
+
+
+def _summary(d):
+    a = np.abs(d)
+    return {"rmse": float(np.sqrt(np.mean(a ** 2))), "p95": float(np.percentile(a, 95)), "max": float(a.max())}
+
+
+def read_cloud(path: Path) -> tuple[np.ndarray, np.ndarray, object]:
+    """(xyz (n, 3) in the file's coordinates, point source ids, CRS or None)."""
+    import laspy
+
+    if not path.is_file():
+        raise ConfigError(f"{path}: no such cloud")
+    xyz, ids = [], []
+    try:
+        with laspy.open(path) as f:
+            crs = f.header.parse_crs()
+            for chunk in f.chunk_iterator(2_000_000):
+                xyz.append(np.stack([np.asarray(chunk.x), np.asarray(chunk.y), np.asarray(chunk.z)], 1))
+                ids.append(np.asarray(chunk.point_source_id))
+    except (laspy.errors.LaspyException, OSError, ValueError) as e:
+        raise LasError("a LAS/LAZ point cloud", found=str(e), path=str(path)) from None
+    if not xyz:
+        raise LasError("a LAS/LAZ point cloud with points", found="no points", path=str(path))
+    return np.concatenate(xyz), np.concatenate(ids), crs
+
+
+def to_ned(xyz: np.ndarray, crs, origin) -> np.ndarray:
+    if crs is None:
+        return xyz
+    from pyproj import Transformer
+
+    back = Transformer.from_crs(crs.to_3d() if not crs.is_geographic else crs, "EPSG:4979", always_xy=True)
+    lon, lat, h = back.transform(xyz[:, 0], xyz[:, 1], xyz[:, 2])
+    return frames.geodetic_to_ned(np.radians(lat), np.radians(lon), h, *origin)
+
+
+def evaluate_cloud(cloud, scene=None, *, flight=None, max_points: int | None = None) -> dict:
+    cloud = Path(cloud)
+    xyz, ids, crs = read_cloud(cloud)
+    summary_path = cloud.with_suffix(cloud.suffix + ".json")
+    meta = json.loads(summary_path.read_text()) if summary_path.exists() else {}
+    out = {"cloud": str(cloud), "points": int(len(xyz)), "trajectory": meta.get("trajectory"),
+           "crs": crs.to_string() if crs is not None else "local"}
+    if max_points and len(xyz) > max_points:
+        pick = np.random.default_rng(0).choice(len(xyz), max_points, replace=False)
+        xyz, ids = xyz[np.sort(pick)], ids[np.sort(pick)]
+        out["evaluated_points"] = int(max_points)
+    out.update(plane_thickness(xyz))
+    out.update(strip_offsets(xyz, ids))
+    if scene is not None:
+        origin = meta.get("origin_lat_lon_rad_h_m")
+        if flight is not None or origin is None:
+            f = Path(flight or meta.get("flight", ""))
+            if not (f / "flight.toml").exists():
+                raise ConfigError("the cloud's flight is unknown: give --flight (its origin places the scene)")
+            m = load_flight_toml(f / "flight.toml")[1]
+            origin = (np.radians(m["origin_lat_deg"]), np.radians(m["origin_lon_deg"]), m["origin_h_m"])
+        ned = to_ned(xyz, crs, origin)
+        dist, surface = distance_to_scene(Scene.from_json(Path(scene).read_text()), ned)
+        s = _summary(dist)
+        out.update(dist_rmse_m=s["rmse"], dist_p95_m=s["p95"], dist_max_m=s["max"])
+        out["per_surface"] = {SURFACES[int(k)]: {"points": int((surface == k).sum()),
+                                                 **{f"{a}_m": b for a, b in _summary(dist[surface == k]).items()}}
+                              for k in np.unique(surface)}
+    return out
