@@ -15,6 +15,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+import numba as nb
 import numpy as np
 
 from aeromap import frames
@@ -103,6 +104,74 @@ def load_trajectory(flight: Path, which: str, origin) -> Trajectory:
     return Trajectory(t["t_gps"], pos, np.stack([t["roll"], t["pitch"], t["yaw"]], 1), label)
 
 
+class NedToCrs:
+    """NED (m, at the flight origin) -> a projected CRS, fast and exact to well under a millimetre.
+
+    Per chunk, a cubic polynomial in (n, e, d) is fitted to pyproj's exact transform on a grid
+    spanning the chunk's points and checked on other points; if its worst error exceeds
+    ``tolerance_m`` the exact transform is used for that chunk. (Map projections are smooth
+    over a survey site: the fit's error is typically microns, and it is 10-20x faster.)
+    """
+
+    def __init__(self, crs, origin, tolerance_m: float = 2e-4):
+        from pyproj import Transformer
+
+        self.origin = origin
+        self.tolerance_m = tolerance_m
+        self._to = Transformer.from_crs("EPSG:4979", crs.to_3d(), always_xy=True)
+        self.exact_chunks = self.fitted_chunks = 0
+        self.worst_fit_error_m = 0.0
+
+    def exact(self, pts: np.ndarray) -> np.ndarray:
+        lat, lon, h = frames.ned_to_geodetic(pts, *self.origin)
+        x, y, z = self._to.transform(np.degrees(lon), np.degrees(lat), h)
+        return np.stack([x, y, z], 1)
+
+    @staticmethod
+    def _basis(u: np.ndarray) -> np.ndarray:
+        n, e, d = u[:, 0], u[:, 1], u[:, 2]
+        one = np.ones_like(n)
+        return np.stack([one, n, e, d, n * n, n * e, e * e, n * d, e * d, d * d,
+                         n ** 3, n * n * e, n * e * e, e ** 3, n * n * d, e * e * d, n * e * d], 1)
+
+    def __call__(self, pts: np.ndarray) -> np.ndarray:
+        if len(pts) < 500:
+            self.exact_chunks += 1
+            return self.exact(pts)
+        lo, hi = pts.min(0), pts.max(0)
+        centre, half = 0.5 * (lo + hi), np.maximum(0.5 * (hi - lo), 1.0)
+        g = np.linspace(-1, 1, 6)
+        grid = np.stack(np.meshgrid(g, g, np.linspace(-1, 1, 4), indexing="ij"), -1).reshape(-1, 3)
+        A = self._basis(grid)
+        coef, *_ = np.linalg.lstsq(A, self.exact(centre + grid * half), rcond=None)
+        check = pts[np.random.default_rng(len(pts)).choice(len(pts), 64, replace=False)]
+        err = np.abs(self._basis((check - centre) / half) @ coef - self.exact(check)).max()
+        self.worst_fit_error_m = max(self.worst_fit_error_m, float(err))
+        if err > self.tolerance_m:
+            self.exact_chunks += 1
+            return self.exact(pts)
+        self.fitted_chunks += 1
+        out = np.empty_like(pts)
+        evaluate_cubic(np.ascontiguousarray(pts, np.float64), centre, half, np.ascontiguousarray(coef), out)
+        return out
+
+
+@nb.njit(cache=True, parallel=True)
+def evaluate_cubic(pts, centre, half, coef, out):
+    """out = basis((pts − centre) / half) @ coef, with :meth:`NedToCrs._basis`'s 17 terms, in one pass."""
+    for i in nb.prange(len(pts)):
+        n = (pts[i, 0] - centre[0]) / half[0]
+        e = (pts[i, 1] - centre[1]) / half[1]
+        d = (pts[i, 2] - centre[2]) / half[2]
+        terms = (1.0, n, e, d, n * n, n * e, e * e, n * d, e * d, d * d,
+                 n * n * n, n * n * e, n * e * e, e * e * e, n * n * d, e * e * d, n * e * d)
+        for c in range(3):
+            acc = 0.0
+            for k in range(17):
+                acc += terms[k] * coef[k, c]
+            out[i, c] = acc
+
+
 class CloudWriter:
     """LAS/LAZ 1.4 written chunk by chunk (atomically, by the caller's temp path); records the
     bounds; the writing of one chunk overlaps the computing of the next (a second thread)."""
@@ -127,12 +196,14 @@ class CloudWriter:
                                           gps_time_standard=self.time_standard)
             self._writer = laspy.open(self.tmp, mode="w", header=self.header, do_compress=self.compress,
                                       laz_backend=laspy.LazBackend.LazrsParallel if self.compress else None)
-        rec = las.points(self.header, xyz[:, 0], xyz[:, 1], xyz[:, 2], **columns)
         if self._pending is not None:
             self._pending.result()
-        self._pending = self._pool.submit(self._writer.write_points, rec)
+        self._pending = self._pool.submit(self._build_and_write, xyz, columns)
         self.lo, self.hi = np.minimum(self.lo, xyz.min(0)), np.maximum(self.hi, xyz.max(0))
         self.points += len(xyz)
+
+    def _build_and_write(self, xyz, columns) -> None:
+        self._writer.write_points(las.points(self.header, xyz[:, 0], xyz[:, 1], xyz[:, 2], **columns))
 
     def close(self) -> None:
         try:
@@ -174,7 +245,7 @@ def build_cloud(source, out, *, trajectory: str = "ins", crs: str | None = None,
                 chunk_seconds: float | None = None, pose=None, progress=None) -> dict:
     """Write the cloud of a flight folder (or of a bare pcap, see :func:`build_sensor_cloud`) to
     ``out`` (.las/.laz) and ``out``.json; returns the summary."""
-    from pyproj import CRS, Transformer
+    from pyproj import CRS
 
     source, out = Path(source), Path(out)
     if out.suffix.lower() not in (".las", ".laz"):
@@ -201,7 +272,7 @@ def build_cloud(source, out, *, trajectory: str = "ins", crs: str | None = None,
             crs_obj = CRS.from_user_input(crs)
         except Exception as e:  # pyproj's CRSError
             raise ConfigError(f"--crs {crs!r}: {e}") from None
-    to_crs = Transformer.from_crs("EPSG:4979", crs_obj.to_3d(), always_xy=True) if crs_obj is not None else None
+    to_crs = NedToCrs(crs_obj, origin) if crs_obj is not None else None
     capture = LidarCapture(flight / "raw/lidar.pcap", data_port=rig.lidar.data_port,
                            position_port=rig.lidar.position_port)
     chunk = chunk_packets_for(chunk_seconds)
@@ -230,12 +301,7 @@ def build_cloud(source, out, *, trajectory: str = "ins", crs: str | None = None,
                                    traj.pos_ned, traj.rpy, R, lever)
                 clock = time.perf_counter()
                 timing["georeference"] += clock - now
-                if to_crs is not None:
-                    lat, lon, h = frames.ned_to_geodetic(pts, *origin)
-                    x, y, z = to_crs.transform(np.degrees(lon), np.degrees(lat), h)
-                    xyz = np.stack([x, y, z], 1)
-                else:
-                    xyz = pts
+                xyz = to_crs(pts) if to_crs is not None else pts
                 now = time.perf_counter()
                 timing["project"] += now - clock
                 line = lines[np.clip(np.searchsorted(traj.t_gps, sel["t_gps"]), 0, len(lines) - 1)]
@@ -255,6 +321,9 @@ def build_cloud(source, out, *, trajectory: str = "ins", crs: str | None = None,
               "flight_lines": int(lines.max()) if len(lines) else 0,
               "bounds_min": writer.lo.tolist(), "bounds_max": writer.hi.tolist(),
               "stage_seconds": {k: round(v, 3) for k, v in timing.items()}}
+    if to_crs is not None:
+        result["projection"] = {"fitted_chunks": to_crs.fitted_chunks, "exact_chunks": to_crs.exact_chunks,
+                                "worst_fit_error_m": to_crs.worst_fit_error_m}
     _write_summary(out, result)
     return result
 

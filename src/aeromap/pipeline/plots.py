@@ -100,3 +100,29 @@ def outage_figure(series: dict, windows: list, out_path, label: str) -> Path:
     path = _save(fig, Path(out_path))
     plt.close("all")
     return path
+
+
+def topdown_figure(panels: dict, out_path, *, cell: float = 0.5, vmax: float = 0.3) -> Path:
+    """Side-by-side top-down rasters (north up) of clouds: per cell the RMS distance of its points
+    to the true scene (m). ``panels``: label -> (points NED (n, 3), distances (n,))."""
+    plt = _figure()
+    allp = np.concatenate([p for p, _ in panels.values()])
+    lo, hi = np.percentile(allp[:, :2], 0.5, axis=0), np.percentile(allp[:, :2], 99.5, axis=0)
+    shape = np.maximum(((hi - lo) / cell).astype(int) + 1, 1)
+    fig, axes = plt.subplots(1, len(panels), figsize=(5 * len(panels), 4.6), squeeze=False, layout="constrained")
+    for ax, (label, (p, dist)) in zip(axes[0], panels.items()):
+        ij = ((p[:, :2] - lo) / cell).astype(int)
+        ok = (ij >= 0).all(1) & (ij < shape).all(1)
+        flat = ij[ok, 0] * shape[1] + ij[ok, 1]
+        count = np.bincount(flat, minlength=shape[0] * shape[1])
+        sq = np.bincount(flat, weights=dist[ok] ** 2, minlength=shape[0] * shape[1])
+        img = np.sqrt(np.where(count > 0, sq / np.maximum(count, 1), np.nan)).reshape(shape)
+        im = ax.imshow(img, origin="lower", extent=(lo[1], hi[1], lo[0], hi[0]), vmin=0, vmax=vmax, cmap="magma")
+        rms = float(np.sqrt(np.mean(dist ** 2)))
+        ax.set_title(f"{label}: RMS {100 * rms:.1f} cm")
+        ax.set_xlabel("east (m)")
+        ax.set_ylabel("north (m)")
+    fig.colorbar(im, ax=axes[0].tolist(), shrink=0.8, label="RMS distance to the true surface (m)")
+    path = _save(fig, Path(out_path))
+    plt.close("all")
+    return path
