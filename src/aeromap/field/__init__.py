@@ -1,0 +1,1 @@
+"""In the field: recorders, the IMU command service, sensor emulators, live status."""

@@ -1,0 +1,201 @@
+"""In the field: recorders against the emulators (byte for byte), the IMU command service, live status."""
+
+import json
+import socket
+import threading
+import time
+import urllib.request
+
+import numpy as np
+import pytest
+import serial
+
+from aeromap.field import status as live
+from aeromap.field.emulators import ImuEmulator, LidarEmulator, SerialEmulator, novatel_chunks
+from aeromap.field.imu_service import ImuCommandError, MipSession, configure
+from aeromap.field.recorder import Recorder
+from aeromap.formats import mip, pcap
+from aeromap.rig import Rig, dump_flight_toml, load_flight_toml
+
+
+def _free_ports(n):
+    socks = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(n)]
+    for s in socks:
+        s.bind(("127.0.0.1", 0))
+    ports = [s.getsockname()[1] for s in socks]
+    for s in socks:
+        s.close()
+    return ports
+
+
+@pytest.fixture
+def rig_file(tmp_path):
+    rig = Rig()
+    rig.lidar.data_port, rig.lidar.position_port = _free_ports(2)
+    rig.imu.port = str(tmp_path / "imu-link")
+    rig.gnss.port = str(tmp_path / "gnss-link")
+    path = tmp_path / "rig.toml"
+    path.write_text(dump_flight_toml(rig, {}))
+    return path
+
+
+def _wait(cond, timeout=10.0):
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if cond():
+            return True
+        time.sleep(0.02)
+    return False
+
+
+def test_lidar_recorded_byte_for_byte(data_dir, rig_file, tmp_path):
+    rig, _ = load_flight_toml(rig_file)
+    rec = Recorder(rig_file, tmp_path / "flights", serial=False, host="127.0.0.1", echo=lambda m: None)
+    rec.start()
+    time.sleep(0.2)
+    em = LidarEmulator(data_dir / "vlp16/rlu_vlp16_100pkts_with_pos.pcap", data_port=rig.lidar.data_port,
+                       position_port=rig.lidar.position_port, loop=3, speed=20.0)
+    sent = em.run()
+    assert _wait(lambda: rec.status()["sensors"]["lidar"]["packets_total"] == sent, 5)
+    status = rec.status()
+    rec.stop()
+    buf = np.fromfile(rec.folder / "raw/lidar.pcap", np.uint8)
+    packets, _ = pcap.read_all(buf)
+    got = {port: [bytes(buf[o:o + n]) for o, n, p in zip(packets.payload_offset, packets.payload_len,
+                                                          packets.dst_port) if p == port]
+           for port in (rig.lidar.data_port, rig.lidar.position_port)}
+    for port in got:
+        want = [p for p, d in zip(em.payloads * 3, np.tile(em.dst, 3)) if d == port]
+        assert got[port] == want
+    assert np.all(np.diff(packets.ts_ns) >= -5_000_000)  # host capture times, arrival order
+    assert (rec.folder / "flight.toml").read_text() == rig_file.read_text()
+    assert "recording into" in (rec.folder / "session.log").read_text()
+    assert status["sensors"]["lidar"]["position_packets"] > 0 and status["sensors"]["lidar"]["pps"] is not None
+
+
+def _record_imu(data_dir, rig_file, tmp_path, cycles, speed):
+    data = (data_dir / "mip/mip_sdk_test_mip_data.bin").read_bytes()
+    em = ImuEmulator(tmp_path / "imu-link", data * 3, speed=speed)
+    rec = Recorder(rig_file, tmp_path / "flights", serial=True, host="127.0.0.1", echo=lambda m: None)
+    rec.start()
+    assert _wait(lambda: rec.counters["imu"]["connected"])
+    streamer = threading.Thread(target=em.stream)
+    streamer.start()
+    for _ in range(cycles):
+        time.sleep(0.15)
+        assert _wait(lambda: rec.counters["imu"]["connected"])
+        em.vanish(0.2)
+    streamer.join(30)
+    assert _wait(lambda: rec.counters["imu"]["connected"])
+    _wait(lambda: rec.counters["imu"]["bytes"] >= len(em.sent), 2)
+    rec.stop()
+    em.close()
+    return rec, em
+
+
+def test_serial_recorded_byte_for_byte(data_dir, rig_file, tmp_path):
+    rec, em = _record_imu(data_dir, rig_file, tmp_path, cycles=0, speed=500.0)
+    recorded = (rec.folder / "raw/imu.mip").read_bytes()
+    assert len(recorded) == len(em.sent) > 0 and recorded == bytes(em.sent)
+    index = np.loadtxt(rec.folder / "raw/imu.mip.index", delimiter=",", skiprows=1, dtype=np.int64, ndmin=2)
+    assert index[:, 2].sum() == len(recorded) and np.all(np.diff(index[:, 1]) > 0)
+    assert mip.parse(recorded).skipped.garbage_bytes == mip.parse(bytes(em.sent)).skipped.garbage_bytes
+
+
+def test_serial_recorder_survives_unplugging(data_dir, rig_file, tmp_path):
+    """Each unplug loses what was in flight (the kernel's pty buffer), nothing else; every gap is logged."""
+    cycles = 4
+    rec, em = _record_imu(data_dir, rig_file, tmp_path, cycles=cycles, speed=150.0)
+    recorded = (rec.folder / "raw/imu.mip").read_bytes()
+    log = (rec.folder / "session.log").read_text()
+    assert log.count("disappeared at") == cycles and log.count("is back after") == cycles
+    assert len(rec.counters["imu"]["gaps"]) == cycles
+    sent = bytes(em.sent)
+    index = np.loadtxt(rec.folder / "raw/imu.mip.index", delimiter=",", skiprows=1, dtype=np.int64, ndmin=2)
+    pos = 0
+    for _, offset, n in index:  # every chunk read is a piece of what was sent, in order
+        found = sent.find(recorded[offset:offset + n], pos)
+        assert found >= 0
+        pos = found + n
+    assert len(sent) - len(recorded) <= cycles * 65536
+    assert recorded[-1000:] == sent[-1000:]  # recording went on to the end
+
+
+def test_gnss_emulator_paces_a_novatel_log(tmp_path):
+    from aeromap.formats import novatel
+    from aeromap.pipeline.simulate import SimulationSpec, run
+
+    run(SimulationSpec(duration_s=3.0, with_lidar=False), tmp_path / "sim")
+    data = (tmp_path / "sim/raw/gnss.novatel").read_bytes()
+    chunks, times = novatel_chunks(data, 20.0)
+    assert sum(n for _, n in chunks) == len(data) and np.all(np.diff(times) >= 0) and times[-1] > 2.5
+    em = SerialEmulator(tmp_path / "gnss-link", data, times, chunks, speed=10.0)
+    reader = serial.Serial(str(tmp_path / "gnss-link"), 115200, timeout=0.05)
+    got = bytearray()
+    t = threading.Thread(target=em.stream)
+    started = time.perf_counter()
+    t.start()
+    while t.is_alive() or len(got) < len(data):
+        chunk = reader.read(65536)
+        if not chunk and not t.is_alive():
+            break
+        got += chunk
+    elapsed = time.perf_counter() - started
+    em.close()
+    assert bytes(got) == data and elapsed >= 0.8 * times[-1] / 10.0
+    assert len(novatel.parse(bytes(got)).logs["bestpos"]["t_gps"]) == 61  # 0 .. 3 s at 20 Hz
+
+
+def _configure_against(tmp_path, **faults):
+    em = ImuEmulator(tmp_path / "imu-cmd", b"", **faults)
+    server = threading.Thread(target=em.serve, args=(20.0,), daemon=True)
+    server.start()
+    link = serial.Serial(str(tmp_path / "imu-cmd"), 921600, timeout=0.01)
+    try:
+        return configure(MipSession(link, timeout_s=0.1, retries=8), Rig(), log=lambda m: None), em
+    finally:
+        em.stop.set()
+        link.close()
+        server.join(2)
+        em.close()
+
+
+def test_imu_configuration_survives_lost_replies(tmp_path):
+    result, em = _configure_against(tmp_path, drop_replies=0.3, seed=3)
+    assert result["resends"] > 0 and result["device"]["model_name"] == "3DM-GX4-45"
+    assert result["rates_hz"] == {"imu": 250.0, "filter": 250.0}
+    names = [(d, c) for d, c in em.commands_seen]
+    assert (mip.SET_FILTER, 0x19) in names and names[-1] == (mip.SET_BASE, 0x06)  # auto-init ... resume last
+
+
+def test_imu_configuration_stops_at_the_nacked_step(tmp_path):
+    with pytest.raises(ImuCommandError) as e:
+        _configure_against(tmp_path, nack=["set sensor-to-vehicle rotation"], nack_code=0x03)
+    assert e.value.step == "set sensor-to-vehicle rotation" and "INVALID_PARAMETER" in str(e.value)
+
+
+def test_imu_configuration_gives_up_on_silence(tmp_path):
+    with pytest.raises(ImuCommandError) as e:
+        _configure_against(tmp_path, drop_replies=1.0)
+    assert e.value.step == "set idle" and "no ACK" in e.value.reason
+
+
+def test_status_over_http(rig_file, tmp_path):
+    rec = Recorder(rig_file, tmp_path / "flights", serial=False, host="127.0.0.1", echo=lambda m: None)
+    server = live.serve(rec.status, _free_tcp_port())
+    try:
+        port = server.server_address[1]
+        s = json.loads(urllib.request.urlopen(f"http://127.0.0.1:{port}/status", timeout=5).read())
+        assert {"recording_s", "disk_free_bytes", "sensors"} <= set(s) and "lidar" in s["sensors"]
+        assert live.render(s).row_count == 3
+    finally:
+        server.shutdown()
+        rec.stop()
+
+
+def _free_tcp_port():
+    s = socket.socket()
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()
+    return port
