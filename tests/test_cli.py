@@ -114,10 +114,18 @@ def test_decode_capture_without_lidar_packets(data_dir, tmp_path):
 
 
 def test_demo_runs_end_to_end(tmp_path):
-    result = runner.invoke(app, ["demo", "--out", str(tmp_path / "demo"), "--duration", "3"])
+    result = runner.invoke(app, ["demo", "--out", str(tmp_path / "demo"), "--duration", "8"])
     assert result.exit_code == 0, result.output
-    assert (tmp_path / "demo/flight/raw/lidar.pcap").exists() and (tmp_path / "demo/lidar.parquet").exists()
-    assert "georeferenced" in result.stdout and "ground" in result.stdout
+    demo = tmp_path / "demo"
+    assert (demo / "flight/raw/lidar.pcap").exists()
+    for name in ("kf12", "kf18", "ins"):
+        assert (demo / f"flight/products/trajectory_{name}.parquet").exists()
+        assert (demo / f"plots/{name}_position_error.png").exists()
+    for name in ("raw", "kf12", "kf18", "ins", "truth"):
+        assert (demo / f"cloud_{name}.las").exists()
+    assert (demo / "plots/clouds_topdown.png").exists()
+    text = " ".join(result.stdout.split())
+    assert "trajectory against the truth" in text and "map accuracy" in text
 
 
 def test_decoded_pcap_round_trips_packets(tmp_path):

@@ -87,14 +87,17 @@ def _record_imu(data_dir, rig_file, tmp_path, cycles, speed):
         em.vanish(0.2)
     streamer.join(30)
     assert _wait(lambda: rec.counters["imu"]["connected"])
+    time.sleep(0.1)
+    marker = mip.build_packet(mip.SET_IMU, [(0x04, bytes(12))])
+    assert em.write(marker)  # after the last reconnect, the recorder is still recording
     _wait(lambda: rec.counters["imu"]["bytes"] >= len(em.sent), 2)
     rec.stop()
     em.close()
-    return rec, em
+    return rec, em, marker
 
 
 def test_serial_recorded_byte_for_byte(data_dir, rig_file, tmp_path):
-    rec, em = _record_imu(data_dir, rig_file, tmp_path, cycles=0, speed=500.0)
+    rec, em, _ = _record_imu(data_dir, rig_file, tmp_path, cycles=0, speed=500.0)
     recorded = (rec.folder / "raw/imu.mip").read_bytes()
     assert len(recorded) == len(em.sent) > 0 and recorded == bytes(em.sent)
     index = np.loadtxt(rec.folder / "raw/imu.mip.index", delimiter=",", skiprows=1, dtype=np.int64, ndmin=2)
@@ -105,7 +108,7 @@ def test_serial_recorded_byte_for_byte(data_dir, rig_file, tmp_path):
 def test_serial_recorder_survives_unplugging(data_dir, rig_file, tmp_path):
     """Each unplug loses what was in flight (the kernel's pty buffer), nothing else; every gap is logged."""
     cycles = 4
-    rec, em = _record_imu(data_dir, rig_file, tmp_path, cycles=cycles, speed=150.0)
+    rec, em, marker = _record_imu(data_dir, rig_file, tmp_path, cycles=cycles, speed=150.0)
     recorded = (rec.folder / "raw/imu.mip").read_bytes()
     log = (rec.folder / "session.log").read_text()
     assert log.count("disappeared at") == cycles and log.count("is back after") == cycles
@@ -118,7 +121,7 @@ def test_serial_recorder_survives_unplugging(data_dir, rig_file, tmp_path):
         assert found >= 0
         pos = found + n
     assert len(sent) - len(recorded) <= cycles * 65536
-    assert recorded[-1000:] == sent[-1000:]  # recording went on to the end
+    assert recorded.endswith(marker)
 
 
 def test_gnss_emulator_paces_a_novatel_log(tmp_path):
@@ -199,3 +202,40 @@ def _free_tcp_port():
     port = s.getsockname()[1]
     s.close()
     return port
+
+
+def test_loopback_soak_loses_nothing(tmp_path):
+    """The short version of bench/soak.py: dual-return lidar, 250 Hz IMU and 20 Hz GNSS at once."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    from bench.soak import soak
+
+    r = soak(3.0, tmp_path, echo=lambda m: None)
+    assert r["sent"]["lidar"] == r["recorded"]["lidar"] > 3000
+    assert r["lidar_packets_per_s"] > 1400
+    assert r["identical"] == {"imu": True, "gnss": True} and r["sent"]["imu"] > 0 and r["sent"]["gnss"] > 0
+
+
+def test_record_and_emulate_through_the_cli(data_dir, rig_file, tmp_path):
+    import subprocess
+    import sys
+
+    rig, _ = load_flight_toml(rig_file)
+    exe = [sys.executable, "-m", "aeromap.cli.main"]
+    recorder = subprocess.Popen(exe + ["record", "--rig", str(rig_file), "--out", str(tmp_path / "flights"),
+                                       "--no-serial", "--duration", "4", "--quiet"],
+                                stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    time.sleep(1.5)
+    sender = subprocess.run(exe + ["emulate", "lidar", "--pcap", str(data_dir / "vlp16/rlu_vlp16_100pkts_with_pos.pcap"),
+                                   "--data-port", str(rig.lidar.data_port), "--position-port",
+                                   str(rig.lidar.position_port), "--speed", "10"],
+                            capture_output=True, text=True, timeout=60)
+    out, _ = recorder.communicate(timeout=60)
+    assert recorder.returncode == 0 and sender.returncode == 0, out + sender.stdout + sender.stderr
+    sent = int(sender.stdout.split()[1])
+    folder = next((tmp_path / "flights").iterdir())
+    packets, _ = pcap.read_all(np.fromfile(folder / "raw/lidar.pcap", np.uint8))
+    assert len(packets) == sent > 0
+    assert "recording finished" in (folder / "session.log").read_text()

@@ -215,6 +215,9 @@ class CloudWriter:
                 self._writer.close()
 
 
+_WRITTEN = ("t_gps", "x", "y", "z", "intensity", "return_type", "elevation", "ring", "laser_id")
+
+
 def _return_columns(sel: dict) -> dict:
     rt = sel["return_type"]
     return {"intensity": sel["intensity"], "return_number": np.where(rt == vlp16.RETURN_LAST, 2, 1),
@@ -294,7 +297,7 @@ def build_cloud(source, out, *, trajectory: str = "ins", crs: str | None = None,
                 n_outside += int((valid & ~inside).sum())
                 n_filtered += int((valid & inside & ~wanted).sum())
                 keep = valid & inside & wanted
-                sel = {k: v[keep] for k, v in cols.items()}
+                sel = {k: cols[k][keep] for k in _WRITTEN}
                 now = time.perf_counter()
                 timing["decode"] += now - clock
                 pts = georeference(sel["t_gps"], np.stack([sel["x"], sel["y"], sel["z"]], 1), traj.t_gps,
