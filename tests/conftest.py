@@ -1,8 +1,10 @@
+import sys
 from pathlib import Path
 
 import pytest
 
 DATA = Path(__file__).parent / "data"
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # bench/ helpers used by short soak tests
 
 
 @pytest.fixture

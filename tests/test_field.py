@@ -19,13 +19,9 @@ from aeromap.rig import Rig, dump_flight_toml, load_flight_toml
 
 
 def _free_ports(n):
-    socks = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(n)]
-    for s in socks:
-        s.bind(("127.0.0.1", 0))
-    ports = [s.getsockname()[1] for s in socks]
-    for s in socks:
-        s.close()
-    return ports
+    from bench.soak import _free_udp_ports
+
+    return _free_udp_ports(n)
 
 
 @pytest.fixture
@@ -206,10 +202,6 @@ def _free_tcp_port():
 
 def test_loopback_soak_loses_nothing(tmp_path):
     """The short version of bench/soak.py: dual-return lidar, 250 Hz IMU and 20 Hz GNSS at once."""
-    import sys
-    from pathlib import Path
-
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
     from bench.soak import soak
 
     r = soak(3.0, tmp_path, echo=lambda m: None)

@@ -37,34 +37,25 @@ def truth_figures(traj: dict, truth: dict, raw: dict | None, out_dir, label: str
     paths = []
     tru = {k: np.interp(t, truth["t_gps"], np.unwrap(truth[k]) if k in ("roll", "pitch", "yaw") else truth[k])
            for k in ("n", "e", "d", "roll", "pitch", "yaw")}
-    fig, axes = plt.subplots(3, 1, sharex=True, figsize=(10, 7))
-    for ax, k in zip(axes, ("n", "e", "d")):
-        e = traj[k][inside] - tru[k]
-        s = 3 * traj[f"sd_{k}"][inside]
-        if raw is not None and "gnss_t" in raw:
-            ax.plot(raw["gnss_t"] - t0, raw[f"gnss_{k}"], ".", ms=2, color="0.6", label="raw GNSS")
-        ax.fill_between(t - t0, -s, s, color="C0", alpha=0.2, label="±3σ")
-        ax.plot(t - t0, e, color="C0", lw=0.8, label=label)
-        ax.set_ylabel(f"{k.upper()} error (m)")
-    axes[0].legend(loc="upper right", fontsize=8)
-    axes[-1].set_xlabel("time since start (s)")
-    fig.suptitle(f"position error against truth: {label}")
-    fig.tight_layout()
-    paths.append(_save(fig, out_dir / f"{label}_position_error.png"))
-    fig, axes = plt.subplots(3, 1, sharex=True, figsize=(10, 7))
-    for ax, k in zip(axes, ("roll", "pitch", "yaw")):
-        e = np.degrees(frames.wrap_angle(traj[k][inside] - tru[k]))
-        s = 3 * np.degrees(traj[f"sd_{k}"][inside])
-        if raw is not None and "imu_t" in raw:
-            ax.plot(raw["imu_t"] - t0, raw[f"imu_{k}"], ",", color="0.6", label="raw IMU attitude")
-        ax.fill_between(t - t0, -s, s, color="C1", alpha=0.2, label="±3σ")
-        ax.plot(t - t0, e, color="C1", lw=0.8, label=label)
-        ax.set_ylabel(f"{k} error (deg)")
-    axes[0].legend(loc="upper right", fontsize=8)
-    axes[-1].set_xlabel("time since start (s)")
-    fig.suptitle(f"attitude error against truth: {label}")
-    fig.tight_layout()
-    paths.append(_save(fig, out_dir / f"{label}_attitude_error.png"))
+    position = {k: (traj[k][inside] - tru[k], 3 * traj[f"sd_{k}"][inside]) for k in ("n", "e", "d")}
+    attitude = {k: (np.degrees(frames.wrap_angle(traj[k][inside] - tru[k])), 3 * np.degrees(traj[f"sd_{k}"][inside]))
+                for k in ("roll", "pitch", "yaw")}
+    for kind, errors, unit, colour, raw_key, raw_label in (
+            ("position", position, "m", "C0", "gnss", "raw GNSS"), ("attitude", attitude, "deg", "C1", "imu",
+                                                                     "raw IMU attitude")):
+        fig, axes = plt.subplots(3, 1, sharex=True, figsize=(10, 7))
+        for ax, (k, (e, s)) in zip(axes, errors.items()):
+            if raw is not None and f"{raw_key}_t" in raw:
+                ax.plot(raw[f"{raw_key}_t"] - t0, raw[f"{raw_key}_{k}"], "." if raw_key == "gnss" else ",", ms=2,
+                        color="0.6", label=raw_label)
+            ax.fill_between(t - t0, -s, s, color=colour, alpha=0.2, label="±3σ")
+            ax.plot(t - t0, e, color=colour, lw=0.8, label=label)
+            ax.set_ylabel(f"{k if kind == 'attitude' else k.upper()} error ({unit})")
+        axes[0].legend(loc="upper right", fontsize=8)
+        axes[-1].set_xlabel("time since start (s)")
+        fig.suptitle(f"{kind} error against truth: {label}")
+        fig.tight_layout()
+        paths.append(_save(fig, out_dir / f"{label}_{kind}_error.png"))
     # thesis 6.9-6.12: filtered / measured / true over a 10-s window
     w = (t - t0 >= 0.5 * (t[-1] - t0) - 5) & (t - t0 <= 0.5 * (t[-1] - t0) + 5)
     fig, axes = plt.subplots(2, 1, figsize=(10, 6))
