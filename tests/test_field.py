@@ -231,3 +231,53 @@ def test_record_and_emulate_through_the_cli(data_dir, rig_file, tmp_path):
     packets, _ = pcap.read_all(np.fromfile(folder / "raw/lidar.pcap", np.uint8))
     assert len(packets) == sent > 0
     assert "recording finished" in (folder / "session.log").read_text()
+
+
+def test_bridge_buffers_while_the_client_is_away():
+    from aeromap.field.bridge import TcpBridge
+
+    bridge = TcpBridge(0, buffer_packets=500, log=lambda m: None)
+    try:
+        packets = [mip.build_packet(mip.SET_EF, [(0x05, np.array([i, 0, 0], ">f4").tobytes())]) for i in range(1100)]
+        for p in packets[:400]:  # no client yet: kept
+            bridge.push(p)
+        client = socket.create_connection(("127.0.0.1", bridge.port), timeout=5)
+        got = b""
+        while len(got) < sum(map(len, packets[:400])):
+            got += client.recv(65536)
+        assert got == b"".join(packets[:400]) and bridge.status()["dropped"] == 0
+        client.close()
+        time.sleep(0.3)
+        for p in packets[400:]:  # 700 while away, the buffer holds 500: the oldest 200 go, counted
+            bridge.push(p)
+        client = socket.create_connection(("127.0.0.1", bridge.port), timeout=5)
+        got = b""
+        end = time.monotonic() + 5
+        while time.monotonic() < end and not got.endswith(packets[-1]):
+            got += client.recv(65536)
+        client.close()
+        s = bridge.status()
+        assert got == b"".join(packets[-500:]) and s["dropped"] == 200 and s["clients"] == 2
+        assert s["sent"] == 900
+    finally:
+        bridge.close()
+
+
+def test_ctrl_c_closes_the_recording(rig_file, tmp_path):
+    import signal
+    import subprocess
+    import sys
+
+    proc = subprocess.Popen([sys.executable, "-m", "aeromap.cli.main", "record", "--rig", str(rig_file), "--out",
+                             str(tmp_path / "flights"), "--no-serial", "--quiet"], stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True)
+    flights = tmp_path / "flights"
+    assert _wait(lambda: flights.exists() and any("listening" in (f / "session.log").read_text()
+                                                  for f in flights.iterdir() if (f / "session.log").exists()), 60)
+    time.sleep(0.5)
+    proc.send_signal(signal.SIGINT)
+    out, _ = proc.communicate(timeout=30)
+    assert proc.returncode == 0, out
+    folder = next((tmp_path / "flights").iterdir())
+    assert "interrupted (Ctrl-C)" in (folder / "session.log").read_text()
+    assert (folder / "raw/lidar.pcap").read_bytes()[:4] == bytes.fromhex("4d3cb2a1")  # a valid, closed capture

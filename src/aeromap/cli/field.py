@@ -23,14 +23,21 @@ def record_cmd(rig: Path = typer.Option(..., "--rig", help="Rig / flight TOML (p
                duration: float = typer.Option(None, help="Stop after this many seconds (default: Ctrl-C)."),
                status_port: int = typer.Option(None, help="Serve the live status as JSON on "
                                                           "http://127.0.0.1:PORT/status."),
-               quiet: bool = typer.Option(False, "--quiet", help="No live table (messages still logged).")):
+               quiet: bool = typer.Option(False, "--quiet", help="No live table (messages still logged)."),
+               bridge_port: int = typer.Option(None, help="Forward the IMU's attitude/position packets to a TCP "
+                                                          "client on this port (buffered while it is away)."),
+               bridge_buffer: int = typer.Option(10_000, help="Packets kept for an absent bridge client.")):
     """Record every sensor's raw bytes into a new flight folder until Ctrl-C (or --duration)."""
     from aeromap.field import status as live
     from aeromap.field.recorder import Recorder
 
+    from aeromap.field.bridge import TcpBridge
+
     con = Console()
+    echo = lambda m: con.print(m, highlight=False)  # noqa: E731
     with reported_errors():
-        rec = Recorder(rig, out, serial=not no_serial, echo=lambda m: con.print(m, highlight=False))
+        bridge = TcpBridge(bridge_port, host="0.0.0.0", buffer_packets=bridge_buffer, log=echo) if bridge_port else None
+        rec = Recorder(rig, out, serial=not no_serial, echo=echo, bridge=bridge)
     stop = threading.Event()
     previous = signal.signal(signal.SIGINT, lambda *_: stop.set())
     server = live.serve(rec.status, status_port) if status_port else None
@@ -48,6 +55,8 @@ def record_cmd(rig: Path = typer.Option(..., "--rig", help="Rig / flight TOML (p
         rec.stop("interrupted (Ctrl-C)" if stop.is_set() else rec.stopped_because or "finished")
         if server:
             server.shutdown()
+        if bridge:
+            bridge.close()
     con.print(f"flight folder: {rec.folder}", highlight=False)
     if rec.stopped_because == "disk full":
         raise typer.Exit(3)

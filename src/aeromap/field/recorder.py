@@ -10,6 +10,8 @@
   and ``session.log`` (every message printed). Files are flushed and fsynced every second
   (a power cut loses at most about a second); a full disk stops the recording cleanly with a
   message; :meth:`Recorder.stop` (Ctrl-C) closes every file.
+- With a :class:`~aeromap.field.bridge.TcpBridge`, the IMU's estimation-filter packets
+  (attitude, position) are forwarded to a remote client as they arrive.
 - :meth:`Recorder.status` is the live status: per sensor packets/bytes in the last second,
   totals, errors, lidar PPS and GPRMC validity, GNSS solution type, IMU filter state, disk
   space left, recording time.
@@ -34,7 +36,7 @@ from aeromap.rig import load_flight_toml
 
 class Recorder:
     def __init__(self, rig_path, flights_dir, *, serial: bool = True, host: str = "0.0.0.0",
-                 echo=print, now=None):
+                 echo=print, now=None, bridge=None):
         self.rig_path = Path(rig_path)
         self.rig, _ = load_flight_toml(self.rig_path)
         start = now or dt.datetime.now(dt.timezone.utc)
@@ -45,7 +47,8 @@ class Recorder:
             suffix += 1
         (self.folder / "raw").mkdir(parents=True)
         shutil.copyfile(self.rig_path, self.folder / "flight.toml")
-        self.serial, self.host, self.echo = serial, host, echo
+        self.serial, self.host, self.echo, self.bridge = serial, host, echo, bridge
+        self._bridge_buf = b""
         self.stop_event = threading.Event()
         self.started = time.time()
         self.stopped_because = None
@@ -218,10 +221,24 @@ class Recorder:
                         c["packets"] += 1
                         c["recent"].append((time.monotonic(), len(data)))
                         c["tail"] = (c["tail"] + data)[-4096:]
+                    if name == "imu" and self.bridge is not None:
+                        self._feed_bridge(data)
             try:
                 ser.close()
             except Exception:  # noqa: BLE001 (closing a vanished port may fail in many ways)
                 pass
+
+    def _feed_bridge(self, data: bytes) -> None:
+        """Complete estimation-filter packets (attitude, position) of the IMU stream -> the bridge."""
+        buf = self._bridge_buf + data
+        parsed = mip.parse(buf)
+        end = 0
+        for start, dset in zip(parsed.packet_offset, parsed.packet_set):
+            length = buf[start + 3] + 6
+            if dset == mip.SET_EF:
+                self.bridge.push(buf[start:start + length])
+            end = start + length
+        self._bridge_buf = buf[end:][-1024:]
 
     # ------------------------------------------------------------------ control
 
@@ -271,6 +288,8 @@ class Recorder:
                              gaps=len(c["gaps"]))
                     s.update(_imu_state(c["tail"]) if name == "imu" else _gnss_state(c["tail"]))
                 out["sensors"][name] = s
+        if self.bridge is not None:
+            out["bridge"] = self.bridge.status()
         return out
 
 
