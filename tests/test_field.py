@@ -69,9 +69,9 @@ def test_lidar_recorded_byte_for_byte(data_dir, rig_file, tmp_path):
     assert status["sensors"]["lidar"]["position_packets"] > 0 and status["sensors"]["lidar"]["pps"] is not None
 
 
-def _record_imu(data_dir, rig_file, tmp_path, cycles, speed):
+def _record_imu(data_dir, rig_file, tmp_path, cycles, speed, copies=3):
     data = (data_dir / "mip/mip_sdk_test_mip_data.bin").read_bytes()
-    em = ImuEmulator(tmp_path / "imu-link", data * 3, speed=speed)
+    em = ImuEmulator(tmp_path / "imu-link", data * copies, speed=speed)
     rec = Recorder(rig_file, tmp_path / "flights", serial=True, host="127.0.0.1", echo=lambda m: None)
     rec.start()
     assert _wait(lambda: rec.counters["imu"]["connected"])
@@ -103,8 +103,8 @@ def test_serial_recorded_byte_for_byte(data_dir, rig_file, tmp_path):
 
 def test_serial_recorder_survives_unplugging(data_dir, rig_file, tmp_path):
     """Each unplug loses what was in flight (the kernel's pty buffer), nothing else; every gap is logged."""
-    cycles = 4
-    rec, em, marker = _record_imu(data_dir, rig_file, tmp_path, cycles=cycles, speed=150.0)
+    cycles = 10
+    rec, em, marker = _record_imu(data_dir, rig_file, tmp_path, cycles=cycles, speed=150.0, copies=8)
     recorded = (rec.folder / "raw/imu.mip").read_bytes()
     log = (rec.folder / "session.log").read_text()
     assert log.count("disappeared at") == cycles and log.count("is back after") == cycles
@@ -281,3 +281,41 @@ def test_ctrl_c_closes_the_recording(rig_file, tmp_path):
     folder = next((tmp_path / "flights").iterdir())
     assert "interrupted (Ctrl-C)" in (folder / "session.log").read_text()
     assert (folder / "raw/lidar.pcap").read_bytes()[:4] == bytes.fromhex("4d3cb2a1")  # a valid, closed capture
+
+
+def test_full_disk_stops_the_recording_cleanly(data_dir, rig_file, tmp_path, monkeypatch):
+    import errno
+
+    class FullDisk:
+        """A file on a disk that fills up after the capture header."""
+
+        def __init__(self, f):
+            self._f = f
+
+        def write(self, data):
+            if self._f.tell() > 0:
+                raise OSError(errno.ENOSPC, "No space left on device")
+            return self._f.write(data)
+
+        def __getattr__(self, name):
+            return getattr(self._f, name)
+
+    rig, _ = load_flight_toml(rig_file)
+    rec = Recorder(rig_file, tmp_path / "flights", serial=False, host="127.0.0.1", echo=lambda m: None)
+    real_open = rec._open
+
+    def open_on_full_disk(rel):
+        f = FullDisk(real_open(rel))
+        rec._files[rel] = f
+        return f
+
+    monkeypatch.setattr(rec, "_open", open_on_full_disk)
+    rec.start()
+    time.sleep(0.2)
+    LidarEmulator(data_dir / "vlp16/rlu_vlp16_100pkts_with_pos.pcap", data_port=rig.lidar.data_port,
+                  position_port=rig.lidar.position_port, speed=20.0).run()
+    assert _wait(rec.stop_event.is_set, 5)
+    rec.stop()
+    assert rec.stopped_because == "disk full"
+    log = (rec.folder / "session.log").read_text()
+    assert "disk full while writing" in log and "recording disk full" in log
