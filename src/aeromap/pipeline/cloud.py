@@ -138,7 +138,7 @@ class NedToCrs:
         if len(pts) < 500:
             self.exact_chunks += 1
             return self.exact(pts)
-        lo, hi = pts.min(0), pts.max(0)
+        lo, hi = bounds(pts)
         centre, half = 0.5 * (lo + hi), np.maximum(0.5 * (hi - lo), 1.0)
         g = np.linspace(-1, 1, 6)
         grid = np.stack(np.meshgrid(g, g, np.linspace(-1, 1, 4), indexing="ij"), -1).reshape(-1, 3)
@@ -154,6 +154,21 @@ class NedToCrs:
         out = np.empty_like(pts)
         evaluate_cubic(np.ascontiguousarray(pts, np.float64), centre, half, np.ascontiguousarray(coef), out)
         return out
+
+
+@nb.njit(cache=True)
+def bounds(pts):
+    """(min, max) per column of an (n, 3) array in one pass."""
+    lo = pts[0].copy()
+    hi = pts[0].copy()
+    for i in range(1, len(pts)):
+        for c in range(3):
+            v = pts[i, c]
+            if v < lo[c]:
+                lo[c] = v
+            elif v > hi[c]:
+                hi[c] = v
+    return lo, hi
 
 
 @nb.njit(cache=True, parallel=True)
@@ -199,7 +214,8 @@ class CloudWriter:
         if self._pending is not None:
             self._pending.result()
         self._pending = self._pool.submit(self._build_and_write, xyz, columns)
-        self.lo, self.hi = np.minimum(self.lo, xyz.min(0)), np.maximum(self.hi, xyz.max(0))
+        lo, hi = bounds(np.ascontiguousarray(xyz))
+        self.lo, self.hi = np.minimum(self.lo, lo), np.maximum(self.hi, hi)
         self.points += len(xyz)
 
     def _build_and_write(self, xyz, columns) -> None:
@@ -265,6 +281,8 @@ def build_cloud(source, out, *, trajectory: str = "ins", crs: str | None = None,
     origin = flight_origin(flight, meta)
     traj = load_trajectory(flight, trajectory, origin)
     lines = flight_lines(traj.t_gps, traj.pos_ned)
+    change = np.flatnonzero(np.diff(lines.astype(np.int32))) + 1  # line ids by the few times they change
+    change_t, line_after = traj.t_gps[change - 1], np.concatenate([lines[:1], lines[change]])
     lat0_deg, lon0_deg = np.degrees(origin[0]), np.degrees(origin[1])
     if crs in (None, "utm"):
         crs_obj = CRS.from_epsg(utm_epsg(lat0_deg, lon0_deg))
@@ -307,7 +325,7 @@ def build_cloud(source, out, *, trajectory: str = "ins", crs: str | None = None,
                 xyz = to_crs(pts) if to_crs is not None else pts
                 now = time.perf_counter()
                 timing["project"] += now - clock
-                line = lines[np.clip(np.searchsorted(traj.t_gps, sel["t_gps"]), 0, len(lines) - 1)]
+                line = line_after[np.searchsorted(change_t, sel["t_gps"], side="left")]
                 writer.write(xyz, gps_time=sel["t_gps"] - las.ADJUSTED_GPS_OFFSET, point_source_id=line,
                              **_return_columns(sel))
                 clock = time.perf_counter()
