@@ -13,7 +13,6 @@ resident memory of aeromap's streaming decode of a larger capture.
 from __future__ import annotations
 
 import argparse
-import resource
 import subprocess
 import sys
 import tempfile

@@ -262,7 +262,7 @@ def run_gnss_imu(checkout: Path, flight: Path, tmp: Path, vel_match: bool) -> tu
     return _score(path, flight), wall
 
 
-def filterpy_comparison(tmp: Path, duration: float = 30.0) -> None:
+def filterpy_comparison(tmp: Path, duration: float = 120.0) -> None:
     from typer.testing import CliRunner
 
     from aeromap.cli.main import app
@@ -291,7 +291,7 @@ def filterpy_comparison(tmp: Path, duration: float = 30.0) -> None:
         t0 = time.perf_counter()
         kf, L = _filterpy_kf18(imu, gnss, meas, opt, origin, ours)
         t_fp = min(t_fp, time.perf_counter() - t0)
-    diff = np.abs(kf.x.ravel()[L["pos"]] - ours["state"][-1][L["pos"]]).max()
+    diff = np.abs(kf.x.ravel()[L["pos"]] - ours["state_last"][L["pos"]]).max()
     print(f"[kf18] {len(ours['t'])} prediction steps ({duration:g} s at {opt.predict_rate_hz:g} Hz), best of runs, "
           f"measurement mapping included in both: aeromap {t_ours * 1e3:.1f} ms, filterpy KalmanFilter "
           f"{t_fp * 1e3:.0f} ms: ratio {t_fp / t_ours:.0f}x; final position difference {diff:.2e} m")
@@ -329,7 +329,7 @@ def _filterpy_kf18(imu, gnss, meas, opt, origin, ours):
     H_g[:, L["pos"]] = np.eye(3)
     kf = KalmanFilter(dim_x=18, dim_z=9)
     kf.F, kf.Q = F, Q
-    x0 = ours["state"][0].copy()
+    x0 = ours["state_first"].copy()
     kf.x = x0.reshape(18, 1)
     kf.P = np.eye(18)
     i = int(np.searchsorted(imu.t, grid[0]))

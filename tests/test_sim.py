@@ -11,7 +11,6 @@ from aeromap.cli.main import app
 from aeromap.cloud.georef import georeference
 from aeromap.formats import mip, novatel, pcap, rtklib_pos
 from aeromap.pipeline.lidar import LidarCapture, decode_capture
-from aeromap.pipeline.simulate import SimulationSpec, run
 from aeromap.pipeline.tables import read_table
 from aeromap.rig import GnssConfig, ImuConfig, Rig, load_flight_toml
 from aeromap.sim import flight, missions, sensors

@@ -23,7 +23,7 @@ import numba as nb
 import numpy as np
 
 from aeromap.errors import PcapError
-from aeromap.formats.binutil import as_u8, u16, u16be, u32, u32be
+from aeromap.formats.binutil import as_u8, u16be, u32, u32be
 from aeromap.formats.skips import SkipCounts
 
 MAGIC_US = 0xA1B2C3D4

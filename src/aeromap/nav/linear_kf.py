@@ -144,16 +144,16 @@ def _predict(x, P, Fc, Qc, intensity):
 
 
 @njit(cache=True)
-def _scalar_update(x, P, c, level, z, var, wrap, K, row):
-    """One measured state of chain ``c``: y = z − x[level], K = P[:, level] / S, P −= K P[level, :]."""
+def _scalar_update(x, P, c, level, z, var, wrap):
+    """One measured state of chain ``c``: y = z − x[level], K = P[:, level] / S, P −= K P[level, :].
+    Written out for 3- and 2-level chains (P symmetric: the column is the row)."""
     y = z - x[c, level]
     if wrap:
         y = _wrap(y)
-    S = P[c, level, level] + var
-    m = x.shape[1]
-    if m == 3:
+    inv = 1.0 / (P[c, level, level] + var)
+    if x.shape[1] == 3:
         r0, r1, r2 = P[c, level, 0], P[c, level, 1], P[c, level, 2]
-        k0, k1, k2 = r0 / S, r1 / S, r2 / S
+        k0, k1, k2 = r0 * inv, r1 * inv, r2 * inv
         x[c, 0] += k0 * y
         x[c, 1] += k1 * y
         x[c, 2] += k2 * y
@@ -161,20 +161,22 @@ def _scalar_update(x, P, c, level, z, var, wrap, K, row):
         P[c, 1, 1] -= k1 * r1
         P[c, 2, 2] -= k2 * r2
         v01, v02, v12 = P[c, 0, 1] - k0 * r1, P[c, 0, 2] - k0 * r2, P[c, 1, 2] - k1 * r2
-        P[c, 0, 1] = P[c, 1, 0] = v01
-        P[c, 0, 2] = P[c, 2, 0] = v02
-        P[c, 1, 2] = P[c, 2, 1] = v12
-        return y, S
-    for r in range(m):
-        row[r] = P[c, level, r]
-        K[r] = row[r] / S  # P is symmetric: column = row
-    for r in range(m):
-        x[c, r] += K[r] * y
-        for col in range(r, m):
-            v = P[c, r, col] - K[r] * row[col]
-            P[c, r, col] = v
-            P[c, col, r] = v
-    return y, S
+        P[c, 0, 1] = v01
+        P[c, 1, 0] = v01
+        P[c, 0, 2] = v02
+        P[c, 2, 0] = v02
+        P[c, 1, 2] = v12
+        P[c, 2, 1] = v12
+    else:
+        r0, r1 = P[c, level, 0], P[c, level, 1]
+        k0, k1 = r0 * inv, r1 * inv
+        x[c, 0] += k0 * y
+        x[c, 1] += k1 * y
+        P[c, 0, 0] -= k0 * r0
+        P[c, 1, 1] -= k1 * r1
+        v01 = P[c, 0, 1] - k0 * r1
+        P[c, 0, 1] = v01
+        P[c, 1, 0] = v01
 
 
 @njit(cache=True)
@@ -193,7 +195,7 @@ def _euler_dcm(r, p, y):
 
 
 @njit(cache=True)
-def imu_update(x, P, gyro, accel, rpy_meas, order, gyro_var, accel_var, euler_var, g, K, row):
+def imu_update(x, P, gyro, accel, rpy_meas, order, gyro_var, accel_var, euler_var, g):
     """Gyro (-> Euler rates), accelerometer (-> NED acceleration, kf18) and Euler angles."""
     have_att = np.isfinite(rpy_meas[0])
     top = order - 1  # the Euler-angle / position level
@@ -205,26 +207,26 @@ def imu_update(x, P, gyro, accel, rpy_meas, order, gyro_var, accel_var, euler_va
     tp = sp / cp
     wx, wy, wz = gyro[0], gyro[1], gyro[2]
     rate_level = order - 2
-    _scalar_update(x, P, 0, rate_level, wx + sr * tp * wy + cr * tp * wz, gyro_var * (1.0 + tp * tp), False, K, row)
-    _scalar_update(x, P, 1, rate_level, cr * wy - sr * wz, gyro_var, False, K, row)
-    _scalar_update(x, P, 2, rate_level, (sr * wy + cr * wz) / cp, gyro_var / (cp * cp), False, K, row)
+    _scalar_update(x, P, 0, rate_level, wx + sr * tp * wy + cr * tp * wz, gyro_var * (1.0 + tp * tp), False)
+    _scalar_update(x, P, 1, rate_level, cr * wy - sr * wz, gyro_var, False)
+    _scalar_update(x, P, 2, rate_level, (sr * wy + cr * wz) / cp, gyro_var / (cp * cp), False)
     if order == 3:
         sy, cy = np.sin(yw), np.cos(yw)
         fx, fy, fz = accel[0], accel[1], accel[2]
         an = cp * cy * fx + (sr * sp * cy - cr * sy) * fy + (cr * sp * cy + sr * sy) * fz
         ae = cp * sy * fx + (sr * sp * sy + cr * cy) * fy + (cr * sp * sy - sr * cy) * fz
         ad = -sp * fx + sr * cp * fy + cr * cp * fz + g
-        _scalar_update(x, P, 3, 0, an, accel_var, False, K, row)
-        _scalar_update(x, P, 4, 0, ae, accel_var, False, K, row)
-        _scalar_update(x, P, 5, 0, ad, accel_var, False, K, row)
+        _scalar_update(x, P, 3, 0, an, accel_var, False)
+        _scalar_update(x, P, 4, 0, ae, accel_var, False)
+        _scalar_update(x, P, 5, 0, ad, accel_var, False)
     if have_att:
         for a in range(3):
-            _scalar_update(x, P, a, top, rpy_meas[a], euler_var, a == 2, K, row)
+            _scalar_update(x, P, a, top, rpy_meas[a], euler_var, a == 2)
     x[2, top] = _wrap(x[2, top])
 
 
 @njit(cache=True)
-def gnss_update(x, P, ant_ned, var, lever, order, rpy_meas, t, quality, gate, reset_after, run, K, row):
+def gnss_update(x, P, ant_ned, var, lever, order, rpy_meas, t, quality, gate, reset_after, run):
     """Antenna position -> body origin (measured attitude, else the state's); gated on the 3-dof NIS."""
     top = order - 1
     att = rpy_meas if np.isfinite(rpy_meas[0]) else np.array([x[0, top], x[1, top], x[2, top]])
@@ -242,7 +244,7 @@ def gnss_update(x, P, ant_ned, var, lever, order, rpy_meas, t, quality, gate, re
             P[3 + a, top, top] = nu[a] ** 2 + var[a]
     if flag == ACCEPTED or flag == RESET:
         for a in range(3):
-            _scalar_update(x, P, 3 + a, top, z[a], var[a], False, K, row)
+            _scalar_update(x, P, 3 + a, top, z[a], var[a], False)
     return nu, nis, flag
 
 
@@ -261,7 +263,6 @@ def _run(t_grid, x, P, Fc, Qc, intensity, t_imu, gyro, accel, rpy, t_g, ant_g, v
             ep_flag[j] = OUTSIDE
         j += 1
     run = np.array([np.nan, -1.0, 0.0])
-    K, row = np.empty(order), np.empty(order)
     for k in range(len(t_grid)):
         if k > 0:
             _predict(x, P, Fc, Qc, intensity)
@@ -271,19 +272,22 @@ def _run(t_grid, x, P, Fc, Qc, intensity, t_imu, gyro, accel, rpy, t_g, ant_g, v
             last = i
             i += 1
         if last >= 0:
-            imu_update(x, P, gyro[last], accel[last], rpy[last], order, gyro_var, accel_var, euler_var, g, K, row)
+            imu_update(x, P, gyro[last], accel[last], rpy[last], order, gyro_var, accel_var, euler_var, g)
         while j < m and t_g[j] <= tk:
             if use_g[j]:
                 nu, nis, flag = gnss_update(x, P, ant_g[j], var_g[j], lever, order, rpy[max(i - 1, 0)], t_g[j],
-                                            qual_g[j], gate, reset_after, run, K, row)
+                                            qual_g[j], gate, reset_after, run)
                 ep_innov[j] = nu
                 ep_nis[j] = nis
                 ep_flag[j] = flag
             j += 1
-        for c in range(6):
-            for level in range(order):
-                out_x[k, c, level] = x[c, level]
-                out_var[k, c, level] = P[c, level, level]
+        top = order - 1
+        for a in range(3):  # the outputs: position, velocity, Euler angles and their variances
+            out_x[k, a] = x[3 + a, top]
+            out_x[k, 3 + a] = x[3 + a, top - 1]
+            out_x[k, 6 + a] = x[a, top]
+            out_var[k, a] = P[3 + a, top, top]
+            out_var[k, 3 + a] = P[a, top, top]
     while j < m:
         if use_g[j]:
             ep_flag[j] = OUTSIDE
@@ -320,7 +324,6 @@ def run_batch(which: str, t_imu, gyro_body, accel_body, rpy, gnss: dict, lever_b
     ``gnss`` as for :func:`aeromap.nav.ins.run_batch`; ``rpy`` the IMU filter's attitude at
     ``t_imu`` (or None); ``init_rpy`` the initial attitude when the IMU has none.
     """
-    L = LAYOUTS[which]
     use = np.flatnonzero(gnss["use"] & (gnss["t"] >= t_imu[0]))
     if len(use) < 2:
         from aeromap.errors import ConfigError
@@ -344,8 +347,9 @@ def run_batch(which: str, t_imu, gyro_body, accel_body, rpy, gnss: dict, lever_b
     P[0:3, -1, -1] = max(opt.euler_var, np.radians(2) ** 2)
     P[3:6, -1, -1] = gnss["var_ned"][use[0]]
     m = len(gnss["t"])
-    out_x = np.zeros((len(t_grid), 6, order))
-    out_var = np.zeros((len(t_grid), 6, order))
+    x_first = to_layout(which, x[None])[0]
+    out_x = np.zeros((len(t_grid), 9))  # pos NED, vel NED, roll pitch yaw
+    out_var = np.zeros((len(t_grid), 6))  # pos NED, roll pitch yaw
     ep_innov = np.full((m, 3), np.nan)
     ep_nis = np.full(m, np.nan)
     ep_flag = np.asarray(gnss["flag"], np.int64).copy()
@@ -356,14 +360,13 @@ def run_batch(which: str, t_imu, gyro_body, accel_body, rpy, gnss: dict, lever_b
          np.ascontiguousarray(gnss["var_ned"], np.float64), np.asarray(gnss["quality"], np.float64),
          np.asarray(gnss["use"], np.bool_), lever, opt.gyro_var, opt.accel_var, opt.euler_var, g, opt.gate_chi2,
          opt.reset_after_s, out_x, out_var, ep_innov, ep_nis, ep_flag)
-    state = to_layout(which, out_x)
-    var = to_layout(which, out_var)
-    zero = np.zeros(len(t_grid))
-    pos_var = var[:, L["pos"]]
-    pos_cov6 = np.stack([pos_var[:, 0], zero, zero, pos_var[:, 1], zero, pos_var[:, 2]], 1)
-    return {"t": t_grid, "pos_ned": state[:, L["pos"]], "vel_ned": state[:, L["vel"]],
-            "rpy": np.column_stack([state[:, L["euler"]][:, :2], frames.wrap_angle(state[:, L["euler"].stop - 1])]),
-            "pos_cov6": pos_cov6, "rpy_sd": np.sqrt(var[:, L["euler"]]), "state": state,
+    pos_cov6 = np.zeros((len(t_grid), 6))
+    pos_cov6[:, [0, 3, 5]] = out_var[:, :3]
+    rpy_out = out_x[:, 6:9].copy()
+    rpy_out[:, 2] = frames.wrap_angle(rpy_out[:, 2])
+    return {"t": t_grid, "pos_ned": out_x[:, 0:3], "vel_ned": out_x[:, 3:6], "rpy": rpy_out,
+            "pos_cov6": pos_cov6, "rpy_sd": np.sqrt(out_var[:, 3:6]), "state_first": x_first,
+            "state_last": to_layout(which, x[None])[0],
             "epoch_innov": ep_innov, "epoch_nis": ep_nis, "epoch_flag": ep_flag}
 
 
@@ -390,18 +393,16 @@ class StreamingKf:
 
     def step(self, imu=None, gnss=None, rpy=None):
         """imu = (gyro, accel) body; gnss = (t, antenna NED, var NED, quality); rpy = IMU attitude."""
-        K, row = np.empty(len(self.Fc)), np.empty(len(self.Fc))
         _predict(self.x, self.P, self.Fc, self.Qc, self.intensity)
         att = np.full(3, np.nan) if rpy is None else np.asarray(rpy, np.float64)
         order = len(self.Fc)
         if imu is not None:
             imu_update(self.x, self.P, np.asarray(imu[0], np.float64), np.asarray(imu[1], np.float64), att, order,
-                       self.opt.gyro_var, self.opt.accel_var, self.opt.euler_var, self.g, K, row)
+                       self.opt.gyro_var, self.opt.accel_var, self.opt.euler_var, self.g)
         if gnss is not None:
             t, ant, var, q = gnss
             return gnss_update(self.x, self.P, np.asarray(ant, np.float64), np.asarray(var, np.float64), self.lever,
-                               order, att, float(t), float(q), self.opt.gate_chi2, self.opt.reset_after_s, self._run,
-                               K, row)
+                               order, att, float(t), float(q), self.opt.gate_chi2, self.opt.reset_after_s, self._run)
         return None
 
     def estimate(self) -> dict:
