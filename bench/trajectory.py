@@ -132,7 +132,7 @@ def drive(tmp: Path, kf_gins: str | None, gnss_imu: str | None) -> None:
     if kf_gins:
         s, wall = run_kf_gins(Path(kf_gins), flight, tmp, spec)
         results["kf_gins"] = (s, wall)
-        rows.append(_line("KF-GINS forward", s, wall, "(process only, its own timer excluded I/O: see below)"))
+        rows.append(_line("KF-GINS forward", s, wall, "(its process, reading and writing text files)"))
     if gnss_imu:
         for vel_match in (False, True):
             s, wall = run_gnss_imu(Path(gnss_imu), flight, tmp, vel_match)
