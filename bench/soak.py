@@ -86,11 +86,13 @@ def soak(seconds: float, tmp: Path, echo=print) -> dict:
     same = {"imu": (rec.folder / "raw/imu.mip").read_bytes() == bytes(imu.sent),
             "gnss": (rec.folder / "raw/gnss.novatel").read_bytes() == bytes(gnss.sent)}
     result = {"seconds": wall, "sent": sent, "recorded": recorded, "identical": same,
+              "device_overflow_bytes": imu.overflow + gnss.overflow,
               "lidar_packets_per_s": lidar.sent / wall, "cpu_fraction_incl_emulators": cpu / wall,
               "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
     echo(f"soak {wall:.0f} s: lidar sent {sent['lidar']} packets ({result['lidar_packets_per_s']:.0f}/s), recorded "
          f"{recorded['lidar']}; imu sent {sent['imu']} B, recorded {recorded['imu']} B (identical {same['imu']}); "
-         f"gnss sent {sent['gnss']} B, recorded {recorded['gnss']} B (identical {same['gnss']})")
+         f"gnss sent {sent['gnss']} B, recorded {recorded['gnss']} B (identical {same['gnss']}); bytes the "
+         f"devices could not hand over (recorder too slow): {result['device_overflow_bytes']}")
     echo(f"process CPU {100 * cpu / wall:.0f} % of one core (recorder and the three emulators together), "
          f"peak RSS {result['peak_rss_mb']:.0f} MB")
     return result

@@ -93,7 +93,9 @@ def _record_imu(data_dir, rig_file, tmp_path, cycles, speed, copies=3):
 
 
 def test_serial_recorded_byte_for_byte(data_dir, rig_file, tmp_path):
-    rec, em, _ = _record_imu(data_dir, rig_file, tmp_path, cycles=0, speed=500.0)
+    # 20x the sample's pace: ~220 kB/s, more than a 921 600-baud port can carry
+    rec, em, _ = _record_imu(data_dir, rig_file, tmp_path, cycles=0, speed=20.0, copies=1)
+    assert em.overflow == 0
     recorded = (rec.folder / "raw/imu.mip").read_bytes()
     assert len(recorded) == len(em.sent) > 0 and recorded == bytes(em.sent)
     index = np.loadtxt(rec.folder / "raw/imu.mip.index", delimiter=",", skiprows=1, dtype=np.int64, ndmin=2)
@@ -208,6 +210,7 @@ def test_loopback_soak_loses_nothing(tmp_path):
     assert r["sent"]["lidar"] == r["recorded"]["lidar"] > 3000
     assert r["lidar_packets_per_s"] > 1400
     assert r["identical"] == {"imu": True, "gnss": True} and r["sent"]["imu"] > 0 and r["sent"]["gnss"] > 0
+    assert r["device_overflow_bytes"] == 0
 
 
 def test_record_and_emulate_through_the_cli(data_dir, rig_file, tmp_path):
@@ -319,3 +322,18 @@ def test_full_disk_stops_the_recording_cleanly(data_dir, rig_file, tmp_path, mon
     assert rec.stopped_because == "disk full"
     log = (rec.folder / "session.log").read_text()
     assert "disk full while writing" in log and "recording disk full" in log
+
+
+def test_emulate_imu_cli_streams_and_unplugs(data_dir, tmp_path):
+    import subprocess
+    import sys
+
+    link = tmp_path / "imu-cli"
+    proc = subprocess.Popen([sys.executable, "-m", "aeromap.cli.main", "emulate", "imu", "--mip",
+                             str(data_dir / "mip/mip_sdk_test_mip_data.bin"), "--link", str(link), "--speed", "20",
+                             "--vanish-every", "0.5", "--vanish-for", "0.2"], stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True)
+    assert _wait(link.exists, 60)
+    out, _ = proc.communicate(timeout=60)
+    assert proc.returncode == 0, out
+    assert "unplugged for 0.2 s" in out and "sent" in out

@@ -106,13 +106,18 @@ def emulate_lidar_cmd(pcap: Path = typer.Option(..., "--pcap", help="Capture to 
     Console().print(f"sent {sent} packets in {time.perf_counter() - t0:.1f} s to {host}:{data_port}/{position_port}")
 
 
-def _serve_serial(em, label: str, con: Console) -> None:
+def _serve_serial(em, label: str, con: Console, vanish_every: float | None = None, vanish_for: float = 2.0) -> None:
     con.print(f"{label} on {em.link} -> {em.link.resolve()} (Ctrl-C to stop)", highlight=False)
     worker = threading.Thread(target=em.stream, daemon=True)
     worker.start()
+    next_vanish = time.monotonic() + vanish_every if vanish_every else None
     try:
         while worker.is_alive():
             worker.join(0.2)
+            if next_vanish is not None and time.monotonic() >= next_vanish:
+                con.print(f"{label}: unplugged for {vanish_for:g} s", highlight=False)
+                em.vanish(vanish_for)
+                next_vanish = time.monotonic() + vanish_every
     except KeyboardInterrupt:
         pass
     finally:
@@ -126,22 +131,27 @@ def emulate_imu_cmd(mip_file: Path = typer.Option(..., "--mip", help="MIP stream
                     speed: float = typer.Option(1.0), drop_replies: float = typer.Option(0.0, help="Fraction of ACKs lost."),
                     nack: list[str] = typer.Option([], help="Command name always NACKed (repeatable)."),
                     garble: float = typer.Option(0.0, help="Fraction of reply bytes flipped."),
-                    idle: bool = typer.Option(False, help="Start idle (stream after 'resume').")):
+                    idle: bool = typer.Option(False, help="Start idle (stream after 'resume')."),
+                    vanish_every: float = typer.Option(None, help="Unplug every this many seconds."),
+                    vanish_for: float = typer.Option(2.0, help="Seconds each unplug lasts.")):
     """A 3DM-GX4-45 on a pseudo-terminal: streams MIP data and answers commands (with faults)."""
     from aeromap.field.emulators import ImuEmulator
 
     _serve_serial(ImuEmulator(link, mip_file.read_bytes(), speed=speed, drop_replies=drop_replies, nack=nack,
-                              garble=garble, idle=idle), "IMU emulator", Console())
+                              garble=garble, idle=idle), "IMU emulator", Console(), vanish_every, vanish_for)
 
 
 @emulate_app.command("gnss")
 def emulate_gnss_cmd(novatel_file: Path = typer.Option(..., "--novatel", help="NovAtel log to send."),
                      link: Path = typer.Option(Path("/tmp/aeromap-gnss"), help="Symlink to the pseudo-terminal."),
                      rate: float = typer.Option(20.0, help="Records per second (paces the stream)."),
-                     speed: float = typer.Option(1.0)):
+                     speed: float = typer.Option(1.0),
+                     vanish_every: float = typer.Option(None, help="Unplug every this many seconds."),
+                     vanish_for: float = typer.Option(2.0, help="Seconds each unplug lasts.")):
     """A NovAtel receiver on a pseudo-terminal streaming a recorded log."""
     from aeromap.field.emulators import SerialEmulator, novatel_chunks
 
     data = novatel_file.read_bytes()
     chunks, times = novatel_chunks(data, rate)
-    _serve_serial(SerialEmulator(link, data, times, chunks, speed=speed), "GNSS emulator", Console())
+    _serve_serial(SerialEmulator(link, data, times, chunks, speed=speed), "GNSS emulator", Console(), vanish_every,
+                  vanish_for)

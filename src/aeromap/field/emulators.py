@@ -69,6 +69,7 @@ class SerialEmulator:
         self.chunks = chunks if chunks is not None else [(0, len(data))]
         self.times = np.zeros(len(self.chunks)) if times is None else np.asarray(times, np.float64)
         self.sent = bytearray()
+        self.overflow = 0  # bytes the device sent while nobody read fast enough (lost, as from a real UART)
         self.stop = threading.Event()
         self.gone = threading.Event()
         self.master = None
@@ -80,6 +81,7 @@ class SerialEmulator:
         tty.setraw(slave)
         name = os.ttyname(slave)
         os.close(slave)
+        os.set_blocking(master, False)
         self.master = master
         tmp = self.link.with_name(self.link.name + ".tmp")
         if tmp.is_symlink() or tmp.exists():
@@ -99,15 +101,19 @@ class SerialEmulator:
             self.gone.clear()
 
     def write(self, b: bytes) -> bool:
-        """Send bytes unless unplugged; the bytes sent are remembered."""
+        """Send bytes unless unplugged; the bytes sent are remembered. When the pty's buffer is
+        full (nobody reading), the rest is lost and counted in ``overflow``, as a UART would."""
         with self._lock:
             if self.gone.is_set():
                 return False
             try:
-                os.write(self.master, b)
+                n = os.write(self.master, b)
+            except BlockingIOError:
+                n = 0
             except OSError:
                 return False
-            self.sent += b
+            self.sent += b[:n]
+            self.overflow += len(b) - n
             return True
 
     def read_commands(self, timeout: float = 0.01) -> bytes:

@@ -204,8 +204,8 @@ class Recorder:
                 self.log(f"{name}: recording {port} at {baud} baud")
             c["connected"] = True
             while not self.stop_event.is_set():
-                try:
-                    data = ser.read(8192)
+                try:  # whatever has arrived, at once (waiting for a full block would let the port overflow)
+                    data = ser.read(max(1, min(ser.in_waiting, 65536)))
                 except (serial.SerialException, OSError):
                     gap_start = time.time()
                     c["connected"] = False
