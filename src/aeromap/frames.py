@@ -56,14 +56,12 @@ def ecef_to_geodetic(pos_ecef):
 
 
 def C_ecef_to_ned(lat0, lon0):
-    """Rotation matrix taking ECEF vectors into NED at (lat0, lon0) (rad)."""
+    """Rotation matrix taking ECEF vectors into NED at (lat0, lon0) (rad); (..., 3, 3) for arrays."""
     sl, cl = np.sin(lat0), np.cos(lat0)
     so, co = np.sin(lon0), np.cos(lon0)
-    return np.array([
-        [-sl * co, -sl * so, cl],
-        [-so, co, 0.0],
-        [-cl * co, -cl * so, -sl],
-    ])
+    return np.stack([np.stack([-sl * co, -sl * so, cl], -1),
+                     np.stack([-so, co, np.zeros_like(sl)], -1),
+                     np.stack([-cl * co, -cl * so, -sl], -1)], -2)
 
 
 def ecef_to_ned(pos_ecef, lat0, lon0, h0):

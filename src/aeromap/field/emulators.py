@@ -132,20 +132,34 @@ class SerialEmulator:
             return b""
 
     def stream(self) -> None:
-        """Send the chunks at their pace (``speed`` times faster), then return."""
+        """Send the chunks at their pace (``speed`` times faster), then return. While
+        :meth:`paused` the clock stops; :meth:`on_chunk` runs at least every 5 ms."""
         start = time.perf_counter()
         t0 = self.times[0] if len(self.times) else 0.0
+        paused = last_poll = 0.0
         for (off, n), t in zip(self.chunks, self.times):
+            while self.paused() and not self.stop.is_set():
+                t_pause = time.perf_counter()
+                self.on_chunk()
+                time.sleep(0.001)
+                paused += time.perf_counter() - t_pause
             if self.stop.is_set():
                 return
-            lag = (t - t0) / self.speed - (time.perf_counter() - start)
+            lag = (t - t0) / self.speed - (time.perf_counter() - start - paused)
             if lag > 0.001:
                 time.sleep(lag)
             while not self.write(self.data[off:off + n]):
                 if self.stop.is_set():
                     return
                 time.sleep(0.005)  # unplugged: the device's buffer waits (bytes are not lost on our side)
-            self.on_chunk()
+            now = time.perf_counter()
+            if now - last_poll > 0.005:
+                self.on_chunk()
+                last_poll = now
+
+    def paused(self) -> bool:
+        """Hold the stream (the IMU while idle)."""
+        return False
 
     def on_chunk(self) -> None:
         """Hook between chunks (the IMU answers commands here)."""
@@ -261,29 +275,8 @@ class ImuEmulator(SerialEmulator):
             reply = bytes(b)
         self.write(reply)
 
-    def stream(self) -> None:
-        start = time.perf_counter()
-        t0 = self.times[0] if len(self.times) else 0.0
-        paused = last_poll = 0.0
-        for (off, n), t in zip(self.chunks, self.times):
-            while self.idle.is_set() and not self.stop.is_set():
-                t_idle = time.perf_counter()
-                self.on_chunk()
-                time.sleep(0.001)
-                paused += time.perf_counter() - t_idle
-            if self.stop.is_set():
-                return
-            lag = (t - t0) / self.speed - (time.perf_counter() - start - paused)
-            if lag > 0.001:
-                time.sleep(lag)
-            while not self.write(self.data[off:off + n]):
-                if self.stop.is_set():
-                    return
-                time.sleep(0.005)
-            now = time.perf_counter()
-            if now - last_poll > 0.005:  # answer commands at least every 5 ms without polling per packet
-                self.on_chunk()
-                last_poll = now
+    def paused(self) -> bool:
+        return self.idle.is_set()
 
 
 def _commands_named(names) -> list:

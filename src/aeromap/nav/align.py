@@ -15,20 +15,6 @@ from aeromap import frames
 from aeromap.nav.strapdown import OMEGA_IE
 
 
-def rolling_std(x: np.ndarray, window: int) -> np.ndarray:
-    """Centered moving standard deviation over ``window`` samples, per column."""
-    x = np.asarray(x, np.float64)
-    n = len(x)
-    window = max(2, min(window, n))
-    c1 = np.concatenate([np.zeros((1,) + x.shape[1:]), np.cumsum(x, 0)])
-    c2 = np.concatenate([np.zeros((1,) + x.shape[1:]), np.cumsum(x * x, 0)])
-    lo = np.clip(np.arange(n) - window // 2, 0, n - window)
-    hi = lo + window
-    mean = (c1[hi] - c1[lo]) / window
-    var = (c2[hi] - c2[lo]) / window - mean ** 2
-    return np.sqrt(np.maximum(var, 0.0))
-
-
 def moving_mean(x: np.ndarray, window: int) -> np.ndarray:
     """Centered moving mean over ``window`` samples, per column (edges use the nearest full window)."""
     x = np.asarray(x, np.float64)
@@ -37,6 +23,14 @@ def moving_mean(x: np.ndarray, window: int) -> np.ndarray:
     c = np.concatenate([np.zeros((1,) + x.shape[1:]), np.cumsum(x, 0)])
     lo = np.clip(np.arange(n) - window // 2, 0, n - window)
     return (c[lo + window] - c[lo]) / window
+
+
+def rolling_std(x: np.ndarray, window: int) -> np.ndarray:
+    """Centered moving standard deviation over ``window`` samples, per column."""
+    x = np.asarray(x, np.float64)
+    window = max(2, min(window, len(x)))
+    mean = moving_mean(x, window)
+    return np.sqrt(np.maximum(moving_mean(x * x, window) - mean ** 2, 0.0))
 
 
 def detect_stationary(t, gyro, accel, *, window_s: float = 1.0, lowpass_s: float = 0.5,

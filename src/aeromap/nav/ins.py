@@ -43,8 +43,8 @@ from numba import njit
 
 from aeromap.nav.gating import (ACCEPTED, FLAG_NAMES, JUMP, OUTLIER, OUTSIDE, RESET, UNUSABLE,  # noqa: F401
                                 WITHHELD, gate_decision, new_run_state)
-from aeromap.nav.strapdown import (apply_position_correction, gravity, mechanize, orthonormalize, radii, rates,
-                                   rodrigues, skew)
+from aeromap.nav.strapdown import (apply_position_correction, euler_dcm, gravity, mechanize, orthonormalize, radii,
+                                   rates, rodrigues, skew)
 
 POS, VEL, ATT, BG, BA = 0, 3, 6, 9, 12
 N_ERR = 15
@@ -225,14 +225,6 @@ def nhc_update(P, dx, vel, C, var, omega_body, lever_sd):
     R[0, 0] = var + (omega_body[2] * lever_sd) ** 2
     R[1, 1] = var + (omega_body[1] * lever_sd) ** 2
     kf_update(P, dx, z - H @ dx, H, R)
-
-
-@njit(cache=True)
-def euler_dcm(roll, pitch, yaw):
-    cr, sr, cp, sp, cy, sy = np.cos(roll), np.sin(roll), np.cos(pitch), np.sin(pitch), np.cos(yaw), np.sin(yaw)
-    return np.array([[cp * cy, sr * sp * cy - cr * sy, cr * sp * cy + sr * sy],
-                     [cp * sy, sr * sp * sy + cr * cy, cr * sp * sy - sr * cy],
-                     [-sp, sr * cp, cr * cp]])
 
 
 @njit(cache=True)

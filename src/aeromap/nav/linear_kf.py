@@ -34,7 +34,7 @@ from numba import njit
 
 from aeromap import frames
 from aeromap.nav.gating import ACCEPTED, OUTSIDE, RESET, gate_decision, new_run_state
-from aeromap.nav.strapdown import gravity
+from aeromap.nav.strapdown import euler_dcm, gravity
 
 KF12 = {"rate": slice(0, 3), "vel": slice(3, 6), "euler": slice(6, 9), "pos": slice(9, 12)}
 KF18 = {"ang_acc": slice(0, 3), "lin_acc": slice(3, 6), "rate": slice(6, 9), "vel": slice(9, 12),
@@ -83,30 +83,18 @@ def chain_noise(order: int, T: float) -> np.ndarray:
 
 
 def model(which: str, T: float, intensity) -> tuple[np.ndarray, np.ndarray]:
-    """(F, Q) of kf12 / kf18 for step T (eq. 5.5-5.7)."""
-    order = 3 if which == "kf18" else 2
-    n = 6 * order
-    F = np.eye(n)
-    Q = np.zeros((n, n))
-    base = chain_noise(order, T)
-    from math import factorial
-
-    for axis in range(6):  # 0-2 angular, 3-5 linear
+    """(F, Q) of kf12 / kf18 for step T in the layout's order (eq. 5.5-5.7): the six chains of
+    :func:`chain_model` placed in the full matrices (the form the thesis writes; tests and the
+    filterpy comparison use it, the filter itself runs per chain)."""
+    Fc, Qc = chain_model(which, T)
+    order = len(Fc)
+    F, Q = np.eye(6 * order), np.zeros((6 * order, 6 * order))
+    for axis in range(6):  # 0-2 angular, 3-5 linear; chain indices highest derivative first
         group, a = divmod(axis, 3)
-        # chain indices, highest derivative first: blocks are [deriv-group][angular|linear]
         idx = [(level * 2 + group) * 3 + a for level in range(order)]
-        for r in range(order):
-            for c in range(r):
-                F[idx[r], idx[c]] = T ** (r - c) / factorial(r - c)
-        Q[np.ix_(idx, idx)] = base * intensity[axis]
+        F[np.ix_(idx, idx)] = Fc
+        Q[np.ix_(idx, idx)] = Qc * intensity[axis]
     return F, Q
-
-
-# Every chain is independent: F and Q are block-diagonal per axis, each measurement observes
-# one state of one chain, and R is diagonal (thesis 5.3.2). So the 18-state (12-state) filter
-# is exactly six 3-state (2-state) filters, run here chain by chain: state x[c, level],
-# covariance P[c, level, level], c = 0-2 angular x/y/z, 3-5 linear N/E/D; level 0 is the
-# highest derivative. Results equal the full-matrix filter (checked against filterpy).
 
 
 @njit(cache=True)
@@ -187,14 +175,6 @@ def _wrap(a):
 
 
 @njit(cache=True)
-def _euler_dcm(r, p, y):
-    cr, sr, cp, sp, cy, sy = np.cos(r), np.sin(r), np.cos(p), np.sin(p), np.cos(y), np.sin(y)
-    return np.array([[cp * cy, sr * sp * cy - cr * sy, cr * sp * cy + sr * sy],
-                     [cp * sy, sr * sp * sy + cr * cy, cr * sp * sy - sr * cy],
-                     [-sp, sr * cp, cr * cp]])
-
-
-@njit(cache=True)
 def imu_update(x, P, gyro, accel, rpy_meas, order, gyro_var, accel_var, euler_var, g):
     """Gyro (-> Euler rates), accelerometer (-> NED acceleration, kf18) and Euler angles."""
     have_att = np.isfinite(rpy_meas[0])
@@ -230,7 +210,7 @@ def gnss_update(x, P, ant_ned, var, lever, order, rpy_meas, t, quality, gate, re
     """Antenna position -> body origin (measured attitude, else the state's); gated on the 3-dof NIS."""
     top = order - 1
     att = rpy_meas if np.isfinite(rpy_meas[0]) else np.array([x[0, top], x[1, top], x[2, top]])
-    z = ant_ned - _euler_dcm(att[0], att[1], att[2]) @ lever
+    z = ant_ned - euler_dcm(att[0], att[1], att[2]) @ lever
     nu = np.empty(3)
     nis = 0.0
     for a in range(3):

@@ -74,6 +74,15 @@ def rodrigues(rv):
 
 
 @njit(cache=True)
+def euler_dcm(roll, pitch, yaw):
+    """ZYX Euler angles (rad) -> C_body_to_ned (the compiled twin of :func:`aeromap.frames.euler_to_dcm`)."""
+    cr, sr, cp, sp, cy, sy = np.cos(roll), np.sin(roll), np.cos(pitch), np.sin(pitch), np.cos(yaw), np.sin(yaw)
+    return np.array([[cp * cy, sr * sp * cy - cr * sy, cr * sp * cy + sr * sy],
+                     [cp * sy, sr * sp * sy + cr * cy, cr * sp * sy - sr * cy],
+                     [-sp, sr * cp, cr * cp]])
+
+
+@njit(cache=True)
 def mul33(A, B):
     out = np.empty((3, 3))
     for i in range(3):

@@ -22,10 +22,11 @@ from aeromap import frames
 from aeromap.cloud.georef import georeference
 from aeromap.cloud.lines import flight_lines
 from aeromap.errors import ConfigError
-from aeromap.formats import las, mip, rtklib_pos, vlp16
+from aeromap.formats import las, mip, vlp16
 from aeromap.nav.raw_trajectory import raw_trajectory
 from aeromap.pipeline import trajectory as trajectories
 from aeromap.pipeline.files import atomic_path, map_file
+from aeromap.pipeline.navdata import load_gnss
 from aeromap.pipeline.lidar import DEFAULT_CHUNK_PACKETS, LidarCapture, capture_validity, decode_capture
 from aeromap.pipeline.tables import read_table
 from aeromap.rig import load_flight_toml
@@ -47,14 +48,6 @@ class Trajectory:
 
 TRAJECTORIES = ("raw", "truth", "kf12", "kf18", "ins")
 RETURNS = ("all", "strongest", "last")
-
-
-def flight_origin(flight: Path, meta: dict) -> tuple[float, float, float]:
-    """(lat rad, lon rad, h m) of the flight's NED origin: from flight.toml, else the first GNSS epoch."""
-    if "origin_lat_deg" in meta:
-        return np.radians(meta["origin_lat_deg"]), np.radians(meta["origin_lon_deg"]), meta["origin_h_m"]
-    c = rtklib_pos.parse((flight / "raw/gnss.pos").read_bytes()).columns
-    return np.radians(c["lat_deg"][0]), np.radians(c["lon_deg"][0]), float(c["h"][0])
 
 
 def filtered_trajectory(flight: Path, which: str) -> tuple[Path, bool]:
@@ -80,11 +73,11 @@ def load_trajectory(flight: Path, which: str, origin) -> Trajectory:
         ef = mip.parse(map_file(flight / "raw/imu.mip")).tables.get("filter")
         if ef is None or "roll" not in ef:
             raise ConfigError(f"{flight}: the raw trajectory needs the IMU's attitude output (MIP 0x82 Euler)")
-        c = rtklib_pos.parse((flight / "raw/gnss.pos").read_bytes()).columns
-        ant = frames.geodetic_to_ned(np.radians(c["lat_deg"]), np.radians(c["lon_deg"]), c["h"], *origin)
+        g = load_gnss(flight, rig)  # the same solution the filters read (.pos, NovAtel or NMEA)
+        ant = frames.geodetic_to_ned(g.llh[:, 0], g.llh[:, 1], g.llh[:, 2], *origin)
         ok = np.isfinite(ef["t_gps"])
         rpy = np.stack([ef["roll"], ef["pitch"], ef["yaw"]], 1)[ok]
-        cols = raw_trajectory(ef["t_gps"][ok], np.unwrap(rpy, axis=0), c["t_gps"], ant, rig.gnss.antenna.lever_arm_m)
+        cols = raw_trajectory(ef["t_gps"][ok], np.unwrap(rpy, axis=0), g.t, ant, g.lever_body)
         return Trajectory(cols["t_gps"], np.stack([cols["n"], cols["e"], cols["d"]], 1),
                           np.stack([cols["roll"], cols["pitch"], cols["yaw"]], 1), "raw")
     if which in ("kf12", "kf18", "ins"):
@@ -278,7 +271,7 @@ def build_cloud(source, out, *, trajectory: str = "ins", crs: str | None = None,
     if not (flight / "flight.toml").exists():
         raise ConfigError(f"{flight}: neither a flight folder (flight.toml) nor a capture file")
     rig, meta = load_flight_toml(flight / "flight.toml")
-    origin = flight_origin(flight, meta)
+    origin = trajectories.flight_origin(meta, None if "origin_lat_deg" in meta else load_gnss(flight, rig))
     traj = load_trajectory(flight, trajectory, origin)
     lines = flight_lines(traj.t_gps, traj.pos_ned)
     change = np.flatnonzero(np.diff(lines.astype(np.int32))) + 1  # line ids by the few times they change

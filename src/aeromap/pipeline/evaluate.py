@@ -27,7 +27,7 @@ from aeromap.errors import ConfigError
 from aeromap.formats import rtklib_pos
 from aeromap.pipeline.navdata import load_gnss, load_imu
 from aeromap.pipeline.tables import read_table
-from aeromap.pipeline.trajectory import Outages, in_windows, sidecars
+from aeromap.pipeline.trajectory import Outages, in_windows, interpolate, sidecars
 from aeromap.rig import load_flight_toml
 
 
@@ -50,11 +50,6 @@ def load_trajectory_file(path) -> tuple[dict, dict]:
     meta_path = sidecars(path)[1]
     meta = json.loads(meta_path.read_text()) if meta_path.exists() else {}
     return cols, meta
-
-
-def _interp(t, t_ref, cols, keys, angles=("roll", "pitch", "yaw")):
-    return {k: (np.interp(t, t_ref, np.unwrap(cols[k])) if k in angles else np.interp(t, t_ref, cols[k]))
-            for k in keys}
 
 
 def _ned(cols, origin):
@@ -90,7 +85,7 @@ def against_truth(traj: dict, meta: dict, truth: dict, flight: Path | None) -> d
         raise ConfigError("the trajectory and the truth do not overlap in time")
     t = t[inside]
     tr = {k: np.asarray(v)[inside] for k, v in traj.items()}
-    tru = _interp(t, truth["t_gps"], truth, ["lat", "lon", "h", "vn", "ve", "vd", "roll", "pitch", "yaw"])
+    tru = interpolate(truth, t, ["lat", "lon", "h", "vn", "ve", "vd", "roll", "pitch", "yaw"], wrap=False)
     d = _ned(tr, origin) - _ned(tru, origin)
     out = {"samples": int(len(t)), "duration_s": float(t[-1] - t[0])}
     parts = {"n": d[:, 0], "e": d[:, 1], "d": d[:, 2], "h": np.hypot(d[:, 0], d[:, 1]), "3d": np.linalg.norm(d, axis=1)}
@@ -140,7 +135,7 @@ def raw_scores(flight: Path, truth: dict, origin, t0: float, t1: float) -> dict:
     g = load_gnss(flight, rig)
     sel = (g.t >= max(t0, truth["t_gps"][0])) & (g.t <= min(t1, truth["t_gps"][-1])) & (g.quality > 0)
     if sel.any():
-        tru = _interp(g.t[sel], truth["t_gps"], truth, ["lat", "lon", "h", "roll", "pitch", "yaw"])
+        tru = interpolate(truth, g.t[sel], ["lat", "lon", "h", "roll", "pitch", "yaw"], wrap=False)
         ant = frames.geodetic_to_ned(g.llh[sel, 0], g.llh[sel, 1], g.llh[sel, 2], *origin)
         C = frames.euler_to_dcm(tru["roll"], tru["pitch"], tru["yaw"])
         body = ant - C @ g.lever_body
@@ -155,7 +150,7 @@ def raw_scores(flight: Path, truth: dict, origin, t0: float, t1: float) -> dict:
     imu = load_imu(flight, rig)
     if imu.rpy is not None:
         ok = np.isfinite(imu.rpy[:, 0]) & (imu.t >= max(t0, truth["t_gps"][0])) & (imu.t <= min(t1, truth["t_gps"][-1]))
-        tru = _interp(imu.t[ok], truth["t_gps"], truth, ["roll", "pitch", "yaw"])
+        tru = interpolate(truth, imu.t[ok], ["roll", "pitch", "yaw"], wrap=False)
         series.update(imu_t=imu.t[ok], imu_roll_value=imu.rpy[ok, 0])
         for k, col in zip(("roll", "pitch", "yaw"), range(3)):
             e = np.degrees(frames.wrap_angle(imu.rpy[ok, col] - tru[k]))
@@ -179,12 +174,12 @@ def against_fixes(traj: dict, meta: dict, pos_path: Path, outages: Outages, flig
     if flight is not None:
         lever = np.asarray(load_flight_toml(Path(flight) / "flight.toml")[0].gnss.antenna.lever_arm_m, np.float64)
     t = t_fix[held]
-    est = _interp(t, traj["t_gps"], traj, ["lat", "lon", "h", "roll", "pitch", "yaw"])
+    est = interpolate(traj, t, ["lat", "lon", "h", "roll", "pitch", "yaw"], wrap=False)
     C = frames.euler_to_dcm(est["roll"], est["pitch"], est["yaw"])
     fix_lat, fix_lon = np.radians(sol["lat_deg"][held]), np.radians(sol["lon_deg"][held])
     fix_ecef = frames.geodetic_to_ecef(fix_lat, fix_lon, sol["h"][held])
     body_ecef = frames.geodetic_to_ecef(est["lat"], est["lon"], est["h"])
-    R = _ecef_to_ned_rotation(fix_lat, fix_lon)
+    R = frames.C_ecef_to_ned(fix_lat, fix_lon)
     body_ned = np.einsum("nij,nj->ni", R, body_ecef - fix_ecef)
     est_ant = body_ned + C @ lever
     err = est_ant  # estimate minus fix, NED at the fix
@@ -201,12 +196,6 @@ def against_fixes(traj: dict, meta: dict, pos_path: Path, outages: Outages, flig
                                    "v_rmse_m": summary(err[w, 2])["rmse"]})
     out["_series"] = {"t": t, "h": h, "v": err[:, 2]}
     return out
-
-
-def _ecef_to_ned_rotation(lat, lon):
-    sl, cl, so, co = np.sin(lat), np.cos(lat), np.sin(lon), np.cos(lon)
-    return np.stack([np.stack([-sl * co, -sl * so, cl], -1), np.stack([-so, co, np.zeros_like(lat)], -1),
-                     np.stack([-cl * co, -cl * so, -sl], -1)], -2)
 
 
 def evaluate(traj_path, truth_path, *, flight=None, outages: Outages | None = None) -> dict:

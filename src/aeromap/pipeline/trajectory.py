@@ -209,18 +209,25 @@ def trajectory_columns(t, pos_ned, vel_ned, rpy, pos_cov6, rpy_sd, origin) -> di
             "sd_yaw": rpy_sd[:, 2], "cov_ne": pos_cov6[:, 1], "cov_nd": pos_cov6[:, 2], "cov_ed": pos_cov6[:, 4]}
 
 
+ANGLES = ("roll", "pitch", "yaw")
+
+
+def interpolate(cols: dict, t: np.ndarray, keys=None, *, wrap: bool = True) -> dict:
+    """Columns of a table with ``t_gps`` at times ``t`` (linear; Euler angles unwrapped first)."""
+    keys = [k for k in cols if k != "t_gps"] if keys is None else keys
+    out = {"t_gps": t}
+    for k in keys:
+        if k in ANGLES:
+            v = np.interp(t, cols["t_gps"], np.unwrap(cols[k]))
+            out[k] = frames.wrap_angle(v) if wrap else v
+        else:
+            out[k] = np.interp(t, cols["t_gps"], cols[k])
+    return out
+
+
 def resample(cols: dict, rate_hz: float) -> dict:
     t = cols["t_gps"]
-    new_t = np.arange(np.ceil(t[0] * rate_hz), np.floor(t[-1] * rate_hz) + 1) / rate_hz
-    out = {"t_gps": new_t}
-    for k, v in cols.items():
-        if k == "t_gps":
-            continue
-        if k in ("roll", "pitch", "yaw"):
-            out[k] = frames.wrap_angle(np.interp(new_t, t, np.unwrap(v)))
-        else:
-            out[k] = np.interp(new_t, t, v)
-    return out
+    return interpolate(cols, np.arange(np.ceil(t[0] * rate_hz), np.floor(t[-1] * rate_hz) + 1) / rate_hz)
 
 
 @dataclass
@@ -276,7 +283,7 @@ def compute(flight, *, filter: str = "ins", smooth: bool = True, outages: Outage
                                   res["rpy_sd"], origin)
         if rate_hz is None:  # back onto the IMU's sample times
             inside = (imu.t >= res["t"][0]) & (imu.t <= res["t"][-1])
-            cols = _onto(cols, imu.t[inside])
+            cols = interpolate(cols, imu.t[inside])
         flags, innov, nis = res["epoch_flag"], res["epoch_innov"], res["epoch_nis"]
         init_how = {"state": "first measurement (thesis 6.1)"}
         vel_cols = {}
@@ -298,15 +305,6 @@ def compute(flight, *, filter: str = "ins", smooth: bool = True, outages: Outage
     return TrajectoryProduct(cols, epochs, meta_out)
 
 
-def _onto(cols: dict, t: np.ndarray) -> dict:
-    out = {"t_gps": t}
-    for k, v in cols.items():
-        if k != "t_gps":
-            out[k] = frames.wrap_angle(np.interp(t, cols["t_gps"], np.unwrap(v))) if k in ("roll", "pitch", "yaw") \
-                else np.interp(t, cols["t_gps"], v)
-    return out
-
-
 def _jsonable(d):
     if isinstance(d, dict):
         return {str(k): _jsonable(v) for k, v in d.items()}
@@ -315,7 +313,7 @@ def _jsonable(d):
     return d
 
 
-def flight_origin(meta: dict, gnss: GnssTable) -> tuple[float, float, float]:
+def flight_origin(meta: dict, gnss: GnssTable | None) -> tuple[float, float, float]:
     """(lat rad, lon rad, h m) of the flight's NED origin: flight.toml, else the first GNSS epoch."""
     if "origin_lat_deg" in meta:
         return float(np.radians(meta["origin_lat_deg"])), float(np.radians(meta["origin_lon_deg"])), \
