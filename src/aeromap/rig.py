@@ -108,9 +108,25 @@ class LidarConfig:
     position_port: int = 8308
 
 
+PLATFORM_KINDS = ("multicopter", "ground_vehicle", "handheld", "fixed_wing")
+
+
+@dataclass
+class PlatformConfig:
+    """What carries the rig; it sets the trajectory filter's default constraints.
+    ``kind`` None means the rig file does not say (the filters then assume a multicopter)."""
+
+    kind: str | None = None
+
+    def __post_init__(self):
+        if self.kind is not None and self.kind not in PLATFORM_KINDS:
+            raise ConfigError(f"rig.platform.kind: {self.kind!r} is not one of {', '.join(PLATFORM_KINDS)}")
+
+
 @dataclass
 class Rig:
     name: str = "BRUS"
+    platform: PlatformConfig = field(default_factory=PlatformConfig)
     imu: ImuConfig = field(default_factory=ImuConfig)
     gnss: GnssConfig = field(default_factory=GnssConfig)
     lidar: LidarConfig = field(default_factory=LidarConfig)
@@ -129,7 +145,10 @@ class Rig:
                     out[f.name] = v
             return out
 
-        return {"name": self.name, "imu": section(self.imu), "gnss": section(self.gnss), "lidar": section(self.lidar)}
+        out = {"name": self.name, "imu": section(self.imu), "gnss": section(self.gnss), "lidar": section(self.lidar)}
+        if self.platform.kind is not None:
+            out["platform"] = {"kind": self.platform.kind}
+        return out
 
     @classmethod
     def from_dict(cls, d: dict) -> "Rig":
@@ -150,7 +169,8 @@ class Rig:
                 kwargs["antenna"] = Mounting(lever_arm_m=tuple(float(v) for v in sec["antenna_lever_arm_m"]))
             return klass(**kwargs)
 
-        return cls(name=d.get("name", "rig"), imu=build(ImuConfig, d.get("imu", {}), "rig.imu"),
+        return cls(name=d.get("name", "rig"), platform=build(PlatformConfig, d.get("platform", {}), "rig.platform"),
+                   imu=build(ImuConfig, d.get("imu", {}), "rig.imu"),
                    gnss=build(GnssConfig, d.get("gnss", {}), "rig.gnss"),
                    lidar=build(LidarConfig, d.get("lidar", {}), "rig.lidar"))
 
@@ -171,4 +191,4 @@ def dump_flight_toml(rig: Rig, flight: dict) -> str:
     return tomli_w.dumps({"flight": flight, "rig": rig.to_dict()})
 
 
-__all__ = ["Rig", "ImuConfig", "GnssConfig", "LidarConfig", "Mounting", "load_flight_toml", "dump_flight_toml"]
+__all__ = ["Rig", "PlatformConfig", "PLATFORM_KINDS", "ImuConfig", "GnssConfig", "LidarConfig", "Mounting", "load_flight_toml", "dump_flight_toml"]
