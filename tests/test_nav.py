@@ -11,6 +11,8 @@ from typer.testing import CliRunner
 from aeromap import frames
 from aeromap.cli.main import app
 from aeromap.nav import gating, ins, linear_kf
+from aeromap.nav.config import InsConfig, build_config
+from aeromap.nav.states import N_ERR
 from aeromap.nav.strapdown import apply_position_correction, mechanize, rodrigues
 from aeromap.pipeline import evaluate, trajectory
 from aeromap.pipeline.navdata import load_gnss, load_imu
@@ -35,7 +37,8 @@ def test_error_transition_matches_perturbed_mechanization():
     acc = np.array([1.0, -0.5, -9.8]) + rng.normal(0, 1, (n + 1, 3))
     pos0, vel0, C0 = np.array([0.87, 0.25, 200.0]), np.array([5.0, 2.0, -0.5]), rodrigues(np.array([0.1, -0.05, 1.0]))
     dx = np.concatenate([[0.5, -0.3, 0.2], [0.05, 0.02, -0.03], [1e-3, -2e-3, 3e-3], [1e-4, -2e-4, 1e-4],
-                         [0.01, -0.02, 0.01]])
+                         [0.01, -0.02, 0.01], [0.0, 0.0]])
+    assert len(dx) == N_ERR
     true_pos = pos0.copy()
     apply_position_correction(true_pos, dx[:3])
     pe, ve, Ce = _propagate(pos0, vel0, C0, gyro, acc, np.zeros(3), np.zeros(3), dt)
@@ -44,11 +47,12 @@ def test_error_transition_matches_perturbed_mechanization():
     actual = np.concatenate([ins.ned_offset(pt, pe), vt - ve,
                              -0.5 * np.array([M[2, 1] - M[1, 2], M[0, 2] - M[2, 0], M[1, 0] - M[0, 1]])])
     pos, vel, C, x = pos0.copy(), vel0.copy(), C0.copy(), dx.copy()
+    kcfg = InsConfig().kernel(0, 0.01)
     for block in range(10):
         f_sum = np.zeros(3)
         for i in range(block * 25, (block + 1) * 25):
             f_sum += mechanize(pos, vel, C, gyro[i], gyro[i + 1], acc[i], acc[i + 1], np.zeros(3), np.zeros(3), dt) * dt
-        Phi, _ = ins.transition(C, f_sum / 0.1, pos, vel, 0.1, np.zeros(4))
+        Phi, _ = ins.transition(C, f_sum / 0.1, pos, vel, 0.1, kcfg)
         x = Phi @ x
     assert np.allclose(x[:9], actual, rtol=0.02, atol=2e-5)
     assert not np.allclose(dx[:9], actual, rtol=0.02, atol=2e-5)  # the errors did grow
@@ -182,21 +186,26 @@ def test_kf18_beats_kf12(survey):
 def test_streaming_equals_batch(survey):
     rig, _ = load_flight_toml(survey / "flight.toml")
     imu, gnss = load_imu(survey, rig), load_gnss(survey, rig)
-    opt = trajectory.ins_options(rig, attitude="off", gnss_velocity=False, node_interval_s=10.0)
-    res, meas, init = trajectory.run_ins(imu, gnss, opt, smooth=False)
-    stream = ins.StreamingIns(init, imu.t[init.i0], imu.gyro_body[init.i0], imu.accel_body[init.i0], opt,
-                              gnss.lever_body - imu.lever_body)
-    j = int(np.searchsorted(gnss.t, imu.t[init.i0]))
-    end = init.i0 + 2500
-    for i in range(init.i0 + 1, end):
+    cfg = build_config(rig, attitude="off", time_offset="off", zupt=False, gnss_velocity=False, node_interval_s=10.0)
+    meas, flags, _ = trajectory.gnss_measurements(gnss, cfg, np.zeros(len(gnss.t), bool))
+    rest = np.zeros(len(imu.t), bool)
+    start = trajectory.with_heading(trajectory.level_start(imu, meas, rest, cfg, 250.0), 0.0, cfg.yaw_sd0,
+                                    cfg.lever_gnss_body)
+    kcfg = cfg.kernel(0, 0.01)
+    arrays = ins.ImuArrays(imu.t, imu.gyro_body, imu.accel_body, rest, np.zeros((0, 3)))
+    end = start.i0 + 2500
+    batch = ins.ForwardPass(kcfg, arrays, meas, start, flags)
+    batch.advance(end)
+    stream = ins.StreamingIns(start, imu.gyro_body[start.i0], imu.accel_body[start.i0], kcfg, imu.t[start.i0])
+    j = int(np.searchsorted(gnss.t, imu.t[start.i0]))
+    for i in range(start.i0 + 1, end):
         stream.push_imu(imu.t[i], imu.gyro_body[i], imu.accel_body[i])
         while j < len(gnss.t) and gnss.t[j] <= imu.t[i]:
-            stream.push_gnss(gnss.t[j], gnss.llh[j], meas["var_ned"][j], gnss.quality[j])
+            stream.push_gnss(gnss.t[j], gnss.llh[j], meas.var[j], gnss.quality[j])
             j += 1
     est = stream.estimate()
-    k = end - 1 - init.i0
-    assert np.allclose(est["llh"][:2], res.llh[k, :2], atol=1e-9) and abs(est["llh"][2] - res.llh[k, 2]) < 1e-3
-    assert np.allclose(est["vel_ned"], res.vel_ned[k], atol=1e-3)
+    assert np.allclose(est["llh"][:2], batch.state.pos[:2], atol=1e-9) and abs(est["llh"][2] - batch.state.pos[2]) < 1e-3
+    assert np.allclose(est["vel_ned"], batch.state.vel, atol=1e-3)
 
 
 def test_outliers_rejected_and_no_jumps_at_fixed_float_switches(faulty):

@@ -25,6 +25,11 @@ import numpy as np
 WGS84_A = 6378137.0
 WGS84_F = 1.0 / 298.257223563
 WGS84_E2 = WGS84_F * (2.0 - WGS84_F)
+OMEGA_EARTH = 7.292115e-5  # rad/s, WGS84 rotation rate of the Earth
+NORMAL_GRAVITY_EQUATOR = 9.7803253359  # m/s², WGS84 normal gravity at the equator (Somigliana)
+NORMAL_GRAVITY_K = 0.00193185265241  # Somigliana's constant k = b·γ_p / (a·γ_e) − 1
+WGS84_M = 0.00344978600308  # ω² a² b / GM, for the free-air height term of normal gravity
+STANDARD_GRAVITY = 9.80665  # m/s², the unit "g" of accelerometer data sheets and logs
 
 
 @lru_cache(maxsize=4)

@@ -17,23 +17,28 @@ FLAG_NAMES = {ACCEPTED: "accepted", OUTLIER: "outlier", JUMP: "jump", WITHHELD: 
               UNUSABLE: "unusable", OUTSIDE: "outside_imu", RESET: "reset"}
 
 
+RUN_START, RUN_QUALITY, RUN_AT_SWITCH = 0, 1, 2  # the run state's layout
+
+
 def new_run_state() -> np.ndarray:
     """[start of the current run of rejections (NaN: none), last accepted quality, run began at a switch]."""
-    return np.array([np.nan, -1.0, 0.0])
+    run = np.empty(3)
+    run[RUN_START], run[RUN_QUALITY], run[RUN_AT_SWITCH] = np.nan, -1.0, 0.0
+    return run
 
 
 @njit(cache=True)
 def gate_decision(nis, t, quality, gate, reset_after, run):
     """Flag of one epoch from its NIS; updates the run state in place."""
     if nis <= gate:
-        run[0] = np.nan
-        run[1] = quality
+        run[RUN_START] = np.nan
+        run[RUN_QUALITY] = quality
         return ACCEPTED
-    if np.isnan(run[0]):
-        run[0] = t
-        run[2] = 1.0 if (quality != run[1] and run[1] >= 0) else 0.0
-    if t - run[0] >= reset_after:
-        run[0] = np.nan
-        run[1] = quality
+    if np.isnan(run[RUN_START]):
+        run[RUN_START] = t
+        run[RUN_AT_SWITCH] = 1.0 if (quality != run[RUN_QUALITY] and run[RUN_QUALITY] >= 0) else 0.0
+    if t - run[RUN_START] >= reset_after:
+        run[RUN_START] = np.nan
+        run[RUN_QUALITY] = quality
         return RESET
-    return JUMP if run[2] > 0 else OUTLIER
+    return JUMP if run[RUN_AT_SWITCH] > 0 else OUTLIER

@@ -1,97 +1,152 @@
 """Error-state GNSS/INS extended Kalman filter with a Rauch-Tung-Striebel smoother.
 
 Nominal state (strapdown, :mod:`aeromap.nav.strapdown`): position of the IMU (lat, lon, h),
-velocity NED, attitude C_body_to_ned, gyro and accelerometer biases. Error state, 15
-elements, laid out once in :data:`LAYOUT`: position error NED (m), velocity error NED
-(m/s), attitude error φ (rad, navigation frame: C_true = (I − [φ×]) C_est), gyro bias
-error (rad/s), accelerometer bias error (m/s²). Every error is true minus estimate.
+velocity NED, attitude C_body_to_ned, gyro and accelerometer biases, and the time offset
+τ between the IMU's clock and the GNSS solution's (GNSS time of an IMU sample = t_imu + τ)
+with its drift ρ = dτ/dt (a clock mapped onto GPS time at a slightly wrong rate).
+Error state: :mod:`aeromap.nav.states` (17 elements, declared once there).
 
 The mechanization runs at the IMU rate. The covariance is propagated at *nodes*: every
-GNSS epoch, and at least every ``node_interval_s`` (with the transition Φ = I + FΔ + (FΔ)²/2
-built from the mean specific force over the interval), which keeps the cost per IMU
-sample to the mechanization alone. Measurement updates happen at nodes: GNSS antenna
-position (lever arm and the time between the epoch and the IMU sample accounted for),
-GNSS velocity (when the solution has it, after an accepted position), zero-velocity and
-zero-angular-rate updates while stationary (option), the non-holonomic
-constraint of a wheeled vehicle (option), attitude (roll/pitch, or all three angles) from
-the IMU's own filter when it has one (decimated to ``attitude_rate_hz``).
+GNSS epoch, and at least every ``node_dt`` (with the transition Φ = I + FΔ + (FΔ)²/2 built
+from the mean specific force over the interval), which keeps the cost per IMU sample to
+the mechanization alone. Measurement updates happen at nodes: GNSS antenna position and
+velocity, both at the epoch's instant on the IMU clock (t_epoch − τ; the lever arm, the
+time between that instant and the node, and τ's own error are modelled: ∂/∂τ of a
+position is −v, of a velocity −a), zero-velocity and zero-angular-rate updates while
+stationary, the non-holonomic constraint of a wheeled vehicle, and attitude (roll/pitch,
+or all three angles) from the IMU's own filter.
 
 Robustness (thesis 7.3): each GNSS epoch is tested with the chi-square gate on its
 normalized innovation squared (NIS); a rejected epoch is flagged ``outlier``, or ``jump``
-when its run of rejections began where the solution quality changed (the fixed/float
-switches of 7.3); after ``reset_after_s`` of consecutive rejections the position
-covariance is reset from the innovation and the epoch accepted (flag ``reset``), so a
-persistent jump is followed instead of being rejected forever.
+when its run of rejections began where the solution quality changed; after
+``reset_after`` s of consecutive rejections the position covariance is reset from the
+innovation and the epoch accepted (flag ``reset``). The forward pass also sums a robust
+log-likelihood of the GNSS innovations (each NIS capped at the gate), which the
+alignment's bank of heading hypotheses compares.
 
-The smoother: the forward pass stores per node the prior and posterior covariances and
-the smoother gain C_k = P⁺_k Φᵀ (P⁻_{k+1})⁻¹ (float32), plus the correction it applied;
-the backward pass gives the smoothed error at each node relative to the forward nominal,
-which is interpolated linearly between nodes onto every IMU sample (nodes are at most
-``node_interval_s`` apart, so this interpolation is exact to second order).
+Memory: the forward pass runs in calls of bounded size (:class:`ForwardPass`); each
+node's three matrices (prior and posterior covariance, transition into the node; float32)
+go to a :class:`NodeStore` (in memory here, on disk from the pipeline), and only the
+node's nominal state, correction and covariance blocks stay in RAM. The backward pass
+(:func:`smooth`) reads the stores from the end, giving the smoothed error at each node
+relative to the forward nominal; :func:`sample_chunks` re-runs the (deterministic)
+mechanization from each node's stored posterior and applies the smoothed corrections,
+interpolated linearly between nodes (at most ``node_dt`` apart), to every IMU sample, a
+chunk at a time: nothing per sample is ever held for the whole flight.
 
-The same compiled step functions serve the batch API (:func:`run_batch`, arrays in,
-arrays out) and the streaming API (:class:`StreamingIns`: push samples, ask for the
-estimate now; forward only).
+The same compiled steps serve the batch API and the streaming API (:class:`StreamingIns`:
+push samples, ask for the estimate now; forward only).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 from numba import njit
 
 from aeromap.nav.gating import (ACCEPTED, FLAG_NAMES, JUMP, OUTLIER, OUTSIDE, RESET, UNUSABLE,  # noqa: F401
                                 WITHHELD, gate_decision, new_run_state)
+from aeromap.nav.states import (ACC_BIAS, ATT, CARRY_ACCEL, CARRY_DT, CARRY_F_SUM, CARRY_LOGLIK, CARRY_N,
+                                CARRY_NEXT_ATT, CARRY_NEXT_NHC, CARRY_RESET_AT_NODE, CARRY_W_SUM, CARRY_YAW_CORRECTIONS,
+                                COUNT_EPOCH,
+                                COUNT_NODE, COUNT_VEL_EPOCH, COV_ATT, COV_POS, GYRO_BIAS,
+                                N_CARRY, N_COUNT, N_COV, N_ERR, N_NOM, NOM_BA, NOM_BG, NOM_C, NOM_POS, NOM_TOFF,
+                                NOM_TRATE, NOM_VEL, POS, TIME_OFF, TIME_RATE, UPPER_COLS, UPPER_ROWS, VEL,
+                                nominal_row)
 from aeromap.nav.strapdown import (apply_position_correction, euler_dcm, gravity, mechanize, orthonormalize, radii,
                                    rates, rodrigues, skew)
 
-POS, VEL, ATT, BG, BA = 0, 3, 6, 9, 12
-N_ERR = 15
-LAYOUT = {"pos_ned": slice(POS, POS + 3), "vel_ned": slice(VEL, VEL + 3), "att_ned": slice(ATT, ATT + 3),
-          "gyro_bias": slice(BG, BG + 3), "accel_bias": slice(BA, BA + 3)}
+BG, BA = GYRO_BIAS, ACC_BIAS
+ACCEL_SMOOTHING_S = 0.25  # time constant of the NED acceleration the velocity's time-offset Jacobian uses
 
 
+# --------------------------------------------------------------------------- the bundles the kernels take
 
-@dataclass
-class InsOptions:
-    """Noise (densities), initial uncertainty, robustness and aiding switches. SI units."""
 
-    gyro_arw: float = 4.2e-4  # rad/s/√Hz (angle random walk)
-    accel_vrw: float = 4.2e-4  # m/s²/√Hz (velocity random walk)
-    gyro_bias_walk: float = 1e-5  # rad/s/√s
-    accel_bias_walk: float = 1e-4  # m/s²/√s
-    gyro_bias_sd0: float = 1e-3  # rad/s
-    accel_bias_sd0: float = 0.05  # m/s²
-    pos_sd0: float = 0.5  # m
-    vel_sd0: float = 0.3  # m/s
-    tilt_sd0: float = np.radians(2.0)
-    yaw_sd0: float = np.radians(5.0)
-    node_interval_s: float = 0.05
-    gate_chi2: float = 17.73  # chi-square, 3 dof, p = 0.9995
-    reset_after_s: float = 1.0
-    quality_sd_factor: dict = field(default_factory=lambda: {1: 1.0, 2: 1.5, 3: 2.0, 4: 2.0, 5: 3.0, 6: 1.0})
-    min_gnss_sd_m: float = 0.005
-    not_fixed_correlation_s: float = 5.0  # float/DGNSS/single errors: correlation time for the update weight
-    zupt: bool = False
-    zupt_vel_sd: float = 0.02  # m/s
-    zaru_rate_sd: float = 2e-4  # rad/s of the interval's mean rate
-    nhc: bool = False  # wheeled vehicle: no lateral or vertical body velocity
-    nhc_vel_sd: float = 0.1  # m/s
-    nhc_lever_sd_m: float = 2.0  # how far the wheels' reference point may be from the IMU
-    nhc_rate_hz: float = 10.0  # the constraint's errors (slip, lever arm) are correlated: apply it sparingly
-    gnss_velocity: bool = True  # use the solution's velocities (with their sd) when it has them
-    attitude: str = "full"  # updates from the IMU's own filter: off | tilt (roll, pitch) | full
-    attitude_rate_hz: float = 50.0
-    attitude_sd_factor: float = 1.0  # inflation of the IMU filter's reported sd
+class ImuArrays(NamedTuple):
+    """IMU samples on the IMU's clock: body FRD axes, biases not removed."""
+
+    t: np.ndarray  # (n,) s
+    gyro: np.ndarray  # (n, 3) rad/s
+    accel: np.ndarray  # (n, 3) m/s², specific force
+    stationary: np.ndarray  # (n,) bool: zero-velocity/zero-rate updates at the nodes here
+    att_rpy: np.ndarray  # (n, 3) the IMU filter's roll, pitch, yaw (rad, NaN where absent), or (0, 3)
+
+
+class GnssArrays(NamedTuple):
+    """GNSS epochs on the GNSS clock; variances already inflated by quality."""
+
+    t: np.ndarray  # (m,) s
+    llh: np.ndarray  # (m, 3) antenna lat, lon (rad), h (m)
+    var: np.ndarray  # (m, 3) NED m², for the gate
+    var_update: np.ndarray  # (m, 3) NED m², for the update (larger for time-correlated errors)
+    quality: np.ndarray  # (m,) float: RTKLIB Q codes
+    use: np.ndarray  # (m,) bool: False = withheld or unusable (never read)
+    vel: np.ndarray  # (m, 3) antenna velocity NED m/s, NaN when none
+    vel_var: np.ndarray  # (m, 3) (m/s)²
+
+
+class EpochResults(NamedTuple):
+    """Per GNSS epoch: what the forward pass did with it."""
+
+    innov: np.ndarray  # (m, 3) NED m
+    nis: np.ndarray  # (m,)
+    flag: np.ndarray  # (m,) int64, :data:`aeromap.nav.gating.FLAG_NAMES`
+    imu_index: np.ndarray  # (m,) int64: the node's IMU sample, -1 if not processed
+    vel_nis: np.ndarray  # (m,)
+    vel_ok: np.ndarray  # (m,) bool
+
+
+class FilterState(NamedTuple):
+    """The forward pass between calls: nominal, covariance, gate run state, accumulators."""
+
+    pos: np.ndarray  # (3,) lat, lon rad, h m of the IMU
+    vel: np.ndarray  # (3,) NED m/s
+    C: np.ndarray  # (3, 3) body -> NED
+    bg: np.ndarray  # (3,) rad/s
+    ba: np.ndarray  # (3,) m/s²
+    toff: np.ndarray  # (2,) τ (s) and its drift ρ (s/s)
+    P: np.ndarray  # (N_ERR, N_ERR)
+    run: np.ndarray  # gating run state (:func:`aeromap.nav.gating.new_run_state`)
+    carry: np.ndarray  # (N_CARRY,) :data:`aeromap.nav.states.CARRY_*`
+    counts: np.ndarray  # (N_COUNT,) int64 :data:`aeromap.nav.states.COUNT_*`
+    sample: np.ndarray  # (1,) int64: the last IMU sample mechanized
+
+    def copy(self) -> "FilterState":
+        return FilterState(*(a.copy() for a in self))
+
+
+class NodeBuffer(NamedTuple):
+    """One call's nodes: the light part (kept) and the three matrices (stored)."""
+
+    t: np.ndarray  # (cap,) s, IMU clock
+    i: np.ndarray  # (cap,) int64 IMU sample
+    dx: np.ndarray  # (cap, N_ERR) correction applied at the node
+    nominal: np.ndarray  # (cap, N_NOM) posterior nominal
+    cov_prior: np.ndarray  # (cap, N_COV) position/attitude blocks of P⁻
+    cov_post: np.ndarray  # (cap, N_COV) of P⁺
+    Pm: np.ndarray  # (cap, N_ERR, N_ERR) float32 prior covariance
+    Pp: np.ndarray  # (cap, N_ERR, N_ERR) float32 posterior covariance
+    Phi: np.ndarray  # (cap, N_ERR, N_ERR) float32 transition from the previous node into this one
+
+
+def new_node_buffer(capacity: int) -> NodeBuffer:
+    return NodeBuffer(np.zeros(capacity), np.zeros(capacity, np.int64), np.zeros((capacity, N_ERR)),
+                      np.zeros((capacity, N_NOM)), np.zeros((capacity, N_COV)), np.zeros((capacity, N_COV)),
+                      np.zeros((capacity, N_ERR, N_ERR), np.float32), np.zeros((capacity, N_ERR, N_ERR), np.float32),
+                      np.zeros((capacity, N_ERR, N_ERR), np.float32))
 
 
 # --------------------------------------------------------------------------- compiled steps
 
 
 @njit(cache=True)
-def transition(C, f_ned, pos, vel, dt, qc):
-    """(Φ, Q_d) of the error state over dt; qc = (ARW², VRW², gyro walk², accel walk²)."""
+def transition(C, f_ned, pos, vel, dt, cfg):
+    """(Φ, Q_d) of the error state over dt. The white noise of the gyro and accelerometer is
+    per body axis (``cfg.gyro_psd``, ``cfg.accel_psd``: (rad/s)²/Hz, (m/s²)²/Hz), rotated into
+    NED; the biases walk (``cfg.gyro_walk_psd``, ``cfg.accel_walk_psd``); τ drifts at the constant ρ."""
     F = np.zeros((N_ERR, N_ERR))
     w_ie, w_en = rates(pos[0], pos[2], vel)
     for a in range(3):
@@ -103,21 +158,28 @@ def transition(C, f_ned, pos, vel, dt, qc):
     F[VEL + 2, POS + 2] = 2.0 * gravity(pos[0], pos[2]) / np.sqrt(rn * re)
     F[ATT:ATT + 3, ATT:ATT + 3] = -skew(w_ie + w_en)
     F[ATT:ATT + 3, BG:BG + 3] = C
+    F[TIME_OFF, TIME_RATE] = 1.0
     Fd = F * dt
     Phi = np.eye(N_ERR) + Fd + 0.5 * Fd @ Fd
     Qc = np.zeros((N_ERR, N_ERR))
     for a in range(3):
-        Qc[VEL + a, VEL + a] = qc[1]
-        Qc[ATT + a, ATT + a] = qc[0]
-        Qc[BG + a, BG + a] = qc[2]
-        Qc[BA + a, BA + a] = qc[3]
+        for b in range(3):
+            qa = 0.0
+            qg = 0.0
+            for c in range(3):
+                qa += C[a, c] * cfg.accel_psd[c] * C[b, c]
+                qg += C[a, c] * cfg.gyro_psd[c] * C[b, c]
+            Qc[VEL + a, VEL + b] = qa
+            Qc[ATT + a, ATT + b] = qg
+        Qc[BG + a, BG + a] = cfg.gyro_walk_psd
+        Qc[BA + a, BA + a] = cfg.accel_walk_psd
     Qd = 0.5 * (Phi @ Qc @ Phi.T + Qc) * dt
     return Phi, Qd
 
 
 @njit(cache=True)
 def kf_update(P, dx, nu, H, R):
-    """Sequential-safe update in place (Joseph form); nu is the innovation net of dx."""
+    """Update in place (Joseph form); nu is the innovation net of dx (sequential updates)."""
     S = H @ P @ H.T + R
     K = np.linalg.solve(S, H @ P).T
     dx += K @ nu
@@ -135,28 +197,34 @@ def ned_offset(pos_to, pos_from):
 
 
 @njit(cache=True)
-def gnss_epoch(P, dx, pos, vel, C, z_llh, var, var_update, dtau, lever, quality, t, gate, reset_after, run):
-    """Gate and apply one GNSS antenna position; returns (innovation NED, NIS, flag).
+def _nis_logdet(S, nu):
+    nis = nu @ np.linalg.solve(S, nu)
+    return nis, np.log(max(np.linalg.det(S), 1e-300))
 
-    The gate uses the epoch's own variance ``var``; the update weighs it with ``var_update``
-    (larger for float/DGNSS/single epochs, whose errors are correlated over seconds: a
-    time-correlated error does not average out over many epochs).
 
-    ``dtau`` = t_imu − t_epoch (s); ``run`` holds the rejection state between epochs:
-    [run start time or NaN, last accepted quality, run began at a quality switch].
+@njit(cache=True)
+def gnss_epoch(P, dx, pos, vel, C, omega_body, z_llh, var, var_update, dtau, lever, quality, t, gate, reset_after,
+               run):
+    """Gate and apply one GNSS antenna position; returns (innovation NED, NIS, log det S, flag).
+
+    ``dtau`` (s) = node time − the epoch's instant on the IMU clock (t_epoch − τ). The gate
+    uses the epoch's own variance ``var``; the update weighs it with ``var_update`` (larger for
+    float/DGNSS/single epochs, whose errors are correlated over seconds). ``run`` is the gate's
+    run state between epochs.
     """
     lever_ned = C @ lever
-    predicted = lever_ned - vel * dtau
+    vel_ant = vel + C @ np.cross(omega_body, lever)
+    predicted = lever_ned - vel_ant * dtau
     H = np.zeros((3, N_ERR))
     for a in range(3):
         H[a, POS + a] = 1.0
         H[a, VEL + a] = -dtau
+        H[a, TIME_OFF] = -vel_ant[a]
     H[:, ATT:ATT + 3] = skew(lever_ned)
     innov = ned_offset(z_llh, pos) - predicted
     nu = innov - H @ dx
-    R = np.diag(var)
-    S = H @ P @ H.T + R
-    nis = nu @ np.linalg.solve(S, nu)
+    S = H @ P @ H.T + np.diag(var)
+    nis, logdet = _nis_logdet(S, nu)
     flag = gate_decision(nis, t, quality, gate, reset_after, run)
     if flag == RESET:
         for a in range(3):
@@ -166,25 +234,27 @@ def gnss_epoch(P, dx, pos, vel, C, z_llh, var, var_update, dtau, lever, quality,
             P[POS + a, POS + a] = nu[a] ** 2 + var[a]
     if flag == ACCEPTED or flag == RESET:
         kf_update(P, dx, nu, H, np.diag(var_update))
-    return innov, nis, flag
+    return innov, nis, logdet, flag
 
 
 @njit(cache=True)
-def gnss_velocity(P, dx, vel, C, omega_body, z_vel, var, lever, gate):
-    """GNSS velocity of the antenna (NED, m/s), gated; returns (NIS, accepted)."""
+def gnss_velocity(P, dx, vel, C, omega_body, accel_ned, z_vel, var, dtau, lever, gate):
+    """GNSS velocity of the antenna (NED, m/s) ``dtau`` s before the node, gated; returns
+    (NIS, log det S, accepted)."""
     lever_vel = C @ np.cross(omega_body, lever)
     H = np.zeros((3, N_ERR))
     for a in range(3):
         H[a, VEL + a] = 1.0
+        H[a, TIME_OFF] = -accel_ned[a]
     H[:, ATT:ATT + 3] = skew(lever_vel)
-    nu = z_vel - (vel + lever_vel) - H @ dx
+    nu = z_vel - (vel + lever_vel - accel_ned * dtau) - H @ dx
     R = np.diag(var)
     S = H @ P @ H.T + R
-    nis = nu @ np.linalg.solve(S, nu)
+    nis, logdet = _nis_logdet(S, nu)
     if nis <= gate:
         kf_update(P, dx, nu, H, R)
-        return nis, True
-    return nis, False
+        return nis, logdet, True
+    return nis, logdet, False
 
 
 @njit(cache=True)
@@ -214,11 +284,10 @@ def nhc_update(P, dx, vel, C, var, omega_body, lever_sd):
     """
     Ct = C.T
     v_body = Ct @ vel
-    Hv = Ct
     Ha = -Ct @ skew(vel)
     H = np.zeros((2, N_ERR))
     for r in range(2):
-        H[r, VEL:VEL + 3] = Hv[r + 1]
+        H[r, VEL:VEL + 3] = Ct[r + 1]
         H[r, ATT:ATT + 3] = Ha[r + 1]
     z = -v_body[1:3]
     R = np.zeros((2, 2))
@@ -241,175 +310,185 @@ def attitude_update(P, dx, C, rpy, var, rows):
 
 
 @njit(cache=True)
-def apply_correction(pos, vel, C, bg, ba, dx):
+def apply_correction(pos, vel, C, bg, ba, toff, dx):
     apply_position_correction(pos, dx[POS:POS + 3])
     vel += dx[VEL:VEL + 3]
     C[:, :] = rodrigues(-dx[ATT:ATT + 3]) @ C
     bg += dx[BG:BG + 3]
     ba += dx[BA:BA + 3]
-
-
-# --------------------------------------------------------------------------- batch forward pass
+    toff[0] += dx[TIME_OFF]
+    toff[1] += dx[TIME_RATE]
 
 
 @njit(cache=True)
-def _forward(t, gyro, acc, i0, pos, vel, C, bg, ba, P, qc, node_dt,
-             t_g, llh_g, var_g, varu_g, qual_g, use_g, vel_g, vvar_g, lever, gate, reset_after,
-             stationary, zupt_var, zaru_var, nhc_on, nhc_var, att_rpy, att_var, att_every, att_rows,
-             out_llh, out_vel, out_C, out_node,
-             node_t, node_i, node_dx, node_Pm, node_Pp, node_gain, node_bias,
-             ep_innov, ep_nis, ep_flag, ep_imu, ep_vnis, ep_vok, nhc_every, nhc_lever_sd):
+def _blocks(P, out):
+    """Position and attitude upper triangles of P into ``out`` (N_COV)."""
+    for c in range(6):
+        out[COV_POS + c] = P[POS + UPPER_ROWS[c], POS + UPPER_COLS[c]]
+        out[COV_ATT + c] = P[ATT + UPPER_ROWS[c], ATT + UPPER_COLS[c]]
+
+
+@njit(cache=True)
+def _store_nominal(st, row):
+    for a in range(3):
+        row[NOM_POS + a] = st.pos[a]
+        row[NOM_VEL + a] = st.vel[a]
+        row[NOM_BG + a] = st.bg[a]
+        row[NOM_BA + a] = st.ba[a]
+        for b in range(3):
+            row[NOM_C + 3 * a + b] = st.C[a, b]
+    row[NOM_TOFF] = st.toff[0]
+    row[NOM_TRATE] = st.toff[1]
+
+
+@njit(cache=True)
+def _start_node(imu, st, nodes):
+    """Node 0 at the initial sample: prior = posterior = P₀, no transition."""
+    i0 = st.sample[0]
+    nodes.t[0] = imu.t[i0]
+    nodes.i[0] = i0
+    nodes.dx[0] = 0.0
+    _store_nominal(st, nodes.nominal[0])
+    _blocks(st.P, nodes.cov_prior[0])
+    _blocks(st.P, nodes.cov_post[0])
+    nodes.Pm[0] = st.P
+    nodes.Pp[0] = st.P
+    nodes.Phi[0] = np.eye(N_ERR)
+    st.carry[CARRY_NEXT_NHC] = imu.t[i0]
+    st.carry[CARRY_NEXT_ATT] = imu.t[i0]
+    st.counts[COUNT_NODE] = 1
+
+
+# --------------------------------------------------------------------------- the forward pass
+
+
+@njit(cache=True)
+def forward(cfg, imu, gnss, st, ep, nodes, i_end):
+    """Mechanize IMU samples after ``st.sample`` up to ``i_end`` (exclusive) and process the
+    nodes on the way; returns the number of nodes written to ``nodes`` (it stops early when
+    the buffer is full: ``st.sample`` says where). ``cfg``: :class:`aeromap.nav.config.KernelConfig`."""
+    t, gyro, acc = imu.t, imu.gyro, imu.accel
     n = len(t)
-    m = len(t_g)
-    run = np.array([np.nan, -1.0, 0.0])
-    j = 0
-    while j < m and t_g[j] < t[i0]:
-        ep_flag[j] = OUTSIDE if use_g[j] else ep_flag[j]
-        j += 1
-    k = 0
-    node_t[0] = t[i0]
-    node_i[0] = i0
-    node_Pm[0] = P
-    node_Pp[0] = P
-    node_bias[0, :3] = bg
-    node_bias[0, 3:] = ba
-    prev_Pp = P.copy()
-    out_llh[i0] = pos
-    out_vel[i0] = vel
-    out_C[i0] = C
-    out_node[i0] = 0
-    fn_sum = np.zeros(3)
-    w_sum = np.zeros(3)
-    dt_sum = 0.0
-    n_sum = 0
-    next_nhc = t[i0]
-    for i in range(i0 + 1, n):
+    m = len(gnss.t)
+    cap = len(nodes.t)
+    pos, vel, C, bg, ba, toff, P, carry = st.pos, st.vel, st.C, st.bg, st.ba, st.toff, st.P, st.carry
+    written = 0
+    if st.counts[COUNT_NODE] == 0:
+        j = st.counts[COUNT_EPOCH]
+        while j < m and gnss.t[j] - toff[0] < t[st.sample[0]]:
+            if gnss.use[j]:
+                ep.flag[j] = OUTSIDE
+            j += 1
+        st.counts[COUNT_EPOCH] = j
+        st.counts[COUNT_VEL_EPOCH] = j
+        _start_node(imu, st, nodes)
+        written = 1
+    has_att = cfg.att_rows > 0 and len(imu.att_rpy) == n
+    f_mean = np.empty(3)
+    w_mean = np.empty(3)
+    for i in range(st.sample[0] + 1, min(i_end, n)):
+        if written == cap:
+            return written
         dt = t[i] - t[i - 1]
         f_ned = mechanize(pos, vel, C, gyro[i - 1], gyro[i], acc[i - 1], acc[i], bg, ba, dt)
         if i % 256 == 0:
             orthonormalize(C)
         for a in range(3):
-            fn_sum[a] += f_ned[a] * dt
-            w_sum[a] += gyro[i, a]
-            out_llh[i, a] = pos[a]
-            out_vel[i, a] = vel[a]
-            for b in range(3):
-                out_C[i, a, b] = C[a, b]
-        n_sum += 1
-        dt_sum += dt
-        gnss_due = j < m and t_g[j] <= t[i]
-        att_due = att_every > 0 and i % att_every == 0 and np.isfinite(att_rpy[i, 0])
-        if not (gnss_due or att_due or dt_sum >= node_dt or i == n - 1):
-            out_node[i] = k
+            carry[CARRY_F_SUM + a] += f_ned[a] * dt
+            carry[CARRY_W_SUM + a] += gyro[i, a]
+        carry[CARRY_DT] += dt
+        carry[CARRY_N] += 1.0
+        st.sample[0] = i
+        j = st.counts[COUNT_EPOCH]
+        jv = st.counts[COUNT_VEL_EPOCH]
+        gnss_due = (j < m and gnss.t[j] - toff[0] <= t[i]) or (jv < m and gnss.t[jv] - toff[0] - cfg.vel_lag <= t[i])
+        if not (gnss_due or carry[CARRY_DT] >= cfg.node_dt or i == n - 1):
             continue
-        Phi, Qd = transition(C, fn_sum / dt_sum, pos, vel, dt_sum, qc)
+        dt_sum = carry[CARRY_DT]
+        for a in range(3):
+            f_mean[a] = carry[CARRY_F_SUM + a] / dt_sum
+            w_mean[a] = carry[CARRY_W_SUM + a] / carry[CARRY_N] - bg[a]
+        Phi, Qd = transition(C, f_mean, pos, vel, dt_sum, cfg)
         P[:, :] = Phi @ P @ Phi.T + Qd
-        k += 1
-        node_t[k] = t[i]
-        node_i[k] = i
-        node_Pm[k] = P
-        node_gain[k - 1] = np.linalg.solve(P, Phi @ prev_Pp).T
+        toff[0] += toff[1] * dt_sum
+        nodes.t[written] = t[i]
+        nodes.i[written] = i
+        nodes.Pm[written] = P
+        nodes.Phi[written] = Phi
+        _blocks(P, nodes.cov_prior[written])
         dx = np.zeros(N_ERR)
-        while j < m and t_g[j] <= t[i]:
-            if use_g[j]:
-                innov, nis, flag = gnss_epoch(P, dx, pos, vel, C, llh_g[j], var_g[j], varu_g[j], t[i] - t_g[j], lever,
-                                              qual_g[j], t_g[j], gate, reset_after, run)
-                ep_innov[j] = innov
-                ep_nis[j] = nis
-                ep_flag[j] = flag
-                ep_imu[j] = i
-                if flag == ACCEPTED and np.isfinite(vel_g[j, 0]):
-                    vnis, vok = gnss_velocity(P, dx, vel, C, gyro[i] - bg, vel_g[j], vvar_g[j], lever, gate)
-                    ep_vnis[j] = vnis
-                    ep_vok[j] = vok
+        g = gravity(pos[0], pos[2])
+        smoothing = dt_sum / (ACCEL_SMOOTHING_S + dt_sum)
+        for a in range(3):
+            carry[CARRY_ACCEL + a] += smoothing * (f_mean[a] + (g if a == 2 else 0.0) - carry[CARRY_ACCEL + a])
+        accel_ned = carry[CARRY_ACCEL:CARRY_ACCEL + 3]
+        while jv < m and gnss.t[jv] - toff[0] - cfg.vel_lag <= t[i]:
+            if gnss.use[jv] and np.isfinite(gnss.vel[jv, 0]):
+                vnis, vlogdet, vok = gnss_velocity(P, dx, vel, C, w_mean, accel_ned, gnss.vel[jv], gnss.vel_var[jv],
+                                                   t[i] - (gnss.t[jv] - toff[0] - cfg.vel_lag), cfg.lever, cfg.gate)
+                ep.vel_nis[jv] = vnis
+                ep.vel_ok[jv] = vok
+                carry[CARRY_LOGLIK] -= 0.5 * (min(vnis, cfg.gate) + vlogdet)
+            jv += 1
+        st.counts[COUNT_VEL_EPOCH] = jv
+        while j < m and gnss.t[j] - toff[0] <= t[i]:
+            if gnss.use[j]:
+                dtau = t[i] - (gnss.t[j] - toff[0])
+                innov, nis, logdet, flag = gnss_epoch(P, dx, pos, vel, C, w_mean, gnss.llh[j], gnss.var[j],
+                                                      gnss.var_update[j], dtau, cfg.lever, gnss.quality[j],
+                                                      gnss.t[j], cfg.gate, cfg.reset_after, st.run)
+                ep.innov[j] = innov
+                ep.nis[j] = nis
+                ep.flag[j] = flag
+                ep.imu_index[j] = i
+                carry[CARRY_LOGLIK] -= 0.5 * (min(nis, cfg.gate) + logdet)
             j += 1
-        if stationary[i]:
-            stationary_update(P, dx, pos, vel, C, bg, w_sum / n_sum, zupt_var, zaru_var)
-        elif nhc_on and t[i] >= next_nhc:
-            nhc_update(P, dx, vel, C, nhc_var, w_sum / n_sum - bg, nhc_lever_sd)
-            next_nhc = t[i] + nhc_every
-        if att_due:
-            attitude_update(P, dx, C, att_rpy[i], att_var, att_rows)
+        st.counts[COUNT_EPOCH] = j
+        if imu.stationary[i]:
+            stationary_update(P, dx, pos, vel, C, bg, w_mean + bg, cfg.zupt_var, cfg.zaru_var)
+        elif cfg.nhc and t[i] >= carry[CARRY_NEXT_NHC]:
+            nhc_update(P, dx, vel, C, cfg.nhc_var, w_mean, cfg.nhc_lever_sd)
+            carry[CARRY_NEXT_NHC] = t[i] + cfg.nhc_every
+        if has_att and t[i] >= carry[CARRY_NEXT_ATT] and np.isfinite(imu.att_rpy[i, 0]):
+            attitude_update(P, dx, C, imu.att_rpy[i], cfg.att_var, cfg.att_rows)
+            carry[CARRY_NEXT_ATT] = t[i] + cfg.att_every
         P[:, :] = 0.5 * (P + P.T)
-        node_Pp[k] = P
-        node_dx[k] = dx
-        prev_Pp[:, :] = P
-        apply_correction(pos, vel, C, bg, ba, dx)
-        node_bias[k, :3] = bg
-        node_bias[k, 3:] = ba
-        out_node[i] = k
-        fn_sum[:] = 0.0
-        w_sum[:] = 0.0
-        dt_sum = 0.0
-        n_sum = 0
-    while j < m:
-        if use_g[j]:
-            ep_flag[j] = OUTSIDE
-        j += 1
-    return k + 1
+        nodes.Pp[written] = P
+        nodes.dx[written] = dx
+        _blocks(P, nodes.cov_post[written])
+        apply_correction(pos, vel, C, bg, ba, toff, dx)
+        carry[CARRY_YAW_CORRECTIONS] -= dx[ATT + 2]
+        _store_nominal(st, nodes.nominal[written])
+        for a in CARRY_RESET_AT_NODE:
+            carry[a] = 0.0
+        st.counts[COUNT_NODE] += 1
+        written += 1
+    return written
 
 
-@njit(cache=True)
-def _backward(node_dx, node_Pm, node_Pp, node_gain, n_nodes, ds):
-    """RTS over nodes: ds[k] = smoothed error relative to the prior nominal at node k;
-    node_Pp is overwritten with the smoothed covariance."""
-    ds[n_nodes - 1] = node_dx[n_nodes - 1]
-    for k in range(n_nodes - 2, -1, -1):
-        G = node_gain[k].astype(np.float64)
-        ds[k] = node_dx[k] + G @ ds[k + 1]
-        Ps_next = node_Pp[k + 1].astype(np.float64)
-        Pm_next = node_Pm[k + 1].astype(np.float64)
-        node_Pp[k] = node_Pp[k].astype(np.float64) + G @ (Ps_next - Pm_next) @ G.T
+class NodeStore:
+    """Where the forward pass leaves each node's matrices (Pm, Pp, Φ) for the backward pass:
+    in memory. The pipeline passes a store on disk with the same three methods."""
 
+    def __init__(self):
+        self._chunks: list = []
 
-@njit(cache=True)
-def _outputs(t, i0, out_llh, out_vel, out_C, out_node, node_t, node_i, node_dx, node_Pm, node_Pp, ds,
-             n_nodes, smoothed, cov_out):
-    """Apply the smoothed (or forward) corrections per sample; covariance columns per sample:
-    pos 3x3 upper (nn, ne, nd, ee, ed, dd) and attitude φ 3x3 upper, interpolated between nodes."""
-    n = len(t)
-    iu = np.array([0, 0, 0, 1, 1, 2])
-    ju = np.array([0, 1, 2, 1, 2, 2])
-    for i in range(i0, n):
-        k = out_node[i]
-        at_node = node_i[k] == i
-        if smoothed:
-            if at_node:
-                corr = ds[k].copy()
-                w = 0.0
-            elif k + 1 < n_nodes:
-                w = (t[i] - node_t[k]) / (node_t[k + 1] - node_t[k])
-                corr = (1.0 - w) * (ds[k] - node_dx[k]) + w * ds[k + 1]
-            else:
-                w = 0.0
-                corr = ds[k] - node_dx[k]
-        else:
-            corr = node_dx[k].copy() if at_node else np.zeros(N_ERR)
-            w = 0.0 if (at_node or k + 1 >= n_nodes) else (t[i] - node_t[k]) / (node_t[k + 1] - node_t[k])
-        pos = out_llh[i].copy()
-        apply_position_correction(pos, corr[POS:POS + 3])
-        out_llh[i] = pos
-        out_vel[i] += corr[VEL:VEL + 3]
-        out_C[i] = rodrigues(-corr[ATT:ATT + 3]) @ out_C[i]
-        for c in range(6):
-            a, b = iu[c], ju[c]
-            lo = node_Pp[k, POS + a, POS + b]
-            lo_att = node_Pp[k, ATT + a, ATT + b]
-            if k + 1 < n_nodes and not at_node:
-                hi = node_Pp[k + 1, POS + a, POS + b] if smoothed else node_Pm[k + 1, POS + a, POS + b]
-                hi_att = node_Pp[k + 1, ATT + a, ATT + b] if smoothed else node_Pm[k + 1, ATT + a, ATT + b]
-            else:
-                hi, hi_att = lo, lo_att
-            cov_out[i, c] = (1.0 - w) * lo + w * hi
-            cov_out[i, 6 + c] = (1.0 - w) * lo_att + w * hi_att
+    def append(self, Pm: np.ndarray, Pp: np.ndarray, Phi: np.ndarray) -> None:
+        self._chunks.append((Pm.copy(), Pp.copy(), Phi.copy()))
 
+    def reversed_chunks(self):
+        """(first node index, Pm, Pp, Φ) of each appended chunk, the last first."""
+        starts = np.concatenate([[0], np.cumsum([len(c[0]) for c in self._chunks])])
+        for k in range(len(self._chunks) - 1, -1, -1):
+            yield int(starts[k]), *self._chunks[k]
 
-# --------------------------------------------------------------------------- batch API
+    def close(self) -> None:
+        self._chunks = []
 
 
 @dataclass
 class InsInit:
-    """Initial nominal state at IMU sample ``i0`` and its covariance."""
+    """Initial nominal state at IMU sample ``i0`` and its covariance; ``how`` says where it came from."""
 
     i0: int
     llh: np.ndarray
@@ -417,109 +496,230 @@ class InsInit:
     C_body_to_ned: np.ndarray
     gyro_bias: np.ndarray
     accel_bias: np.ndarray
+    time_offset: float
+    time_drift: float
     P: np.ndarray
     how: dict
 
+    def state(self) -> FilterState:
+        return FilterState(np.asarray(self.llh, np.float64).copy(), np.asarray(self.vel_ned, np.float64).copy(),
+                           np.ascontiguousarray(self.C_body_to_ned, np.float64).copy(),
+                           np.asarray(self.gyro_bias, np.float64).copy(), np.asarray(self.accel_bias, np.float64).copy(),
+                           np.array([self.time_offset, self.time_drift], np.float64),
+                           np.ascontiguousarray(self.P, np.float64).copy(),
+                           new_run_state(), np.zeros(N_CARRY), np.zeros(N_COUNT, np.int64),
+                           np.array([self.i0], np.int64))
 
-@dataclass
-class InsResult:
-    """Per IMU sample from ``i0``: position of the IMU (lat, lon rad, h m), velocity NED,
-    C_body_to_ned, covariance columns (see :func:`_outputs`); per GNSS epoch: innovation,
-    NIS, flag, IMU index; per node: time, biases."""
 
+def new_epoch_results(gnss: GnssArrays, preset_flags) -> EpochResults:
+    m = len(gnss.t)
+    return EpochResults(np.full((m, 3), np.nan), np.full(m, np.nan), np.asarray(preset_flags, np.int64).copy(),
+                        np.full(m, -1, np.int64), np.full(m, np.nan), np.zeros(m, np.bool_))
+
+
+class ForwardPass:
+    """The forward filter over a flight's arrays, advanced in calls of bounded memory.
+
+    ``keep_nodes``: keep each node's light part (for outputs and the smoother) and send its
+    matrices to ``store``; else nodes are dropped (alignment hypotheses, health checks)."""
+
+    def __init__(self, cfg, imu: ImuArrays, gnss: GnssArrays, init: InsInit, preset_flags, *, keep_nodes: bool = True,
+                 store: NodeStore | None = None, capacity: int = 4096):
+        self.cfg, self.imu, self.gnss, self.init = cfg, imu, gnss, init
+        self.state = init.state()
+        self.epochs = new_epoch_results(gnss, preset_flags)
+        self.keep_nodes = keep_nodes
+        self.store = (store if store is not None else NodeStore()) if keep_nodes else None
+        self._buf = new_node_buffer(capacity)
+        self._light: list = []
+        self.n_nodes = 0
+
+    @property
+    def done(self) -> bool:
+        return int(self.state.sample[0]) >= len(self.imu.t) - 1
+
+    @property
+    def t_now(self) -> float:
+        return float(self.imu.t[self.state.sample[0]])
+
+    @property
+    def loglik(self) -> float:
+        return float(self.state.carry[CARRY_LOGLIK])
+
+    @property
+    def yaw_corrections(self) -> float:
+        """Sum of the yaw corrections applied so far (rad): the start's yaw error, if it was the only one."""
+        return float(self.state.carry[CARRY_YAW_CORRECTIONS])
+
+    def advance(self, i_end: int | None = None) -> None:
+        """Process samples up to ``i_end`` (exclusive; default: the end)."""
+        i_end = len(self.imu.t) if i_end is None else min(int(i_end), len(self.imu.t))
+        while int(self.state.sample[0]) < i_end - 1:
+            written = forward(self.cfg, self.imu, self.gnss, self.state, self.epochs, self._buf, i_end)
+            self.n_nodes += written
+            if self.keep_nodes and written:
+                b = self._buf
+                self._light.append((b.t[:written].copy(), b.i[:written].copy(), b.dx[:written].copy(),
+                                    b.nominal[:written].copy(), b.cov_prior[:written].astype(np.float32),
+                                    b.cov_post[:written].astype(np.float32)))
+                self.store.append(b.Pm[:written], b.Pp[:written], b.Phi[:written])
+            if written == 0:
+                break
+        if self.done:
+            never = self.gnss.use & (self.epochs.imu_index < 0) & (self.epochs.flag != OUTSIDE)
+            self.epochs.flag[never] = OUTSIDE
+
+    def nodes(self) -> "Nodes":
+        """The kept nodes' light arrays (after :meth:`advance` to the end)."""
+        parts = list(zip(*self._light))
+        self._light = [tuple(np.concatenate(p) for p in parts)] if parts else []
+        t, i, dx, nominal, cov_prior, cov_post = self._light[0]
+        return Nodes(t, i, dx, nominal, cov_prior, cov_post)
+
+
+class Nodes(NamedTuple):
+    """The forward pass's nodes, light part: times, IMU samples, corrections, posterior nominal,
+    position/attitude covariance blocks of the prior and posterior."""
+
+    t: np.ndarray
+    i: np.ndarray
+    dx: np.ndarray
+    nominal: np.ndarray
+    cov_prior: np.ndarray
+    cov_post: np.ndarray
+
+
+# --------------------------------------------------------------------------- the backward pass
+
+
+@njit(cache=True)
+def _backward_chunk(k_lo, Pm, Pp, Phi, dx, ds_out, cov_out, nxt_ds, nxt_Ps, nxt_Pm, nxt_Phi, has_next):
+    """RTS over one chunk of nodes, from its last to its first. ``nxt_*`` carry the node after the
+    chunk (its smoothed error and covariance, prior covariance, transition into it); updated in place.
+
+    ds_k = dx_k + G_k ds_{k+1} (errors relative to the prior nominal), G_k = P⁺_k Φᵀ (P⁻_{k+1})⁻¹,
+    P^s_k = P⁺_k + G_k (P^s_{k+1} − P⁻_{k+1}) G_kᵀ. A state held fixed (zero variance: a time
+    offset given by the caller) has a zero row and column; 1 on its diagonal makes P⁻ invertible
+    without changing G (its row and column of P⁺Φᵀ are zero).
+    """
+    for r in range(len(Pm) - 1, -1, -1):
+        k = k_lo + r
+        Pp_k = Pp[r].astype(np.float64)
+        if has_next[0]:
+            Pm_inv = nxt_Pm.copy()
+            for e in range(N_ERR):
+                if Pm_inv[e, e] <= 0.0:
+                    Pm_inv[e, e] = 1.0
+            G = np.linalg.solve(Pm_inv, nxt_Phi @ Pp_k).T
+            ds = dx[k] + G @ nxt_ds
+            Ps = Pp_k + G @ (nxt_Ps - nxt_Pm) @ G.T
+        else:
+            ds = dx[k].copy()
+            Ps = Pp_k
+        ds_out[k] = ds
+        _blocks(Ps, cov_out[k])
+        nxt_ds[:] = ds
+        nxt_Ps[:, :] = Ps
+        nxt_Pm[:, :] = Pm[r].astype(np.float64)
+        nxt_Phi[:, :] = Phi[r].astype(np.float64)
+        has_next[0] = True
+
+
+class Smoothed(NamedTuple):
+    """Per node: the smoothed error relative to the prior nominal, and its covariance blocks."""
+
+    ds: np.ndarray
+    cov: np.ndarray
+
+
+def smooth(nodes: Nodes, store: NodeStore) -> Smoothed:
+    """The RTS backward pass over the stored nodes."""
+    n = len(nodes.t)
+    ds = np.zeros((n, N_ERR))
+    cov = np.zeros((n, N_COV))
+    nxt = (np.zeros(N_ERR), np.zeros((N_ERR, N_ERR)), np.zeros((N_ERR, N_ERR)), np.zeros((N_ERR, N_ERR)),
+           np.zeros(1, np.bool_))
+    for k_lo, Pm, Pp, Phi in store.reversed_chunks():
+        _backward_chunk(k_lo, Pm, Pp, Phi, nodes.dx, ds, cov, *nxt)
+    return Smoothed(ds, cov)
+
+
+# --------------------------------------------------------------------------- per-sample outputs
+
+
+@njit(cache=True)
+def _samples(imu, node_t, node_i, nominal, dx, ds, cov_a, cov_b, smoothed, k0, k1, i_base,
+             out_llh, out_vel, out_C, out_cov):
+    """Samples of nodes [k0, k1): the mechanization re-run from each node's posterior (the same
+    arithmetic as the forward pass), the correction interpolated between the node (smoothed:
+    ds_k − dx_k relative to its posterior) and the next (ds_{k+1} relative to its prior);
+    covariance blocks between ``cov_a[k]`` and ``cov_b[k]`` (the next node's)."""
+    t, gyro, acc = imu.t, imu.gyro, imu.accel
+    n_nodes = len(node_t)
+    pos, vel, C = np.empty(3), np.empty(3), np.empty((3, 3))
+    bg, ba = np.empty(3), np.empty(3)
+    corr = np.zeros(N_ERR)
+    for k in range(k0, k1):
+        row = nominal[k]
+        for a in range(3):
+            pos[a] = row[NOM_POS + a]
+            vel[a] = row[NOM_VEL + a]
+            bg[a] = row[NOM_BG + a]
+            ba[a] = row[NOM_BA + a]
+            for b in range(3):
+                C[a, b] = row[NOM_C + 3 * a + b]
+        last = k + 1 >= n_nodes
+        i_stop = node_i[k] + 1 if last else node_i[k + 1]
+        for i in range(node_i[k], i_stop):
+            if i > node_i[k]:
+                mechanize(pos, vel, C, gyro[i - 1], gyro[i], acc[i - 1], acc[i], bg, ba, t[i] - t[i - 1])
+                if i % 256 == 0:
+                    orthonormalize(C)
+            w = 0.0 if last else (t[i] - node_t[k]) / (node_t[k + 1] - node_t[k])
+            if smoothed:
+                for e in range(N_ERR):
+                    corr[e] = (1.0 - w) * (ds[k, e] - dx[k, e]) + (w * ds[k + 1, e] if not last else 0.0)
+            o = i - i_base
+            p = pos.copy()
+            apply_position_correction(p, corr[POS:POS + 3])
+            out_llh[o] = p
+            for a in range(3):
+                out_vel[o, a] = vel[a] + corr[VEL + a]
+            out_C[o] = rodrigues(-corr[ATT:ATT + 3]) @ C
+            for c in range(N_COV):
+                hi = cov_a[k, c] if last else cov_b[k + 1, c]
+                out_cov[o, c] = (1.0 - w) * cov_a[k, c] + w * hi
+
+
+class SampleChunk(NamedTuple):
+    """Per IMU sample of one chunk: IMU-clock time, IMU position (lat, lon, h), velocity NED,
+    C_body_to_ned, covariance blocks (:data:`aeromap.nav.states.N_COV`)."""
+
+    i: np.ndarray
     t: np.ndarray
     llh: np.ndarray
     vel_ned: np.ndarray
     C_body_to_ned: np.ndarray
     cov: np.ndarray
-    epoch_innov: np.ndarray
-    epoch_nis: np.ndarray
-    epoch_flag: np.ndarray
-    epoch_vel_nis: np.ndarray
-    epoch_vel_accepted: np.ndarray
-    node_t: np.ndarray
-    node_bias: np.ndarray
-    smoothed: bool
 
 
-def initial_covariance(opt: InsOptions) -> np.ndarray:
-    sd = np.concatenate([np.full(3, opt.pos_sd0), np.full(3, opt.vel_sd0),
-                         [opt.tilt_sd0, opt.tilt_sd0, opt.yaw_sd0],
-                         np.full(3, opt.gyro_bias_sd0), np.full(3, opt.accel_bias_sd0)])
-    return np.diag(sd ** 2)
-
-
-def run_batch(t, gyro_body, accel_body, gnss: dict, init: InsInit, opt: InsOptions, *, lever_gnss_body,
-              stationary=None, attitude_rpy=None, attitude_sd=None, smooth: bool = True) -> InsResult:
-    """Forward filter (and RTS smoother) over arrays.
-
-    ``gnss``: ``t``, ``llh`` (n, 3: lat, lon rad, h m of the antenna), ``var_ned`` (n, 3 m²,
-    already inflated), ``quality`` (n,), ``use`` (bool n: False = withheld/unusable, with
-    ``flag`` pre-set). ``lever_gnss_body``: antenna minus IMU position, body frame (m).
-    """
-    t = np.ascontiguousarray(t, np.float64)
-    n = len(t)
-    m = len(gnss["t"])
-    i0 = init.i0
-    span = t[-1] - t[i0]
-    max_nodes = int(span / opt.node_interval_s) + m + 2 + (int(span * opt.attitude_rate_hz) + 1)
-    pos, vel, C = init.llh.astype(np.float64).copy(), init.vel_ned.astype(np.float64).copy(), init.C_body_to_ned.copy()
-    bg, ba, P = init.gyro_bias.astype(np.float64).copy(), init.accel_bias.astype(np.float64).copy(), init.P.copy()
-    rate = 1.0 / np.median(np.diff(t[i0:i0 + 1000]))
-    qc = np.array([opt.gyro_arw ** 2, opt.accel_vrw ** 2, opt.gyro_bias_walk ** 2, opt.accel_bias_walk ** 2])
-    if stationary is None or not opt.zupt:
-        stationary = np.zeros(n, bool)
-    if opt.attitude not in ("off", "tilt", "full"):
-        raise ValueError(f"attitude updates {opt.attitude!r}: off, tilt or full")
-    use_att = opt.attitude != "off" and opt.attitude_rate_hz > 0 and attitude_rpy is not None
-    att_every = max(1, int(round(rate / opt.attitude_rate_hz))) if use_att else 0
-    if attitude_rpy is None:
-        attitude_rpy = np.full((1, 3), np.nan)
-    att_var = float((attitude_sd if attitude_sd is not None else np.radians(0.5)) * opt.attitude_sd_factor) ** 2
-    out_llh = np.zeros((n, 3))
-    out_vel = np.zeros((n, 3))
-    out_C = np.zeros((n, 3, 3))
-    out_node = np.zeros(n, np.int64)
-    node_t = np.zeros(max_nodes)
-    node_i = np.zeros(max_nodes, np.int64)
-    node_dx = np.zeros((max_nodes, N_ERR))
-    node_Pm = np.zeros((max_nodes, N_ERR, N_ERR), np.float32)
-    node_Pp = np.zeros((max_nodes, N_ERR, N_ERR), np.float32)
-    node_gain = np.zeros((max_nodes, N_ERR, N_ERR), np.float32)
-    node_bias = np.zeros((max_nodes, 6))
-    ep_innov = np.full((m, 3), np.nan)
-    ep_nis = np.full(m, np.nan)
-    ep_flag = np.asarray(gnss.get("flag", np.zeros(m)), np.int64).copy()
-    ep_imu = np.full(m, -1, np.int64)
-    ep_vnis = np.full(m, np.nan)
-    ep_vok = np.zeros(m, np.bool_)
-    vel_g = np.asarray(gnss.get("vel_ned", np.full((m, 3), np.nan)), np.float64)
-    if not opt.gnss_velocity:
-        vel_g = np.full((m, 3), np.nan)
-    vvar_g = np.asarray(gnss.get("vel_var_ned", np.full((m, 3), 0.01)), np.float64)
-    n_nodes = _forward(t, np.ascontiguousarray(gyro_body, np.float64), np.ascontiguousarray(accel_body, np.float64),
-                       i0, pos, vel, C, bg, ba, P, qc, opt.node_interval_s,
-                       np.ascontiguousarray(gnss["t"], np.float64), np.ascontiguousarray(gnss["llh"], np.float64),
-                       np.ascontiguousarray(gnss["var_ned"], np.float64),
-                       np.ascontiguousarray(gnss.get("var_update_ned", gnss["var_ned"]), np.float64),
-                       np.asarray(gnss["quality"], np.float64),
-                       np.asarray(gnss["use"], np.bool_), np.ascontiguousarray(vel_g), np.ascontiguousarray(vvar_g),
-                       np.asarray(lever_gnss_body, np.float64), opt.gate_chi2,
-                       opt.reset_after_s, np.asarray(stationary, np.bool_), opt.zupt_vel_sd ** 2, opt.zaru_rate_sd ** 2,
-                       opt.nhc, opt.nhc_vel_sd ** 2, np.ascontiguousarray(attitude_rpy, np.float64), att_var, att_every,
-                       3 if opt.attitude == "full" else 2,
-                       out_llh, out_vel, out_C, out_node, node_t, node_i, node_dx, node_Pm, node_Pp, node_gain,
-                       node_bias, ep_innov, ep_nis, ep_flag, ep_imu, ep_vnis, ep_vok, 1.0 / opt.nhc_rate_hz,
-                       opt.nhc_lever_sd_m)
-    ds = np.zeros((n_nodes, N_ERR))
-    if smooth:
-        _backward(node_dx, node_Pm, node_Pp, node_gain, n_nodes, ds)
-    cov = np.zeros((n, 12))
-    _outputs(t, i0, out_llh, out_vel, out_C, out_node, node_t, node_i, node_dx, node_Pm, node_Pp, ds, n_nodes,
-             smooth, cov)
-    sl = slice(i0, n)
-    return InsResult(t[sl], out_llh[sl], out_vel[sl], out_C[sl], cov[sl], ep_innov, ep_nis, ep_flag,
-                     ep_vnis, ep_vok, node_t[:n_nodes], node_bias[:n_nodes], smooth)
+def sample_chunks(imu: ImuArrays, nodes: Nodes, smoothed: Smoothed | None, nodes_per_chunk: int = 4096):
+    """Yield :class:`SampleChunk` from the first node's sample to the last, forward or smoothed."""
+    n_nodes = len(nodes.t)
+    if smoothed is None:
+        ds, cov_a, cov_b = nodes.dx, nodes.cov_post, nodes.cov_prior
+    else:
+        ds, cov_a, cov_b = smoothed.ds, smoothed.cov, smoothed.cov
+    for k0 in range(0, n_nodes, nodes_per_chunk):
+        k1 = min(n_nodes, k0 + nodes_per_chunk)
+        i_lo = int(nodes.i[k0])
+        i_hi = int(nodes.i[k1]) if k1 < n_nodes else int(nodes.i[-1]) + 1
+        size = i_hi - i_lo
+        out = (np.empty((size, 3)), np.empty((size, 3)), np.empty((size, 3, 3)), np.empty((size, N_COV)))
+        _samples(imu, nodes.t, nodes.i, nodes.nominal, nodes.dx, ds, cov_a, cov_b, smoothed is not None, k0, k1, i_lo,
+                 *out)
+        idx = np.arange(i_lo, i_hi)
+        yield SampleChunk(idx, imu.t[idx], *out)
 
 
 # --------------------------------------------------------------------------- streaming API
@@ -527,39 +727,41 @@ def run_batch(t, gyro_body, accel_body, gnss: dict, init: InsInit, opt: InsOptio
 
 class StreamingIns:
     """The forward filter sample by sample (on-board, real-time use): push IMU samples and
-    GNSS epochs in time order, read :meth:`estimate` whenever needed."""
+    GNSS epochs in time order, read :meth:`estimate` whenever needed. The same compiled steps
+    as the batch; ``cfg``: :class:`aeromap.nav.config.KernelConfig`."""
 
-    def __init__(self, init: InsInit, t0: float, gyro0, accel0, opt: InsOptions, lever_gnss_body):
-        self.opt = opt
-        self.pos, self.vel = init.llh.astype(np.float64).copy(), init.vel_ned.astype(np.float64).copy()
-        self.C = init.C_body_to_ned.astype(np.float64).copy()
-        self.bg, self.ba = init.gyro_bias.astype(np.float64).copy(), init.accel_bias.astype(np.float64).copy()
-        self.P = init.P.copy()
+    def __init__(self, init: InsInit, gyro0, accel0, cfg, t0: float):
+        st = init.state()
+        self.cfg = cfg
+        self.pos, self.vel, self.C, self.bg, self.ba, self.toff, self.P = st.pos, st.vel, st.C, st.bg, st.ba, \
+            st.toff, st.P
         self.t, self.gyro, self.accel = t0, np.asarray(gyro0, np.float64), np.asarray(accel0, np.float64)
-        self.lever = np.asarray(lever_gnss_body, np.float64)
-        self.qc = np.array([opt.gyro_arw ** 2, opt.accel_vrw ** 2, opt.gyro_bias_walk ** 2, opt.accel_bias_walk ** 2])
         self._fn = np.zeros(3)
+        self._w = np.zeros(3)
+        self._n = 0
         self._dt = 0.0
         self._run = new_run_state()
+        self._t_last = t0
         self.samples = 0
-        self.float_factor = 1.0
 
     def push_imu(self, t: float, gyro, accel) -> None:
         gyro, accel = np.asarray(gyro, np.float64), np.asarray(accel, np.float64)
         dt = t - self.t
         f_ned = mechanize(self.pos, self.vel, self.C, self.gyro, gyro, self.accel, accel, self.bg, self.ba, dt)
         self._fn += f_ned * dt
+        self._w += gyro
+        self._n += 1
         self._dt += dt
         self.t, self.gyro, self.accel = t, gyro, accel
         self.samples += 1
         if self.samples % 256 == 0:
             orthonormalize(self.C)
-        if self._dt >= self.opt.node_interval_s:
+        if self._dt >= self.cfg.node_dt:
             self._propagate()
 
     def _propagate(self) -> None:
         if self._dt > 0:
-            Phi, Qd = transition(self.C, self._fn / self._dt, self.pos, self.vel, self._dt, self.qc)
+            Phi, Qd = transition(self.C, self._fn / self._dt, self.pos, self.vel, self._dt, self.cfg)
             self.P[:, :] = Phi @ self.P @ Phi.T + Qd
         self._fn[:] = 0.0
         self._dt = 0.0
@@ -567,15 +769,24 @@ class StreamingIns:
     def push_gnss(self, t: float, llh, var_ned, quality: int = 1) -> tuple[np.ndarray, float, int]:
         """One antenna position (lat, lon rad, h m) with its variances (m²); returns (innovation, NIS, flag)."""
         self._propagate()
+        omega = self._w / max(self._n, 1) - self.bg
+        self._w[:] = 0.0
+        self._n = 0
         dx = np.zeros(N_ERR)
         var = np.asarray(var_ned, np.float64)
-        innov, nis, flag = gnss_epoch(self.P, dx, self.pos, self.vel, self.C, np.asarray(llh, np.float64),
-                                      var, var * (1.0 if quality == 1 else self.float_factor), self.t - t, self.lever, float(quality), t,
-                                      self.opt.gate_chi2, self.opt.reset_after_s, self._run)
-        apply_correction(self.pos, self.vel, self.C, self.bg, self.ba, dx)
+        self.toff[0] += self.toff[1] * (self.t - self._t_last)
+        self._t_last = self.t
+        innov, nis, _, flag = gnss_epoch(self.P, dx, self.pos, self.vel, self.C, omega, np.asarray(llh, np.float64),
+                                         var, var, self.t - (t - self.toff[0]), self.cfg.lever, float(quality), t,
+                                         self.cfg.gate, self.cfg.reset_after, self._run)
+        apply_correction(self.pos, self.vel, self.C, self.bg, self.ba, self.toff, dx)
         return innov, float(nis), int(flag)
 
     def estimate(self) -> dict:
-        return {"t_gps": self.t, "llh": self.pos.copy(), "vel_ned": self.vel.copy(), "C_body_to_ned": self.C.copy(),
-                "gyro_bias": self.bg.copy(), "accel_bias": self.ba.copy(),
-                "pos_sd_ned": np.sqrt(np.diag(self.P)[POS:POS + 3])}
+        return {"t_gps": self.t + self.toff[0], "llh": self.pos.copy(), "vel_ned": self.vel.copy(),
+                "C_body_to_ned": self.C.copy(), "gyro_bias": self.bg.copy(), "accel_bias": self.ba.copy(),
+                "time_offset_s": float(self.toff[0]), "time_drift": float(self.toff[1]), "pos_sd_ned": np.sqrt(np.diag(self.P)[POS:POS + 3])}
+
+
+__all__ = ["ImuArrays", "GnssArrays", "EpochResults", "FilterState", "InsInit", "ForwardPass", "NodeStore", "Nodes",
+           "Smoothed", "SampleChunk", "smooth", "sample_chunks", "StreamingIns", "nominal_row", "FLAG_NAMES"]

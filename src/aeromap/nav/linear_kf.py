@@ -230,7 +230,7 @@ def gnss_update(x, P, ant_ned, var, lever, order, rpy_meas, t, quality, gate, re
 
 @njit(cache=True)
 def _run(t_grid, x, P, Fc, Qc, intensity, t_imu, gyro, accel, rpy, t_g, ant_g, var_g, qual_g, use_g, lever,
-         gyro_var, accel_var, euler_var, g, gate, reset_after, out_x, out_var, ep_innov, ep_nis, ep_flag):
+         gyro_var, accel_var, euler_var, g, gate, reset_after, run, out_x, out_var, ep_innov, ep_nis, ep_flag):
     order = Fc.shape[0]
     n_imu = len(t_imu)
     m = len(t_g)
@@ -242,7 +242,6 @@ def _run(t_grid, x, P, Fc, Qc, intensity, t_imu, gyro, accel, rpy, t_g, ant_g, v
         if use_g[j]:
             ep_flag[j] = OUTSIDE
         j += 1
-    run = np.array([np.nan, -1.0, 0.0])
     for k in range(len(t_grid)):
         if k > 0:
             _predict(x, P, Fc, Qc, intensity)
@@ -297,22 +296,23 @@ def to_layout(which: str, chains: np.ndarray) -> np.ndarray:
     return chains.reshape(len(chains), -1)[:, index]
 
 
-def run_batch(which: str, t_imu, gyro_body, accel_body, rpy, gnss: dict, lever_body, origin, opt: KfOptions,
+def run_batch(which: str, t_imu, gyro_body, accel_body, rpy, gnss, flags, lever_body, origin, opt: KfOptions,
               init_rpy=None) -> dict:
     """kf12 / kf18 over a flight's arrays: states on the prediction grid, epoch flags.
 
-    ``gnss`` as for :func:`aeromap.nav.ins.run_batch`; ``rpy`` the IMU filter's attitude at
-    ``t_imu`` (or None); ``init_rpy`` the initial attitude when the IMU has none.
+    ``gnss``: :class:`aeromap.nav.ins.GnssArrays`, ``flags`` the epochs' preset flags; ``rpy``
+    the IMU filter's attitude at ``t_imu`` (or None); ``init_rpy`` the initial attitude when the
+    IMU has none.
     """
-    use = np.flatnonzero(gnss["use"] & (gnss["t"] >= t_imu[0]))
+    use = np.flatnonzero(gnss.use & (gnss.t >= t_imu[0]))
     if len(use) < 2:
         from aeromap.errors import ConfigError
 
         raise ConfigError("fewer than two usable GNSS epochs inside the IMU's time span")
     T = 1.0 / opt.predict_rate_hz
-    t0 = gnss["t"][use[0]]
+    t0 = gnss.t[use[0]]
     t_grid = t0 + T * np.arange(int((t_imu[-1] - t0) / T) + 1)
-    ant_ned = frames.geodetic_to_ned(gnss["llh"][:, 0], gnss["llh"][:, 1], gnss["llh"][:, 2], *origin)
+    ant_ned = frames.geodetic_to_ned(gnss.llh[:, 0], gnss.llh[:, 1], gnss.llh[:, 2], *origin)
     rpy = np.full((len(t_imu), 3), np.nan) if rpy is None else np.asarray(rpy, np.float64)
     i0 = min(int(np.searchsorted(t_imu, t0)), len(t_imu) - 1)
     att0 = rpy[i0] if np.isfinite(rpy[i0]).all() else np.asarray(init_rpy if init_rpy is not None else (0, 0, 0),
@@ -325,21 +325,21 @@ def run_batch(which: str, t_imu, gyro_body, accel_body, rpy, gnss: dict, lever_b
     x[0:3, -1] = att0
     x[3:6, -1] = ant_ned[use[0]] - frames.euler_to_dcm(*att0) @ lever
     P[0:3, -1, -1] = max(opt.euler_var, np.radians(2) ** 2)
-    P[3:6, -1, -1] = gnss["var_ned"][use[0]]
-    m = len(gnss["t"])
+    P[3:6, -1, -1] = gnss.var[use[0]]
+    m = len(gnss.t)
     x_first = to_layout(which, x[None])[0]
     out_x = np.zeros((len(t_grid), 9))  # pos NED, vel NED, roll pitch yaw
     out_var = np.zeros((len(t_grid), 6))  # pos NED, roll pitch yaw
     ep_innov = np.full((m, 3), np.nan)
     ep_nis = np.full(m, np.nan)
-    ep_flag = np.asarray(gnss["flag"], np.int64).copy()
+    ep_flag = np.asarray(flags, np.int64).copy()
     g = float(gravity(origin[0], origin[2]))
     _run(t_grid, x, P, Fc, Qc, np.asarray(opt.intensity, np.float64), np.asarray(t_imu, np.float64),
          np.ascontiguousarray(gyro_body, np.float64), np.ascontiguousarray(accel_body, np.float64),
-         np.ascontiguousarray(rpy), np.asarray(gnss["t"], np.float64), np.ascontiguousarray(ant_ned),
-         np.ascontiguousarray(gnss["var_ned"], np.float64), np.asarray(gnss["quality"], np.float64),
-         np.asarray(gnss["use"], np.bool_), lever, opt.gyro_var, opt.accel_var, opt.euler_var, g, opt.gate_chi2,
-         opt.reset_after_s, out_x, out_var, ep_innov, ep_nis, ep_flag)
+         np.ascontiguousarray(rpy), np.asarray(gnss.t, np.float64), np.ascontiguousarray(ant_ned),
+         np.ascontiguousarray(gnss.var, np.float64), np.asarray(gnss.quality, np.float64),
+         np.asarray(gnss.use, np.bool_), lever, opt.gyro_var, opt.accel_var, opt.euler_var, g, opt.gate_chi2,
+         opt.reset_after_s, new_run_state(), out_x, out_var, ep_innov, ep_nis, ep_flag)
     pos_cov6 = np.zeros((len(t_grid), 6))
     pos_cov6[:, [0, 3, 5]] = out_var[:, :3]
     rpy_out = out_x[:, 6:9].copy()

@@ -1,4 +1,4 @@
-"""Measurement noise identification from a static recording (thesis 5.3.2).
+"""Measurement noise identification: from a static recording (thesis 5.3.2), and in motion.
 
 With the sensor still, everything recorded is noise around a constant: per quantity the
 mean, the variance per axis (unbiased) and the full covariance, for inspection. The
@@ -31,3 +31,21 @@ def identify(samples: np.ndarray, detrend: bool = True) -> dict:
     cov = np.cov(x, rowvar=False, ddof=1).reshape(x.shape[1], x.shape[1])
     return {"samples": n, "mean": x.mean(0), "variance": np.diag(cov).copy(), "sd": np.sqrt(np.diag(cov)),
             "covariance": cov, "drift_per_sample": slope}
+
+
+def in_motion(x: np.ndarray, moving: np.ndarray) -> np.ndarray:
+    """Per-sample white-noise sd per axis of a signal (n, k) while the platform moves.
+
+    The motion itself is slow next to the sample rate, noise and vibration are not: the
+    second difference x[i+1] − 2x[i] + x[i−1] removes the motion (a 2 Hz manoeuvre sampled
+    at 250 Hz keeps 0.25 % of its amplitude) and keeps white noise with variance 6σ², so
+    σ² = var(second difference) / 6 over the samples where ``moving`` holds (the noise of a
+    multicopter in flight is tens of times what the same IMU shows on the ground, motors off).
+    Returns NaN per axis when fewer than 100 moving samples exist.
+    """
+    x = np.asarray(x, np.float64)
+    d2 = x[2:] - 2.0 * x[1:-1] + x[:-2]
+    sel = np.asarray(moving, bool)[1:-1] & np.all(np.isfinite(d2), axis=1)
+    if sel.sum() < 100:
+        return np.full(x.shape[1], np.nan)
+    return np.sqrt(np.mean(d2[sel] ** 2, axis=0) / 6.0)

@@ -15,10 +15,9 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-WGS84_A = 6378137.0
-WGS84_E2 = 6.69437999014e-3
-OMEGA_IE = 7.292115e-5  # rad/s
-GM = 3.986004418e14
+from aeromap.frames import NORMAL_GRAVITY_EQUATOR, NORMAL_GRAVITY_K, OMEGA_EARTH, WGS84_A, WGS84_E2, WGS84_F, WGS84_M
+
+OMEGA_IE = OMEGA_EARTH  # rad/s (the strapdown literature's name)
 
 
 @njit(cache=True)
@@ -33,9 +32,8 @@ def radii(lat):
 def gravity(lat, h):
     """Normal gravity magnitude (m/s², positive down) at geodetic latitude and height."""
     s2 = np.sin(lat) ** 2
-    g0 = 9.7803253359 * (1.0 + 0.00193185265241 * s2) / np.sqrt(1.0 - WGS84_E2 * s2)
-    return g0 * (1.0 - 2.0 * h / WGS84_A * (1.0 + 1.0 / 298.257223563 + 0.00344978600308
-                                             - 2.0 * 1.0 / 298.257223563 * s2) + 3.0 * h * h / WGS84_A ** 2)
+    g0 = NORMAL_GRAVITY_EQUATOR * (1.0 + NORMAL_GRAVITY_K * s2) / np.sqrt(1.0 - WGS84_E2 * s2)
+    return g0 * (1.0 - 2.0 * h / WGS84_A * (1.0 + WGS84_F + WGS84_M - 2.0 * WGS84_F * s2) + 3.0 * h * h / WGS84_A ** 2)
 
 
 @njit(cache=True)

@@ -174,7 +174,8 @@ def against_fixes(traj: dict, meta: dict, pos_path: Path, outages: Outages, flig
     if flight is not None:
         lever = np.asarray(load_flight_toml(Path(flight) / "flight.toml")[0].gnss.antenna.lever_arm_m, np.float64)
     t = t_fix[held]
-    est = interpolate(traj, t, ["lat", "lon", "h", "roll", "pitch", "yaw"], wrap=False)
+    est = interpolate(traj, t, ["lat", "lon", "h", "roll", "pitch", "yaw"] +
+                      [k for k in ("sd_n", "sd_e", "cov_ne") if k in traj], wrap=False)
     C = frames.euler_to_dcm(est["roll"], est["pitch"], est["yaw"])
     fix_lat, fix_lon = np.radians(sol["lat_deg"][held]), np.radians(sol["lon_deg"][held])
     fix_ecef = frames.geodetic_to_ecef(fix_lat, fix_lon, sol["h"][held])
@@ -194,8 +195,27 @@ def against_fixes(traj: dict, meta: dict, pos_path: Path, outages: Outages, flig
             out["windows"].append({"start_s": float(a - t_fix[0]), "end_s": float(b - t_fix[0]), "epochs": int(w.sum()),
                                    "h_rmse_m": summary(h[w])["rmse"], "h_max_m": summary(h[w])["max"],
                                    "v_rmse_m": summary(err[w, 2])["rmse"]})
+    if {"sd_n", "sd_e", "cov_ne"} <= set(est):
+        out.update(outage_nees(err[:, :2], est, t, windows))
     out["_series"] = {"t": t, "h": h, "v": err[:, 2]}
     return out
+
+
+def outage_nees(err_ne, est: dict, t, windows) -> dict:
+    """Horizontal position NEES (2 dof) of the held-out fixes against the trajectory's own
+    covariance (body origin; the fix's own noise is not added: RTK fixes are centimetres, the
+    outage errors metres), with the 95 % band of its mean: the errors within one window are
+    correlated, so the band uses the effective number of independent values (one per window
+    at least)."""
+    P = np.zeros((len(t), 2, 2))
+    P[:, 0, 0], P[:, 1, 1] = est["sd_n"] ** 2, est["sd_e"] ** 2
+    P[:, 0, 1] = P[:, 1, 0] = est["cov_ne"]
+    nees = np.einsum("ni,ni->n", err_ne, np.linalg.solve(P, err_ne[..., None])[..., 0])
+    per_window = [float(np.mean(nees[(t >= a) & (t < b)])) for a, b in windows if ((t >= a) & (t < b)).any()]
+    n_eff = max(float(len(per_window)), min(effective_samples(nees), float(len(nees))))
+    return {"outage_nees_mean": float(np.mean(nees)), "outage_nees_dof": 2,
+            "outage_nees_effective_samples": n_eff, "outage_nees_band95": nees_band(2, n_eff),
+            "outage_nees_per_window": per_window}
 
 
 def evaluate(traj_path, truth_path, *, flight=None, outages: Outages | None = None) -> dict:

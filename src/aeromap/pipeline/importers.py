@@ -17,12 +17,12 @@ from pathlib import Path
 import numpy as np
 
 from aeromap.errors import ConfigError
+from aeromap.frames import STANDARD_GRAVITY
 from aeromap.formats import csv_numeric, mip, rtklib_pos, rtklib_tag
 from aeromap.pipeline.files import atomic_path
 from aeromap.rig import dump_flight_toml, load_flight_toml
 from aeromap.timebase import gps_to_week_tow
 
-STANDARD_GRAVITY = 9.80665
 ACCEL_UNITS = {"g": STANDARD_GRAVITY, "mps2": 1.0}
 GYRO_UNITS = {"dps": np.pi / 180.0, "radps": 1.0}
 COLUMN_NAMES = ("ax", "ay", "az", "gx", "gy", "gz", "t")

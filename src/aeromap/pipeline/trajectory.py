@@ -1,4 +1,4 @@
-"""``aeromap trajectory``: a flight folder -> the filtered trajectory table of the body origin.
+"""``aeromap trajectory``: a flight's IMU and GNSS tables -> the filtered trajectory of the body origin.
 
 Filters: ``ins`` (error-state GNSS/INS with RTS smoother, :mod:`aeromap.nav.ins`), ``kf12``
 and ``kf18`` (the thesis's linear filters, :mod:`aeromap.nav.linear_kf`). Output: a table
@@ -6,27 +6,54 @@ and ``kf18`` (the thesis's linear filters, :mod:`aeromap.nav.linear_kf`). Output
 the flight origin), ``vn``, ``ve``, ``vd``, ``roll``, ``pitch``, ``yaw`` (rad), their standard
 deviations (``sd_n`` .. ``sd_yaw``) and position covariances (``cov_ne``, ``cov_nd``,
 ``cov_ed``); beside it ``<name>.gnss.<ext>`` with one row per GNSS epoch (innovation,
-NIS, flag) and ``<name>.json`` naming the flight, filter, options and counts.
+NIS, flag) and ``<name>.json`` naming the flight, filter, options and what the filter found.
+
+The ``ins`` run, with nothing but the rig and the data (:func:`solve_ins`):
+
+1. The configuration from the rig and the caller's overrides (:func:`aeromap.nav.config.build_config`):
+   the platform kind sets the constraints.
+2. GNSS variances from the reported sds (floored by the rig's), inflated by quality; the
+   withheld epochs (``--outages``) are marked and never read again, by anything.
+3. Rest from the IMU (and the usable GNSS speeds); the IMU noise of the flight in motion
+   (:func:`aeromap.nav.noise.in_motion`) where it exceeds the rig's.
+4. Level and gyro bias at the start; the heading from a bank of filters over heading
+   hypotheses (:func:`aeromap.nav.align.align_heading`), or the IMU's own attitude when it has
+   one that agrees with that, or as asked.
+5. The forward pass with the IMU-GNSS time offset as a state (``--time-offset auto``),
+   watched by :mod:`aeromap.nav.health`: a diverged pass is re-initialized (the next heading
+   hypothesis, wider initial uncertainty) and, if that fails too, the run stops with an error.
+6. The RTS smoother; the table is produced a chunk at a time while it is written.
+
+The trajectory is given on the GNSS time scale (``t_gps`` = IMU time + the time offset);
+``time_scale="imu"`` keeps the IMU's clock.
 """
 
 from __future__ import annotations
 
 import json
 import time
-from dataclasses import asdict, dataclass, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
+from typing import Callable, Iterable
 
 import numpy as np
 
 from aeromap import frames
-from aeromap.errors import ConfigError
-from aeromap.nav import align, ins, linear_kf
+from aeromap.errors import AeromapError, ConfigError
+from aeromap.nav import align, gnss_timing, health, ins, linear_kf
+from aeromap.nav import noise as imu_noise
+from aeromap.nav.config import InsConfig, build_config
+from aeromap.nav.states import COV_ATT, COV_POS, TIME_OFF, TIME_RATE, initial_covariance, upper_to_matrix
+from aeromap.nav.strapdown import apply_position_correction
 from aeromap.pipeline.files import atomic_path
 from aeromap.pipeline.navdata import GnssTable, ImuTable, load_gnss, load_imu
-from aeromap.pipeline.tables import table_kind, write_table
+from aeromap.pipeline.spill import DiskNodeStore
+from aeromap.pipeline.tables import TableWriter, table_kind, write_table
 from aeromap.rig import Rig, load_flight_toml
 
 FILTERS = ("kf12", "kf18", "ins")
+TIME_SCALES = ("gnss", "imu")
+REINIT_ATTEMPTS = 2
 
 
 @dataclass(frozen=True)
@@ -65,116 +92,304 @@ def in_windows(t: np.ndarray, windows: np.ndarray) -> np.ndarray:
     return inside
 
 
-def ins_options(rig: Rig, **overrides) -> ins.InsOptions:
-    """INS noise from the rig (per-sample sd at the IMU rate -> densities), then overrides."""
-    root = np.sqrt(rig.imu.rate_hz)
-    opt = ins.InsOptions(gyro_arw=rig.imu.gyro_noise_sd / root, accel_vrw=rig.imu.accel_noise_sd / root,
-                         gyro_bias_walk=max(rig.imu.gyro_bias_walk, 1e-7),
-                         accel_bias_walk=max(rig.imu.accel_bias_walk, 1e-6),
-                         gyro_bias_sd0=max(rig.imu.gyro_bias_sd, 1e-4), accel_bias_sd0=max(rig.imu.accel_bias_sd, 1e-3))
-    return replace(opt, **{k: v for k, v in overrides.items() if v is not None})
+# --------------------------------------------------------------------------- measurements and start
 
 
-def gnss_measurements(gnss: GnssTable, opt: ins.InsOptions, withheld: np.ndarray, floor_sd_ned=0.0) -> dict:
-    """Per-epoch variances (reported sd, at least the rig's ``noise_sd_m``, inflated by quality)
-    and which epochs the filter may use."""
-    floor = np.maximum(np.asarray(floor_sd_ned, np.float64), opt.min_gnss_sd_m)
-    factor = np.array([opt.quality_sd_factor.get(int(q), 10.0) for q in gnss.quality])
+def gnss_measurements(gnss: GnssTable, cfg: InsConfig, withheld: np.ndarray) -> tuple[ins.GnssArrays, np.ndarray,
+                                                                                       np.ndarray]:
+    """(epochs for the filter, preset flags, sd used per epoch): reported sd, at least the rig's
+    GNSS noise, inflated by quality; withheld and unusable epochs get ``use`` False and their
+    flag, and nothing of theirs is read (their values are replaced by NaN here)."""
+    withheld = np.asarray(withheld, bool)
+    usable = (gnss.quality > 0) & np.isfinite(gnss.llh).all(1) & ~withheld
+    floor = np.maximum(np.asarray(cfg.gnss_floor_sd_m, np.float64), cfg.min_gnss_sd_m)
+    factor = np.array([cfg.quality_sd_factor.get(int(q), 10.0) for q in gnss.quality])
     sd = np.maximum(np.where(np.isfinite(gnss.sd_ned), gnss.sd_ned, 10.0), floor) * factor[:, None]
-    usable = (gnss.quality > 0) & np.isfinite(gnss.llh).all(1)
     flag = np.where(withheld, ins.WITHHELD, np.where(usable, ins.ACCEPTED, ins.UNUSABLE))
     rate = 1.0 / np.median(np.diff(gnss.t)) if len(gnss.t) > 1 else 1.0
-    correlated = np.where(gnss.quality == 1, 1.0, max(1.0, opt.not_fixed_correlation_s * rate))
+    correlated = np.where(gnss.quality == 1, 1.0, max(1.0, cfg.not_fixed_correlation_s * rate))
+    vel = gnss.vel_ned if cfg.gnss_velocity else np.full_like(gnss.llh, np.nan)
     vel_sd = np.maximum(np.where(np.isfinite(gnss.vel_sd_ned), gnss.vel_sd_ned, 1.0), 0.01) * factor[:, None]
-    return {"t": gnss.t, "llh": gnss.llh, "var_ned": sd ** 2, "var_update_ned": sd ** 2 * correlated[:, None],
-            "quality": gnss.quality,
-            "use": usable & ~withheld, "flag": flag, "sd_used": sd, "vel_ned": gnss.vel_ned,
-            "vel_var_ned": vel_sd ** 2}
+    hide = ~usable[:, None]
+    sd = np.where(hide, np.nan, sd)
+    arrays = ins.GnssArrays(np.ascontiguousarray(gnss.t, np.float64), np.where(hide, np.nan, gnss.llh),
+                            sd ** 2, sd ** 2 * correlated[:, None], gnss.quality.astype(np.float64), usable,
+                            np.where(hide, np.nan, vel), np.where(hide, np.nan, vel_sd ** 2))
+    return arrays, flag, sd
 
 
-def initialize(imu: ImuTable, gnss: dict, gnss_vel: np.ndarray, opt: ins.InsOptions, heading: str,
-               stationary: np.ndarray) -> ins.InsInit:
-    """Initial state at the first usable GNSS epoch: level from gravity, heading as asked."""
-    use = np.flatnonzero(gnss["use"] & (gnss["t"] >= imu.t[0]) & (gnss["t"] <= imu.t[-1]))
+def rest_mask(imu: ImuTable, meas: ins.GnssArrays) -> np.ndarray:
+    """Per IMU sample: at rest (the IMU still, and a usable GNSS speed nearby under 0.1 m/s)."""
+    speed = np.hypot(meas.vel[:, 0], meas.vel[:, 1])
+    known = meas.use & np.isfinite(speed)
+    return align.detect_stationary(imu.t, imu.gyro_body, imu.accel_body, gnss_t=meas.t[known],
+                                   gnss_speed=speed[known])
+
+
+def noise_from_data(cfg: InsConfig, imu: ImuTable, rest: np.ndarray, rate: float) -> tuple[InsConfig, dict]:
+    """The IMU noise densities for the filter: the flight's own in motion where larger than the rig's."""
+    rig_g = np.broadcast_to(np.asarray(cfg.gyro_arw, np.float64), 3) * np.sqrt(rate)
+    rig_a = np.broadcast_to(np.asarray(cfg.accel_vrw, np.float64), 3) * np.sqrt(rate)
+    used = {"source": "rig", "rig_gyro_sd": rig_g.tolist(), "rig_accel_sd": rig_a.tolist()}
+    if cfg.noise == "auto":
+        moving = ~rest
+        g = imu_noise.in_motion(imu.gyro_body, moving)
+        a = imu_noise.in_motion(imu.accel_body, moving)
+        used.update(in_motion_gyro_sd=g.tolist(), in_motion_accel_sd=a.tolist(),
+                    moving_samples=int(moving.sum()))
+        if np.isfinite(g).all() and np.isfinite(a).all():
+            g, a = np.maximum(g, rig_g), np.maximum(a, rig_a)
+            used["source"] = "in motion (second differences), at least the rig's"
+            cfg = replace(cfg, gyro_arw=tuple(g / np.sqrt(rate)), accel_vrw=tuple(a / np.sqrt(rate)))
+        else:
+            used["source"] = "rig (too few samples in motion to measure)"
+    g = np.broadcast_to(np.asarray(cfg.gyro_arw, np.float64), 3)
+    a = np.broadcast_to(np.asarray(cfg.accel_vrw, np.float64), 3)
+    used.update(gyro_sd=(g * np.sqrt(rate)).tolist(), accel_sd=(a * np.sqrt(rate)).tolist(),
+                gyro_arw=g.tolist(), accel_vrw=a.tolist(), gyro_bias_walk=cfg.gyro_bias_walk,
+                accel_bias_walk=cfg.accel_bias_walk, imu_rate_hz=rate,
+                units="sd per sample at the IMU rate (rad/s, m/s²); densities per √Hz")
+    return cfg, used
+
+
+def level_start(imu: ImuTable, meas: ins.GnssArrays, rest: np.ndarray, cfg: InsConfig, rate: float) -> ins.InsInit:
+    """The start (yaw 0): the first usable GNSS epoch, level from gravity, gyro bias at rest, τ as configured."""
+    estimate_toff, toff0 = cfg.time_offset_mode()
+    t_epoch_imu = meas.t - toff0
+    use = np.flatnonzero(meas.use & (t_epoch_imu >= imu.t[0]) & (t_epoch_imu <= imu.t[-1]))
     if len(use) < 2:
         raise ConfigError("fewer than two usable GNSS epochs inside the IMU's time span")
     j0 = use[0]
-    i0 = int(np.searchsorted(imu.t, gnss["t"][j0]))
-    rate = 1.0 / np.median(np.diff(imu.t[: min(len(imu.t), 2000)]))
+    i0 = min(int(np.searchsorted(imu.t, t_epoch_imu[j0])), len(imu.t) - 2)
     win = slice(i0, min(len(imu.t), i0 + int(rate)))
-    at_rest = bool(stationary[i0])
+    at_rest = bool(rest[i0])
     if at_rest:
-        end = i0 + int(np.argmin(stationary[i0:])) if not stationary[i0:].all() else len(imu.t)
+        end = i0 + int(np.argmin(rest[i0:])) if not rest[i0:].all() else len(imu.t)
         win = slice(i0, max(end, i0 + 2))
     roll, pitch = align.level(imu.accel_body[win].mean(0))
-    how = {"level": "gravity at rest" if at_rest else "mean specific force over 1 s (not at rest)"}
-    lat0 = gnss["llh"][j0, 0]
-    if heading == "auto":
-        heading = "imu" if imu.rpy is not None and np.isfinite(imu.rpy[win, 2]).any() else "gnss"
+    how = {"level": "gravity at rest" if at_rest else "mean specific force over 1 s (not at rest)",
+           "at_rest": at_rest, "epoch": int(j0)}
     bg = np.zeros(3)
     if at_rest:
-        bg = imu.gyro_body[win].mean(0) - align.earth_rate_body(lat0, roll, pitch, 0.0)
+        bg = imu.gyro_body[win].mean(0) - align.earth_rate_body(meas.llh[j0, 0], roll, pitch, 0.0)
         how["gyro_bias"] = "mean rate at rest"
-    if heading == "imu":
-        if imu.rpy is None:
+    v0 = np.zeros(3) if at_rest or not np.isfinite(meas.vel[j0]).all() else meas.vel[j0].copy()
+    tilt_sd = cfg.tilt_sd0 if at_rest else max(cfg.tilt_sd0, np.radians(5.0))
+    P = initial_covariance(np.sqrt(np.maximum(meas.var[j0], cfg.pos_sd0 ** 2)), cfg.vel_sd0, tilt_sd, cfg.yaw_sd0,
+                           cfg.gyro_bias_sd0, cfg.accel_bias_sd0, cfg.time_offset_sd0_s if estimate_toff else 0.0,
+                           cfg.time_drift_sd0 if estimate_toff else 0.0)
+    return ins.InsInit(i0, meas.llh[j0].copy(), v0, frames.euler_to_dcm(roll, pitch, 0.0), bg, np.zeros(3), toff0,
+                       0.0, P, how)
+
+
+def with_heading(base: ins.InsInit, yaw: float, yaw_sd: float, lever_gnss_body) -> ins.InsInit:
+    """The start with a heading: attitude, antenna -> IMU position, a gyro bias from rest without
+    the Earth rate at that heading."""
+    roll, pitch, _ = frames.dcm_to_euler(base.C_body_to_ned)
+    C = frames.euler_to_dcm(roll, pitch, yaw)
+    P = base.P.copy()
+    P[ins.ATT + 2, ins.ATT + 2] = yaw_sd ** 2
+    llh = base.llh.copy()
+    apply_position_correction(llh, -(C @ np.asarray(lever_gnss_body, np.float64)))
+    bg = base.gyro_bias
+    if base.how.get("at_rest"):
+        bg = bg + align.earth_rate_body(base.llh[0], roll, pitch, 0.0) - align.earth_rate_body(base.llh[0], roll,
+                                                                                              pitch, yaw)
+    how = {**base.how, "roll_deg": float(np.degrees(roll)), "pitch_deg": float(np.degrees(pitch)),
+           "yaw_deg": float(np.degrees(yaw))}
+    return replace(base, C_body_to_ned=C, P=P, llh=llh, gyro_bias=bg, how=how)
+
+
+# --------------------------------------------------------------------------- the INS run
+
+
+@dataclass
+class InsSolution:
+    """What :func:`solve_ins` found: nodes (and smoothed nodes), per-epoch results, and the findings."""
+
+    imu: ins.ImuArrays
+    nodes: ins.Nodes
+    smoothed: ins.Smoothed | None
+    epochs: ins.EpochResults
+    meas: ins.GnssArrays
+    sd_used: np.ndarray
+    cfg: InsConfig
+    init: ins.InsInit
+    time_offset: "TimeOffset"
+    findings: dict = field(default_factory=dict)
+    store: object = None
+
+
+def _heading(cfg: InsConfig, kcfg, imu: ImuTable, arrays: ins.ImuArrays, meas, flags0, base: ins.InsInit,
+             rest: np.ndarray, rate: float, exclude=()) -> dict:
+    """The initial heading: yaw (rad), sd (rad), method, why; ``attitude_yaw_ok`` tells whether the
+    IMU's own yaw agrees with the data."""
+    mode = str(cfg.heading)
+    has_imu_yaw = imu.rpy is not None and np.isfinite(imu.rpy[base.i0:base.i0 + int(rate), 2]).any()
+
+    def imu_yaw():
+        w = imu.rpy[base.i0:base.i0 + int(rate), 2]
+        return align.circular_mean(w[np.isfinite(w)])
+
+    imu_sd = float(np.nanmedian(imu.rpy_sd[:, 2])) if imu.rpy_sd is not None else np.radians(2.0)
+    if mode not in ("auto", "imu", "align", "gnss"):
+        return {"method": "given", "yaw": np.radians(float(mode)), "sd": None, "why": f"--heading {mode}"}
+    if mode == "imu":
+        if not has_imu_yaw:
             raise ConfigError("--heading imu: this flight's IMU has no attitude output")
-        yaw = align.circular_mean(imu.rpy[win, 2][np.isfinite(imu.rpy[win, 2])])
-        how["heading"] = "IMU filter yaw"
-    elif heading == "gnss":
-        vel = gnss_vel
-        if not np.isfinite(vel).all():
+        return {"method": "imu", "yaw": imu_yaw(), "sd": imu_sd, "why": "--heading imu: the IMU filter's yaw",
+                "attitude_yaw_ok": True}
+    if mode == "gnss":
+        if not np.isfinite(meas.vel[meas.use]).all():
             raise ConfigError("--heading gnss needs GNSS velocities")
+        roll, pitch, _ = frames.dcm_to_euler(base.C_body_to_ned)
         try:
-            yaw, used = align.heading_from_course(imu.t[i0:], imu.gyro_body[i0:], roll, pitch, bg, gnss["t"], vel)
+            yaw, used = align.heading_from_course(imu.t[base.i0:], imu.gyro_body[base.i0:], roll, pitch,
+                                                  base.gyro_bias, meas.t - base.time_offset, meas.vel, meas.use)
         except ValueError as e:
             raise ConfigError(str(e)) from None
-        how["heading"] = f"GNSS course ({used} moving epochs)"
+        return {"method": "course", "yaw": yaw, "sd": None,
+                "why": f"--heading gnss: GNSS course = heading assumed ({used} moving epochs)"}
+    found = align.align_heading(kcfg, arrays, meas, flags0, base, rest, exclude=exclude)
+    out = {"method": "align", "yaw": found["yaw"], "sd": found["sd"], "weight": found["weight"],
+           "span_end_s": found["t_end"] - float(imu.t[base.i0]),
+           "hypotheses_deg": [[round(float(np.degrees(y)), 1), round(w, 4)] for y, w in found["hypotheses"][:3]]}
+    if not found["observable"]:
+        if has_imu_yaw:
+            return {**out, "method": "imu", "yaw": imu_yaw(), "sd": imu_sd, "attitude_yaw_ok": True,
+                    "why": "the IMU filter's yaw, not checked: the first minutes hold no horizontal motion that "
+                           "would make the heading observable"}
+        raise AeromapError("the heading cannot be found: the first minutes of the flight hold no horizontal "
+                           "acceleration (the heading is unobservable) and the IMU has no attitude output; "
+                           "give it with --heading DEG")
+    out["why"] = (f"bank of {align.BANK_SIZE} filters over heading hypotheses, velocity matching over "
+                  f"{out['span_end_s']:.0f} s (winner's weight {found['weight']:.3f})")
+    if mode == "auto" and has_imu_yaw:
+        diff = float(frames.wrap_angle(imu_yaw() - found["yaw"]))
+        limit = 3.0 * np.hypot(found["sd"], max(imu_sd, np.radians(0.5)))
+        out["imu_yaw_minus_aligned_deg"] = float(np.degrees(diff))
+        if abs(diff) <= limit:
+            return {**out, "method": "imu", "yaw": imu_yaw(), "sd": imu_sd, "attitude_yaw_ok": True,
+                    "why": f"the IMU filter's yaw, {np.degrees(diff):.2f} deg from the data's "
+                           f"(within 3 sd: {np.degrees(limit):.2f} deg)"}
+        out["attitude_yaw_ok"] = False
+        out["why"] += (f"; the IMU filter's yaw is {np.degrees(diff):.1f} deg off (more than 3 sd, "
+                       f"{np.degrees(limit):.1f} deg): its yaw is not used")
+    return out
+
+
+def _attitude_rows(cfg: InsConfig, imu: ImuTable, heading: dict) -> int:
+    if imu.rpy is None or cfg.attitude == "off":
+        return 0
+    if cfg.attitude == "tilt":
+        return 2
+    if cfg.attitude == "full":
+        return 3
+    return 3 if heading.get("attitude_yaw_ok") else 2
+
+
+def solve_ins(imu: ImuTable, gnss: GnssTable, cfg: InsConfig, *, withheld=None, smooth: bool = True,
+              store_factory: Callable = ins.NodeStore) -> InsSolution:
+    """The INS over a flight's tables (see the module docstring for the steps)."""
+    withheld = np.zeros(len(gnss.t), bool) if withheld is None else np.asarray(withheld, bool)
+    meas, flags0, sd_used = gnss_measurements(gnss, cfg, withheld)
+    rate = 1.0 / np.median(np.diff(imu.t[: min(len(imu.t), 2000)]))
+    rest = rest_mask(imu, meas)
+    cfg, noise_used = noise_from_data(cfg, imu, rest, rate)
+    att = np.ascontiguousarray(imu.rpy, np.float64) if imu.rpy is not None else np.zeros((0, 3))
+    arrays = ins.ImuArrays(np.ascontiguousarray(imu.t, np.float64), np.ascontiguousarray(imu.gyro_body, np.float64),
+                           np.ascontiguousarray(imu.accel_body, np.float64),
+                           rest if cfg.use_zupt else np.zeros(len(imu.t), bool), att)
+    base = level_start(imu, meas, rest, cfg, rate)
+    att_sd = float(np.nanmedian(imu.rpy_sd)) if imu.rpy_sd is not None else np.radians(0.5)
+    if cfg.gnss_velocity_lag == "auto":
+        vel_lag = gnss_timing.velocity_lag(meas.t, meas.llh, meas.vel, meas.use)
     else:
-        try:
-            yaw = np.radians(float(heading))
-        except ValueError:
-            raise ConfigError(f"--heading {heading!r}: auto, imu, gnss or degrees") from None
-        how["heading"] = f"given {heading} deg"
-    if at_rest:
-        bg = imu.gyro_body[win].mean(0) - align.earth_rate_body(lat0, roll, pitch, yaw)
-    C0 = frames.euler_to_dcm(roll, pitch, yaw)
-    v0 = gnss_vel[j0] if np.isfinite(gnss_vel[j0]).all() else np.zeros(3)
-    if at_rest:
-        v0 = np.zeros(3)
-    P = ins.initial_covariance(opt)
-    P[ins.POS:ins.POS + 3, ins.POS:ins.POS + 3] = np.diag(np.maximum(gnss["var_ned"][j0], opt.pos_sd0 ** 2))
-    how.update(roll_deg=float(np.degrees(roll)), pitch_deg=float(np.degrees(pitch)), yaw_deg=float(np.degrees(yaw)))
-    return ins.InsInit(i0, gnss["llh"][j0].copy(), v0, C0, bg, np.zeros(3), P, how)
+        vel_lag = {"lag": float(cfg.gnss_velocity_lag), "applied": True, "source": "given"}
+    bank_cfg = cfg.kernel(2 if (imu.rpy is not None and cfg.attitude != "off") else 0, att_sd, vel_lag["lag"])
+    attempts = []
+    exclude: list = []
+    heading = None
+    for attempt in range(REINIT_ATTEMPTS + 1):
+        if attempt == 0:
+            heading = _heading(cfg, bank_cfg, imu, arrays, meas, flags0, base, rest, rate)
+            yaw_sd = max(heading["sd"] or 0.0, cfg.yaw_sd0)
+            scale = 1.0
+        else:
+            exclude.append(heading["yaw"])
+            heading = _heading(replace(cfg, heading="align"), bank_cfg, imu, arrays, meas, flags0, base, rest, rate,
+                               exclude=exclude)
+            scale = 3.0 ** attempt
+            yaw_sd = max(heading["sd"] or 0.0, cfg.yaw_sd0) * scale
+        start = with_heading(base, heading["yaw"], yaw_sd, cfg.lever_gnss_body)
+        if scale > 1.0:
+            start = replace(start, P=_inflate(start.P, scale))
+        kcfg = cfg.kernel(_attitude_rows(cfg, imu, heading), att_sd, vel_lag["lag"])
+        store = store_factory()
+        fp = ins.ForwardPass(kcfg, arrays, meas, start, flags0, keep_nodes=True, store=store)
+        fp.advance()
+        verdict = health.assess(meas.t, fp.epochs.flag, fp.epochs.nis, fp.epochs.vel_nis, fp.epochs.vel_ok,
+                                cfg.gate_chi2)
+        attempts.append({"heading_method": heading["method"], "yaw_deg": float(np.degrees(heading["yaw"])),
+                         "covariance_scale": scale, "status": verdict["status"],
+                         "diverged_windows": verdict["diverged_windows"]})
+        if verdict["status"] == "ok":
+            break
+        store.close()
+    else:
+        raise AeromapError(f"the trajectory diverged in every attempt ({len(attempts)}: the first heading, then "
+                           f"re-initializations with other heading hypotheses and wider initial uncertainty); "
+                           f"the GNSS contradicts the INS for minutes: {json.dumps(attempts)}")
+    nodes = fp.nodes()
+    smoothed = ins.smooth(nodes, store) if smooth else None
+    toff = time_offset_found(fp, nodes)
+    verdict["reinitializations"] = len(attempts) - 1
+    verdict["attempts"] = attempts
+    heading_init = {k: v for k, v in heading.items() if k not in ("yaw", "sd", "attitude_yaw_ok")}
+    heading_init.update(yaw_deg=float(np.degrees(heading["yaw"])),
+                        sd_deg=None if heading["sd"] is None else float(np.degrees(heading["sd"])))
+    findings = {"noise_used": noise_used, "heading_init": heading_init, "health": verdict,
+                "gnss_velocity_lag": vel_lag,
+                "attitude_updates": {0: "off", 2: "tilt", 3: "full"}[kcfg.att_rows],
+                "init": {**start.how, "stationary_fraction": float(rest.mean())}}
+    return InsSolution(arrays, nodes, smoothed, fp.epochs, meas, sd_used, cfg, start, toff, findings, store)
 
 
-def _antenna_to_imu(llh, C, lever_ned_body):
-    """Geodetic position shifted by −C·lever (the antenna -> IMU step at the first epoch)."""
-    from aeromap.nav.strapdown import apply_position_correction
+@dataclass(frozen=True)
+class TimeOffset:
+    """τ(t) = offset + drift·(t − t_ref) (GNSS time of an IMU sample = t_imu + τ): the final
+    estimate of the forward pass, whose τ and ρ are constants (so it is also the smoothed one)."""
 
-    pos = np.asarray(llh, np.float64).copy()
-    apply_position_correction(pos, -(C @ lever_ned_body))
-    return pos
+    offset: float  # s at t_ref
+    offset_sd: float
+    drift: float  # s/s
+    drift_sd: float
+    t_ref: float  # IMU clock: the trajectory's first sample
+    estimated: bool
+
+    def at(self, t_imu) -> np.ndarray:
+        return self.offset + self.drift * (np.asarray(t_imu, np.float64) - self.t_ref)
 
 
-def run_ins(imu: ImuTable, gnss: GnssTable, opt: ins.InsOptions, *, heading: str = "auto", smooth: bool = True,
-            withheld=None, gnss_floor=0.0):
-    """The INS over a flight's tables; returns (InsResult, measurements dict, init)."""
-    withheld = np.zeros(len(gnss.t), bool) if withheld is None else withheld
-    meas = gnss_measurements(gnss, opt, withheld, gnss_floor)
-    speed = np.hypot(gnss.vel_ned[:, 0], gnss.vel_ned[:, 1])
-    known = meas["use"] & np.isfinite(speed)
-    stationary = align.detect_stationary(imu.t, imu.gyro_body, imu.accel_body, gnss_t=gnss.t[known],
-                                         gnss_speed=speed[known])
-    init = initialize(imu, meas, gnss.vel_ned, opt, heading, stationary)
-    lever = gnss.lever_body - imu.lever_body
-    init.llh = _antenna_to_imu(init.llh, init.C_body_to_ned, lever)
-    sd = None
-    if imu.rpy_sd is not None:
-        sd = float(np.nanmedian(imu.rpy_sd))
-    result = ins.run_batch(imu.t, imu.gyro_body, imu.accel_body, meas, init, opt, lever_gnss_body=lever,
-                           stationary=stationary, attitude_rpy=imu.rpy, attitude_sd=sd, smooth=smooth)
-    init.how["stationary_fraction"] = float(stationary.mean())
-    return result, meas, init
+def time_offset_found(fp: ins.ForwardPass, nodes: ins.Nodes) -> TimeOffset:
+    t_end, t_ref = fp.t_now, float(nodes.t[0])
+    P = fp.state.P
+    T = t_ref - t_end
+    var = P[TIME_OFF, TIME_OFF] + 2 * T * P[TIME_OFF, TIME_RATE] + T * T * P[TIME_RATE, TIME_RATE]
+    tau, rho = float(fp.state.toff[0]), float(fp.state.toff[1])
+    return TimeOffset(tau + rho * T, float(np.sqrt(max(var, 0.0))), rho,
+                      float(np.sqrt(max(P[TIME_RATE, TIME_RATE], 0.0))), t_ref, bool(P[TIME_OFF, TIME_OFF] > 0))
+
+
+def _inflate(P: np.ndarray, scale: float) -> np.ndarray:
+    """Initial covariance widened by ``scale`` in sd for position, velocity and attitude."""
+    P = P.copy()
+    k = slice(ins.POS, ins.ATT + 3)
+    P[k, k] *= scale ** 2
+    return P
+
+
+# --------------------------------------------------------------------------- output columns
 
 
 def euler_sd_from_phi(roll, pitch, yaw, cov6) -> np.ndarray:
@@ -186,17 +401,10 @@ def euler_sd_from_phi(roll, pitch, yaw, cov6) -> np.ndarray:
     E[:, :, 0] = np.stack([cy * cp, sy * cp, -sp], 1)
     E[:, :, 1] = np.stack([-sy, cy, np.zeros(n)], 1)
     E[:, 2, 2] = 1.0
-    P = _sym(cov6)
+    P = upper_to_matrix(cov6)
     Einv = np.linalg.inv(E)
     Pe = Einv @ P @ np.swapaxes(Einv, 1, 2)
     return np.sqrt(np.maximum(np.diagonal(Pe, axis1=1, axis2=2), 0.0))
-
-
-def _sym(c6):
-    P = np.empty((len(c6), 3, 3))
-    for c, (a, b) in enumerate([(0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2)]):
-        P[:, a, b] = P[:, b, a] = c6[:, c]
-    return P
 
 
 def trajectory_columns(t, pos_ned, vel_ned, rpy, pos_cov6, rpy_sd, origin) -> dict:
@@ -207,6 +415,22 @@ def trajectory_columns(t, pos_ned, vel_ned, rpy, pos_cov6, rpy_sd, origin) -> di
             "sd_n": np.sqrt(np.maximum(pos_cov6[:, 0], 0)), "sd_e": np.sqrt(np.maximum(pos_cov6[:, 3], 0)),
             "sd_d": np.sqrt(np.maximum(pos_cov6[:, 5], 0)), "sd_roll": rpy_sd[:, 0], "sd_pitch": rpy_sd[:, 1],
             "sd_yaw": rpy_sd[:, 2], "cov_ne": pos_cov6[:, 1], "cov_nd": pos_cov6[:, 2], "cov_ed": pos_cov6[:, 4]}
+
+
+def ins_column_chunks(sol: InsSolution, origin, gnss_time: bool) -> Iterable[dict]:
+    """The body-origin trajectory table of an INS solution, a chunk at a time; on the GNSS time
+    scale (``gnss_time``: t_imu + τ(t)) or the IMU's."""
+    lever = np.asarray(sol.cfg.lever_imu_body, np.float64)
+    for ch in ins.sample_chunks(sol.imu, sol.nodes, sol.smoothed):
+        C = ch.C_body_to_ned
+        p_imu = frames.geodetic_to_ned(ch.llh[:, 0], ch.llh[:, 1], ch.llh[:, 2], *origin)
+        pos_body = p_imu - C @ lever
+        vel_body = ch.vel_ned - np.einsum("nij,nj->ni", C, np.cross(sol.imu.gyro[ch.i], lever))
+        roll, pitch, yaw = frames.dcm_to_euler(C)
+        t = ch.t + sol.time_offset.at(ch.t) if gnss_time else ch.t
+        yield trajectory_columns(t, pos_body, vel_body, np.stack([roll, pitch, yaw], 1),
+                                 ch.cov[:, COV_POS:COV_POS + 6],
+                                 euler_sd_from_phi(roll, pitch, yaw, ch.cov[:, COV_ATT:COV_ATT + 6]), origin)
 
 
 ANGLES = ("roll", "pitch", "yaw")
@@ -230,95 +454,182 @@ def resample(cols: dict, rate_hz: float) -> dict:
     return interpolate(cols, np.arange(np.ceil(t[0] * rate_hz), np.floor(t[-1] * rate_hz) + 1) / rate_hz)
 
 
+def resample_chunks(chunks: Iterable[dict], rate_hz: float) -> Iterable[dict]:
+    """:func:`resample` over a stream of chunks (each one's first grid time after the previous chunk's end)."""
+    last = None
+    for cols in chunks:
+        if last is not None:
+            cols = {k: np.concatenate([last[k], v]) for k, v in cols.items()}
+        t = cols["t_gps"]
+        lo = np.ceil(t[0] * rate_hz) if last is None else np.floor(t[0] * rate_hz) + 1
+        grid = np.arange(lo, np.floor(t[-1] * rate_hz) + 1) / rate_hz
+        last = {k: v[-1:] for k, v in cols.items()}
+        if len(grid):
+            yield interpolate(cols, grid)
+
+
+# --------------------------------------------------------------------------- the product
+
+
 @dataclass
 class TrajectoryProduct:
-    columns: dict
+    """A computed trajectory: ``chunks()`` yields the table a chunk at a time (fresh each call),
+    ``columns`` the whole table in memory, ``epochs`` the per-epoch table, ``meta`` the JSON."""
+
+    chunks: Callable[[], Iterable[dict]]
     epochs: dict
     meta: dict
+    resources: list = field(default_factory=list)
+    _columns: dict | None = None
+
+    @property
+    def columns(self) -> dict:
+        if self._columns is None:
+            parts = list(self.chunks())
+            self._columns = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]} if parts else {}
+        return self._columns
+
+    def close(self) -> None:
+        for r in self.resources:
+            r.close()
+        self.resources = []
 
 
 def compute(flight, *, filter: str = "ins", smooth: bool = True, outages: Outages | None = None,
-            heading: str = "auto", rate_hz: float | None = None, gnss_source: str = "auto", **options) -> TrajectoryProduct:
-    """Run one filter over a flight folder."""
-    if filter not in FILTERS:
-        raise ConfigError(f"--filter {filter!r}: one of {', '.join(FILTERS)}")
+            heading: str = "auto", rate_hz: float | None = None, gnss_source: str = "auto",
+            time_offset="auto", zupt: bool | None = None, nhc: bool | None = None, attitude: str | None = None,
+            noise: str | None = None, time_scale: str = "gnss", predict_rate_hz: float | None = None,
+            ins_options: dict | None = None) -> TrajectoryProduct:
+    """Run one filter over a flight folder (loads its tables, then :func:`compute_from_tables`)."""
     flight = Path(flight)
-    started = time.perf_counter()
     rig, meta = load_flight_toml(flight / "flight.toml")
     imu = load_imu(flight, rig)
     gnss = load_gnss(flight, rig, gnss_source)
+    return compute_from_tables(imu, gnss, rig, meta, flight=flight, filter=filter, smooth=smooth, outages=outages,
+                               heading=heading, rate_hz=rate_hz, time_offset=time_offset, zupt=zupt, nhc=nhc,
+                               attitude=attitude, noise=noise, time_scale=time_scale, predict_rate_hz=predict_rate_hz,
+                               ins_options=ins_options)
+
+
+def compute_from_tables(imu: ImuTable, gnss: GnssTable, rig: Rig, meta: dict, *, flight=None, filter: str = "ins",
+                        smooth: bool = True, outages: Outages | None = None, heading: str = "auto",
+                        rate_hz: float | None = None, time_offset="auto", zupt: bool | None = None,
+                        nhc: bool | None = None, attitude: str | None = None, noise: str | None = None,
+                        time_scale: str = "gnss", predict_rate_hz: float | None = None,
+                        ins_options: dict | None = None, store_factory: Callable = DiskNodeStore) -> TrajectoryProduct:
+    """Run one filter over a flight's tables. Every option is explicit; ``ins_options`` sets any
+    other :class:`aeromap.nav.config.InsConfig` field by name (unknown names are refused)."""
+    if filter not in FILTERS:
+        raise ConfigError(f"--filter {filter!r}: one of {', '.join(FILTERS)}")
+    if time_scale not in TIME_SCALES:
+        raise ConfigError(f"time scale {time_scale!r}: one of {', '.join(TIME_SCALES)}")
+    started = time.perf_counter()
     windows = outages.windows(gnss.t[0], gnss.t[-1]) if outages else np.zeros((0, 2))
     withheld = in_windows(gnss.t, windows)
-    origin = flight_origin(meta, gnss)
-    opt = ins_options(rig, **{k: v for k, v in options.items() if k in ins.InsOptions.__dataclass_fields__})
+    origin = flight_origin(meta, gnss, ~withheld)
+    cfg = build_config(rig, heading=heading, time_offset=time_offset, zupt=zupt, nhc=nhc, attitude=attitude,
+                       noise=noise, **(ins_options or {}))
+    meta_out = {"flight": str(Path(flight).resolve()) if flight is not None else None, "filter": filter,
+                "imu": imu.source, "gnss": gnss.source, "origin_lat_lon_rad_h_m": list(map(float, origin)),
+                "outages": outages.text() if outages else None, "outage_windows": windows.tolist(),
+                "flags": {str(k): v for k, v in ins.FLAG_NAMES.items()}}
     if filter == "ins":
-        res, meas, init = run_ins(imu, gnss, opt, heading=heading, smooth=smooth, withheld=withheld,
-                                  gnss_floor=rig.gnss.noise_sd_m)
-        C = res.C_body_to_ned
-        p_imu = frames.geodetic_to_ned(res.llh[:, 0], res.llh[:, 1], res.llh[:, 2], *origin)
-        i0 = init.i0
-        gyro = imu.gyro_body[i0:]
-        pos_body = p_imu - C @ imu.lever_body
-        vel_body = res.vel_ned - np.einsum("nij,nj->ni", C, np.cross(gyro, imu.lever_body))
-        roll, pitch, yaw = frames.dcm_to_euler(C)
-        rpy = np.stack([roll, pitch, yaw], 1)
-        cols = trajectory_columns(res.t, pos_body, vel_body, rpy, res.cov[:, :6],
-                                  euler_sd_from_phi(roll, pitch, yaw, res.cov[:, 6:]), origin)
-        flags, innov, nis = res.epoch_flag, res.epoch_innov, res.epoch_nis
-        vel_cols = {"vel_nis": res.epoch_vel_nis, "vel_accepted": res.epoch_vel_accepted}
-        init_how = init.how
-        sd_used = meas["sd_used"]
+        sol = solve_ins(imu, gnss, cfg, withheld=withheld, smooth=smooth, store_factory=store_factory)
+        toff = sol.time_offset
+        gnss_time = time_scale == "gnss"
+        flags, innov, nis = sol.epochs.flag, sol.epochs.innov, sol.epochs.nis
+        vel_cols = {"vel_nis": sol.epochs.vel_nis, "vel_accepted": sol.epochs.vel_ok}
+        sd_used = sol.sd_used
+        n_samples = int(sol.nodes.i[-1] - sol.nodes.i[0] + 1)
+        t_span = tuple(float(t + (toff.at(t) if gnss_time else 0.0)) for t in sol.imu.t[sol.nodes.i[[0, -1]]])
+
+        def chunks():
+            source = ins_column_chunks(sol, origin, gnss_time)
+            return resample_chunks(source, rate_hz) if rate_hz else source
+
+        resources = [sol.store]
+        f = sol.findings
+        meta_out.update({
+            "smoothed": bool(smooth), "time_scale": time_scale, "time_offset_s": toff.offset,
+            "time_offset_sd_s": toff.offset_sd, "time_offset_drift_ppm": toff.drift * 1e6,
+            "time_offset_drift_sd_ppm": toff.drift_sd * 1e6,
+            "time_offset": ("estimated (filter states: the offset at the first sample and its drift)"
+                            if toff.estimated else f"fixed ({cfg.time_offset})"),
+            "gnss_velocity_lag": f["gnss_velocity_lag"],
+            "platform": {"kind": cfg.platform, "declared": cfg.platform_declared,
+                         **({} if cfg.platform_declared else
+                            {"notice": f"the rig declares no [rig.platform] kind: treated as a {cfg.platform}"})},
+            "constraints": cfg.constraints(), "heading_init": f["heading_init"], "noise_used": f["noise_used"],
+            "health": f["health"], "vel_nis_mean": f["health"]["vel_nis_mean"],
+            "attitude_updates": f["attitude_updates"], "init": f["init"],
+            "options": _jsonable({k: getattr(sol.cfg, k) for k in sol.cfg.__dataclass_fields__})})
     else:
-        kf_opt = linear_kf.options_from_rig(rig, filter, **{k: v for k, v in options.items()
-                                                            if k in linear_kf.KfOptions.__dataclass_fields__})
-        meas = gnss_measurements(gnss, opt, withheld, rig.gnss.noise_sd_m)
+        kf_opt = linear_kf.options_from_rig(rig, filter, **({"predict_rate_hz": predict_rate_hz}
+                                                             if predict_rate_hz else {}))
+        meas, flags0, sd_used = gnss_measurements(gnss, cfg, withheld)
         init_rpy = None
         if imu.rpy is None:
-            stationary = align.detect_stationary(imu.t, imu.gyro_body, imu.accel_body)
-            init = initialize(imu, meas, gnss.vel_ned, opt, heading, stationary)
-            init_rpy = np.array(frames.dcm_to_euler(init.C_body_to_ned))
-        res = linear_kf.run_batch(filter, imu.t, imu.gyro_body, imu.accel_body, imu.rpy, meas,
+            rate = 1.0 / np.median(np.diff(imu.t[: min(len(imu.t), 2000)]))
+            rest = rest_mask(imu, meas)
+            base = level_start(imu, meas, rest, cfg, rate)
+            kcfg = cfg.kernel(0, np.radians(0.5))
+            arrays = ins.ImuArrays(imu.t, imu.gyro_body, imu.accel_body, rest, np.zeros((0, 3)))
+            roll, pitch, _ = frames.dcm_to_euler(base.C_body_to_ned)
+            init_rpy = np.array([roll, pitch, _heading(cfg, kcfg, imu, arrays, meas, flags0, base, rest, rate)["yaw"]])
+        res = linear_kf.run_batch(filter, imu.t, imu.gyro_body, imu.accel_body, imu.rpy, meas, flags0,
                                   gnss.lever_body, origin, kf_opt, init_rpy=init_rpy)
         cols = trajectory_columns(res["t"], res["pos_ned"], res["vel_ned"], res["rpy"], res["pos_cov6"],
                                   res["rpy_sd"], origin)
-        if rate_hz is None:  # back onto the IMU's sample times
+        if rate_hz:
+            cols = resample(cols, rate_hz)
+        else:  # back onto the IMU's sample times
             inside = (imu.t >= res["t"][0]) & (imu.t <= res["t"][-1])
             cols = interpolate(cols, imu.t[inside])
         flags, innov, nis = res["epoch_flag"], res["epoch_innov"], res["epoch_nis"]
-        init_how = {"state": "first measurement (thesis 6.1)"}
         vel_cols = {}
-        sd_used = meas["sd_used"]
-        smooth = False
-    if rate_hz:
-        cols = resample(cols, rate_hz)
+        n_samples = len(cols["t_gps"])
+        t_span = (float(cols["t_gps"][0]), float(cols["t_gps"][-1]))
+        resources = []
+
+        def chunks():
+            return iter([cols])
+
+        meta_out.update({"smoothed": False, "init": {"state": "first measurement (thesis 6.1)"},
+                         "options": _jsonable(kf_opt.__dict__)})
+    if rate_hz and filter == "ins":
+        n_samples = int(np.floor(t_span[1] * rate_hz) - np.ceil(t_span[0] * rate_hz) + 1)
     epochs = {"t_gps": gnss.t, "quality": gnss.quality.astype(np.int64), "sd_n": sd_used[:, 0],
               "sd_e": sd_used[:, 1], "sd_d": sd_used[:, 2], "innov_n": innov[:, 0], "innov_e": innov[:, 1],
               "innov_d": innov[:, 2], "nis": nis, "flag": flags.astype(np.int64),
               "accepted": np.isin(flags, (ins.ACCEPTED, ins.RESET)), **vel_cols}
-    counts = {name: int((flags == code).sum()) for code, name in ins.FLAG_NAMES.items()}
-    meta_out = {"flight": str(flight.resolve()), "filter": filter, "smoothed": bool(smooth),
-                "imu": imu.source, "gnss": gnss.source, "origin_lat_lon_rad_h_m": list(map(float, origin)),
-                "outages": outages.text() if outages else None, "outage_windows": windows.tolist(),
-                "flags": {str(k): v for k, v in ins.FLAG_NAMES.items()}, "epoch_counts": counts,
-                "init": init_how, "options": _jsonable(asdict(opt) if filter == "ins" else asdict(kf_opt)),
-                "samples": int(len(cols["t_gps"])), "wall_time_s": round(time.perf_counter() - started, 3)}
-    return TrajectoryProduct(cols, epochs, meta_out)
+    meta_out["epoch_counts"] = {name: int((flags == code).sum()) for code, name in ins.FLAG_NAMES.items()}
+    meta_out["samples"] = n_samples
+    meta_out["wall_time_s"] = round(time.perf_counter() - started, 3)
+    return TrajectoryProduct(chunks, epochs, meta_out, resources)
 
 
 def _jsonable(d):
     if isinstance(d, dict):
         return {str(k): _jsonable(v) for k, v in d.items()}
+    if isinstance(d, (list, tuple)):
+        return [_jsonable(v) for v in d]
     if isinstance(d, (np.floating, np.integer)):
         return d.item()
+    if isinstance(d, np.ndarray):
+        return d.tolist()
     return d
 
 
-def flight_origin(meta: dict, gnss: GnssTable | None) -> tuple[float, float, float]:
-    """(lat rad, lon rad, h m) of the flight's NED origin: flight.toml, else the first GNSS epoch."""
+def flight_origin(meta: dict, gnss: GnssTable | None, usable=None) -> tuple[float, float, float]:
+    """(lat rad, lon rad, h m) of the flight's NED origin: flight.toml, else the first usable GNSS epoch."""
     if "origin_lat_deg" in meta:
         return float(np.radians(meta["origin_lat_deg"])), float(np.radians(meta["origin_lon_deg"])), \
             float(meta["origin_h_m"])
-    return float(gnss.llh[0, 0]), float(gnss.llh[0, 1]), float(gnss.llh[0, 2])
+    ok = np.isfinite(gnss.llh).all(1) & (gnss.quality > 0)
+    if usable is not None:
+        ok &= usable
+    j = int(np.argmax(ok)) if ok.any() else 0
+    return float(gnss.llh[j, 0]), float(gnss.llh[j, 1]), float(gnss.llh[j, 2])
 
 
 def sidecars(out: Path) -> tuple[Path, Path]:
@@ -331,14 +642,19 @@ def default_path(flight, filter: str) -> Path:
 
 
 def write(product: TrajectoryProduct, out) -> Path:
+    """Write the table (streamed from the product's chunks), the epochs table and the JSON."""
     out = Path(out)
     kind = table_kind(out)
     if kind not in ("parquet", "csv"):
         raise ConfigError(f"{out}: a trajectory is written as .parquet or .csv")
     out.parent.mkdir(parents=True, exist_ok=True)
     epochs_path, json_path = sidecars(out)
-    write_table(out, product.columns, kind)
+    started = time.perf_counter()
+    with TableWriter(out, kind) as w:
+        for cols in product.chunks():
+            w.write(cols)
     write_table(epochs_path, product.epochs, kind)
+    product.meta["write_time_s"] = round(time.perf_counter() - started, 3)
     with atomic_path(json_path) as tmp:
         tmp.write_text(json.dumps({**product.meta, "trajectory": str(out), "epochs": str(epochs_path)}, indent=1))
     return out

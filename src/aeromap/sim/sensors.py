@@ -7,6 +7,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from aeromap import frames
+from aeromap.frames import OMEGA_EARTH
 from aeromap.rig import GnssConfig, ImuConfig
 from aeromap.sim.flight import FlightTruth
 
@@ -39,9 +40,6 @@ class ImuSamples:
     accel_bias: np.ndarray
     euler: np.ndarray  # (n, 3) roll pitch yaw of the body from the IMU's own filter (rad)
     euler_sd: float
-
-
-OMEGA_EARTH = 7.292115e-5  # rad/s
 
 
 def imu(truth: FlightTruth, cfg: ImuConfig, rng: np.random.Generator, lat_rad: float | None = None) -> ImuSamples:
