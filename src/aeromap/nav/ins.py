@@ -179,12 +179,67 @@ def transition(C, f_ned, pos, vel, dt, cfg):
 
 @njit(cache=True)
 def kf_update(P, dx, nu, H, R):
-    """Update in place (Joseph form); nu is the innovation net of dx (sequential updates)."""
-    S = H @ P @ H.T + R
-    K = np.linalg.solve(S, H @ P).T
-    dx += K @ nu
-    IKH = np.eye(N_ERR) - K @ H
-    P[:, :] = IKH @ P @ IKH.T + K @ R @ K.T
+    """Update in place: K = P Hᵀ S⁻¹, dx += K ν, P −= K S Kᵀ (written as K (P Hᵀ)ᵀ, symmetric
+    by construction; the node symmetrizes P again); ν is the innovation net of dx, so updates
+    can follow each other at one node."""
+    PHt = P @ H.T
+    S = H @ PHt + R
+    K = PHt @ _inverse_spd(S)
+    n, r = K.shape
+    for a in range(n):
+        acc = 0.0
+        for c in range(r):
+            acc += K[a, c] * nu[c]
+        dx[a] += acc
+        for b in range(n):
+            acc = 0.0
+            for c in range(r):
+                acc += K[a, c] * PHt[b, c]
+            P[a, b] -= acc
+
+
+@njit(cache=True)
+def _cholesky(A):
+    """Lower-triangular L with L Lᵀ = A (symmetric positive definite, small), written out."""
+    n = A.shape[0]
+    L = np.zeros((n, n))
+    for j in range(n):
+        d = A[j, j]
+        for k in range(j):
+            d -= L[j, k] * L[j, k]
+        d = np.sqrt(max(d, 1e-300))
+        L[j, j] = d
+        for i in range(j + 1, n):
+            v = A[i, j]
+            for k in range(j):
+                v -= L[i, k] * L[j, k]
+            L[i, j] = v / d
+    return L
+
+
+@njit(cache=True)
+def _cholesky_solve(L, B):
+    """X with (L Lᵀ) X = B, in place of a copy of B (columns solved by substitution)."""
+    n, m = B.shape
+    X = B.copy()
+    for c in range(m):
+        for i in range(n):
+            v = X[i, c]
+            for k in range(i):
+                v -= L[i, k] * X[k, c]
+            X[i, c] = v / L[i, i]
+        for i in range(n - 1, -1, -1):
+            v = X[i, c]
+            for k in range(i + 1, n):
+                v -= L[k, i] * X[k, c]
+            X[i, c] = v / L[i, i]
+    return X
+
+
+@njit(cache=True)
+def _inverse_spd(S):
+    """S⁻¹ of a small symmetric positive definite matrix (innovation covariances)."""
+    return _cholesky_solve(_cholesky(S), np.eye(S.shape[0]))
 
 
 @njit(cache=True)
@@ -198,8 +253,13 @@ def ned_offset(pos_to, pos_from):
 
 @njit(cache=True)
 def _nis_logdet(S, nu):
-    nis = nu @ np.linalg.solve(S, nu)
-    return nis, np.log(max(np.linalg.det(S), 1e-300))
+    """νᵀ S⁻¹ ν and log det S (through S's Cholesky factor)."""
+    L = _cholesky(S)
+    y = _cholesky_solve(L, nu.reshape(-1, 1))[:, 0]
+    logdet = 0.0
+    for a in range(len(nu)):
+        logdet += 2.0 * np.log(L[a, a])
+    return nu @ y, logdet
 
 
 @njit(cache=True)
@@ -421,7 +481,7 @@ def forward(cfg, imu, gnss, st, ep, nodes, i_end):
         smoothing = dt_sum / (ACCEL_SMOOTHING_S + dt_sum)
         for a in range(3):
             carry[CARRY_ACCEL + a] += smoothing * (f_mean[a] + (g if a == 2 else 0.0) - carry[CARRY_ACCEL + a])
-        accel_ned = carry[CARRY_ACCEL:CARRY_ACCEL + 3]
+        accel_ned = carry[CARRY_ACCEL:CARRY_ACCEL + 3].copy()
         while jv < m and gnss.t[jv] - toff[0] - cfg.vel_lag <= t[i]:
             if gnss.use[jv] and np.isfinite(gnss.vel[jv, 0]):
                 vnis, vlogdet, vok = gnss_velocity(P, dx, vel, C, w_mean, accel_ned, gnss.vel[jv], gnss.vel_var[jv],
@@ -610,7 +670,7 @@ def _backward_chunk(k_lo, Pm, Pp, Phi, dx, ds_out, cov_out, nxt_ds, nxt_Ps, nxt_
             for e in range(N_ERR):
                 if Pm_inv[e, e] <= 0.0:
                     Pm_inv[e, e] = 1.0
-            G = np.linalg.solve(Pm_inv, nxt_Phi @ Pp_k).T
+            G = _cholesky_solve(_cholesky(Pm_inv), nxt_Phi @ Pp_k).T
             ds = dx[k] + G @ nxt_ds
             Ps = Pp_k + G @ (nxt_Ps - nxt_Pm) @ G.T
         else:
@@ -680,15 +740,35 @@ def _samples(imu, node_t, node_i, nominal, dx, ds, cov_a, cov_b, smoothed, k0, k
                 for e in range(N_ERR):
                     corr[e] = (1.0 - w) * (ds[k, e] - dx[k, e]) + (w * ds[k + 1, e] if not last else 0.0)
             o = i - i_base
-            p = pos.copy()
-            apply_position_correction(p, corr[POS:POS + 3])
-            out_llh[o] = p
             for a in range(3):
+                out_llh[o, a] = pos[a]
                 out_vel[o, a] = vel[a] + corr[VEL + a]
-            out_C[o] = rodrigues(-corr[ATT:ATT + 3]) @ C
+            apply_position_correction(out_llh[o], corr[POS:POS + 3])
+            _rotate_into(out_C[o], corr[ATT], corr[ATT + 1], corr[ATT + 2], C)
             for c in range(N_COV):
                 hi = cov_a[k, c] if last else cov_b[k + 1, c]
                 out_cov[o, c] = (1.0 - w) * cov_a[k, c] + w * hi
+
+
+@njit(cache=True)
+def _rotate_into(out, x, y, z, C):
+    """out = exp(−[(x, y, z)×]) C (the attitude correction of φ), written with scalars."""
+    angle2 = x * x + y * y + z * z
+    if angle2 < 1e-18:
+        a, b = 1.0, 0.5
+    else:
+        angle = np.sqrt(angle2)
+        a, b = np.sin(angle) / angle, (1.0 - np.cos(angle)) / angle2
+    x, y, z = -x, -y, -z
+    r00, r11, r22 = 1.0 - b * (y * y + z * z), 1.0 - b * (x * x + z * z), 1.0 - b * (x * x + y * y)
+    r01, r10 = -a * z + b * x * y, a * z + b * x * y
+    r02, r20 = a * y + b * x * z, -a * y + b * x * z
+    r12, r21 = -a * x + b * y * z, a * x + b * y * z
+    for j in range(3):
+        c0, c1, c2 = C[0, j], C[1, j], C[2, j]
+        out[0, j] = r00 * c0 + r01 * c1 + r02 * c2
+        out[1, j] = r10 * c0 + r11 * c1 + r12 * c2
+        out[2, j] = r20 * c0 + r21 * c1 + r22 * c2
 
 
 class SampleChunk(NamedTuple):

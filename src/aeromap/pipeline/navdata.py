@@ -17,7 +17,7 @@ import numpy as np
 
 from aeromap.errors import ConfigError
 from aeromap.formats import mip, nmea, novatel, rtklib_pos
-from aeromap.pipeline.files import map_file
+from aeromap.pipeline.files import MappedFile, map_file
 from aeromap.rig import Rig
 
 
@@ -28,7 +28,7 @@ class ImuTable:
     accel_body: np.ndarray  # m/s² specific force, FRD body axes
     lever_body: np.ndarray  # IMU position in the body frame (m)
     rpy: np.ndarray | None  # (n, 3) IMU-filter roll/pitch/yaw at ``t`` (rad), NaN where absent
-    rpy_sd: np.ndarray | None  # (n, 3) rad
+    rpy_sd: np.ndarray | None  # (n, 3) rad (float32)
     source: str
 
 
@@ -44,37 +44,82 @@ class GnssTable:
     source: str
 
 
+IMU_CHUNK_BYTES = 1 << 22  # the MIP stream is parsed this much at a time: memory bounded whatever its length
+
+
+def _mip_columns(path: Path) -> tuple[tuple, tuple]:
+    """(t, gyro, accel) of the IMU packets (0x80) and (t, roll-pitch-yaw, their sds) of the valid
+    filter packets (0x82), parsed chunk by chunk (each chunk ends with its last complete packet;
+    the rest starts the next one) into arrays sized by a first framing pass: memory follows the
+    output, not the file."""
+    mapped = MappedFile(path)
+    buf = mapped.buf
+    cuts, n_imu, n_filter = [], 0, 0
+    start = 0
+    while start < len(buf):
+        piece = buf[start:start + IMU_CHUNK_BYTES]
+        pkt_start, pkt_set, plen, _ = mip.frame(piece)
+        cut = len(piece)
+        if start + cut < len(buf) and len(pkt_start):
+            cut = int(pkt_start[-1] + plen[-1] + 6)
+        complete = pkt_start + plen + 6 <= cut
+        n_imu += int((complete & (pkt_set == mip.SET_IMU)).sum())
+        n_filter += int((complete & (pkt_set == mip.SET_EF)).sum())
+        cuts.append((start, start + cut))
+        start += cut
+        mapped.release(start)
+    imu = (np.empty(n_imu), np.empty((n_imu, 3)), np.empty((n_imu, 3)))
+    ef = (np.empty(n_filter), np.empty((n_filter, 3)), np.full((n_filter, 3), np.nan))
+    k_imu = k_ef = 0
+    for a, b in cuts:
+        tables = mip.parse(buf[a:b]).tables
+        c = tables.get("imu", {})
+        if {"t_gps", "gyro_x", "acc_x"} <= set(c):
+            ok = np.isfinite(c["t_gps"])
+            k = k_imu + int(ok.sum())
+            imu[0][k_imu:k] = c["t_gps"][ok]
+            for j, axis in enumerate("xyz"):
+                imu[1][k_imu:k, j] = c[f"gyro_{axis}"][ok]
+                imu[2][k_imu:k, j] = c[f"acc_{axis}"][ok]
+            k_imu = k
+        c = tables.get("filter", {})
+        if {"t_gps", "roll"} <= set(c):
+            ok = np.isfinite(c["t_gps"]) & (np.asarray(c.get("euler_valid", np.ones(len(c["t_gps"])))) > 0)
+            k = k_ef + int(ok.sum())
+            ef[0][k_ef:k] = c["t_gps"][ok]
+            for j, name in enumerate(("roll", "pitch", "yaw")):
+                ef[1][k_ef:k, j] = c[name][ok]
+                if f"sd_{name}" in c:
+                    ef[2][k_ef:k, j] = c[f"sd_{name}"][ok]
+            k_ef = k
+        del tables, c
+        mapped.release(b)
+    return (tuple(x[:k_imu] for x in imu) if k_imu else None), (tuple(x[:k_ef] for x in ef) if k_ef else None)
+
+
 def load_imu(flight: Path, rig: Rig) -> ImuTable:
     path = Path(flight) / "raw/imu.mip"
     if not path.exists():
         raise ConfigError(f"{flight}: no raw/imu.mip")
-    data = mip.parse(map_file(path))
-    imu = data.tables.get("imu", {})
-    if not {"gyro_x", "acc_x", "t_gps"} <= set(imu):
+    imu, ef = _mip_columns(path)
+    if imu is None:
         raise ConfigError(f"{path}: needs gyro, accelerometer and GPS-time fields in its IMU packets")
-    t = imu["t_gps"]
-    ok = np.isfinite(t)
-    gyro = np.stack([imu["gyro_x"], imu["gyro_y"], imu["gyro_z"]], 1)[ok].astype(np.float64)
-    acc = np.stack([imu["acc_x"], imu["acc_y"], imu["acc_z"]], 1)[ok].astype(np.float64)
-    t = t[ok]
-    order = np.argsort(t, kind="stable")
-    t, gyro, acc = t[order], gyro[order], acc[order]
-    keep = np.concatenate([[True], np.diff(t) > 0])
-    t, gyro, acc = t[keep], gyro[keep], acc[keep]
+    t, gyro, acc = imu
+    del imu
+    if not (np.diff(t) > 0).all():
+        order = np.argsort(t, kind="stable")
+        t, gyro, acc = t[order], gyro[order], acc[order]
+        keep = np.concatenate([[True], np.diff(t) > 0])
+        t, gyro, acc = t[keep], gyro[keep], acc[keep]
     R = rig.imu.mounting.C_sensor_to_body
     rpy = rpy_sd = None
-    ef = data.tables.get("filter", {})
-    if "roll" in ef and "t_gps" in ef:
-        te = ef["t_gps"]
-        good = np.isfinite(te) & (np.asarray(ef.get("euler_valid", np.ones(len(te)))) > 0)
-        if good.sum() >= 2:
-            te = te[good]
-            ang = np.unwrap(np.stack([ef["roll"], ef["pitch"], ef["yaw"]], 1)[good].astype(np.float64), axis=0)
-            rpy = np.stack([np.interp(t, te, ang[:, k], left=np.nan, right=np.nan) for k in range(3)], 1)
-            rpy[:, 2] = (rpy[:, 2] + np.pi) % (2 * np.pi) - np.pi
-            if "sd_roll" in ef:
-                sd = np.stack([ef["sd_roll"], ef["sd_pitch"], ef["sd_yaw"]], 1)[good].astype(np.float64)
-                rpy_sd = np.stack([np.interp(t, te, sd[:, k]) for k in range(3)], 1)
+    if ef is not None and len(ef[0]) >= 2:
+        te, ang, sd = ef
+        ang = np.unwrap(ang, axis=0)
+        rpy = np.stack([np.interp(t, te, ang[:, k], left=np.nan, right=np.nan) for k in range(3)], 1)
+        rpy[:, 2] = (rpy[:, 2] + np.pi) % (2 * np.pi) - np.pi
+        if np.isfinite(sd).any():
+            rpy_sd = np.stack([np.interp(t, te, sd[:, k]) for k in range(3)], 1).astype(np.float32)
     return ImuTable(t, gyro @ R.T, acc @ R.T, np.asarray(rig.imu.mounting.lever_arm_m, np.float64), rpy, rpy_sd,
                     str(path))
 

@@ -44,7 +44,10 @@ class TableWriter:
 
             table = pa.table({k: np.asarray(v) for k, v in cols.items()})
             if self._writer is None:
-                self._writer = pq.ParquetWriter(self._tmp, table.schema, compression="zstd")
+                # dictionary encoding only for columns that repeat values: on floats it costs 5x the write
+                # (written chunk by chunk) and saves nothing
+                repeating = [k for k, v in cols.items() if np.asarray(v).dtype.kind != "f"]
+                self._writer = pq.ParquetWriter(self._tmp, table.schema, compression="zstd", use_dictionary=repeating)
             self._writer.write_table(table)
         else:
             if self._csv is None:

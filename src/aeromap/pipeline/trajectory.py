@@ -43,7 +43,7 @@ from aeromap.errors import AeromapError, ConfigError
 from aeromap.nav import align, gnss_timing, health, ins, linear_kf
 from aeromap.nav import noise as imu_noise
 from aeromap.nav.config import InsConfig, build_config
-from aeromap.nav.states import COV_ATT, COV_POS, TIME_OFF, TIME_RATE, initial_covariance, upper_to_matrix
+from aeromap.nav.states import COV_ATT, COV_POS, TIME_OFF, TIME_RATE, initial_covariance
 from aeromap.nav.strapdown import apply_position_correction
 from aeromap.pipeline.files import atomic_path
 from aeromap.pipeline.navdata import GnssTable, ImuTable, load_gnss, load_imu
@@ -394,17 +394,16 @@ def _inflate(P: np.ndarray, scale: float) -> np.ndarray:
 
 def euler_sd_from_phi(roll, pitch, yaw, cov6) -> np.ndarray:
     """Euler-angle sds (n, 3) from the covariance of the navigation-frame attitude error φ
-    (upper triangle nn, ne, nd, ee, ed, dd): δeuler = E⁻¹ φ, E mapping Euler rates to ω_ned."""
+    (upper triangle nn, ne, nd, ee, ed, dd): δeuler = E⁻¹ φ, with E mapping Euler rates to
+    ω_ned and, in closed form, E⁻¹ = [[cψ/cθ, sψ/cθ, 0], [−sψ, cψ, 0], [sθ cψ/cθ, sθ sψ/cθ, 1]]."""
     cp, sp, cy, sy = np.cos(pitch), np.sin(pitch), np.cos(yaw), np.sin(yaw)
-    n = len(roll)
-    E = np.zeros((n, 3, 3))
-    E[:, :, 0] = np.stack([cy * cp, sy * cp, -sp], 1)
-    E[:, :, 1] = np.stack([-sy, cy, np.zeros(n)], 1)
-    E[:, 2, 2] = 1.0
-    P = upper_to_matrix(cov6)
-    Einv = np.linalg.inv(E)
-    Pe = Einv @ P @ np.swapaxes(Einv, 1, 2)
-    return np.sqrt(np.maximum(np.diagonal(Pe, axis1=1, axis2=2), 0.0))
+    zero, one = np.zeros_like(cp), np.ones_like(cp)
+    rows = ((cy / cp, sy / cp, zero), (-sy, cy, zero), (sp * cy / cp, sp * sy / cp, one))
+    pnn, pne, pnd, pee, ped, pdd = (cov6[:, c] for c in range(6))
+    out = np.empty((len(cp), 3))
+    for r, (a, b, c) in enumerate(rows):
+        out[:, r] = a * a * pnn + b * b * pee + c * c * pdd + 2 * (a * b * pne + a * c * pnd + b * c * ped)
+    return np.sqrt(np.maximum(out, 0.0))
 
 
 def trajectory_columns(t, pos_ned, vel_ned, rpy, pos_cov6, rpy_sd, origin) -> dict:
