@@ -5,7 +5,8 @@ from __future__ import annotations
 import typer
 
 from aeromap import __version__
-from aeromap.cli import cloud, demo, evaluate, field, importers, inspect, lidar, noise, simulate, stats, trajectory
+from aeromap.cli import (cloud, demo, evaluate, field, importers, inspect, lidar, noise, process, simulate, stats,
+                         trajectory)
 
 app = typer.Typer(name="aeromap", no_args_is_help=True, add_completion=False,
                   help="Lidar mapping from a multicopter: record raw sensor data, reconstruct the "
@@ -37,6 +38,10 @@ app.add_typer(field.emulate_app, name="emulate")
 app.add_typer(lidar.app, name="lidar")
 app.add_typer(importers.app, name="import")
 app.add_typer(noise.app, name="noise")
+app.command("process")(process.process_cmd)
+app.command("process-day")(process.process_day_cmd)
+app.command("report")(process.report_cmd)
+app.add_typer(process.config_app, name="config")
 
 if __name__ == "__main__":
     app()

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import typer
@@ -12,31 +13,52 @@ from aeromap.pipeline import trajectory as traj
 
 
 def trajectory_cmd(flight: Path = typer.Argument(..., help="Flight folder."),
-                   filter: str = typer.Option("ins", "--filter", help="ins (error-state INS + RTS smoother), "
-                                                                      "kf12 or kf18 (the thesis's filters)."),
+                   filter: str = typer.Option(None, "--filter", help="ins (error-state INS + RTS smoother, the "
+                                                                     "default), kf12 or kf18 (the thesis's filters)."),
                    no_smooth: bool = typer.Option(False, "--no-smooth", help="Forward filter only (ins)."),
                    out: Path = typer.Option(None, "--out", help="Output .parquet or .csv "
                                                                 "(default FLIGHT/products/trajectory_<filter>.parquet)."),
                    outages: str = typer.Option(None, "--outages", help="Withhold GNSS in windows "
                                                                        "FIRST:EVERY:LENGTH[:MARGIN] s after the first epoch."),
-                   heading: str = typer.Option("auto", help="Initial heading: auto, imu (IMU filter), gnss (course "
+                   heading: str = typer.Option(None, help="Initial heading: auto, imu (IMU filter), gnss (course "
                                                             "once moving) or degrees."),
                    rate: float = typer.Option(None, help="Output rate (Hz); default: the IMU's samples."),
-                   gnss: str = typer.Option("auto", help="GNSS source: auto, pos, novatel, nmea."),
+                   gnss: str = typer.Option(None, help="GNSS source: auto (the default), pos, novatel, nmea."),
                    attitude: str = typer.Option(None, help="ins: updates from the IMU's own attitude: off, tilt, full "
                                                            "(default full when the IMU has an attitude output)."),
                    zupt: bool = typer.Option(False, "--zupt", help="ins: zero-velocity and zero-rate updates at rest."),
                    nhc: bool = typer.Option(False, "--nhc", help="ins: non-holonomic constraint (wheeled vehicles)."),
-                   predict_rate: float = typer.Option(None, help="kf12/kf18: prediction rate (Hz), default 500.")):
+                   predict_rate: float = typer.Option(None, help="kf12/kf18: prediction rate (Hz), default 500."),
+                   force: bool = typer.Option(False, "--force", help="Recompute even if the product is current.")):
     """Fuse IMU and GNSS into the body-origin trajectory; writes the table, the per-epoch GNSS table
-    (innovation, NIS, accept/reject flag) and a JSON summary beside it."""
+    (innovation, NIS, accept/reject flag) and a JSON summary beside it. Without --out it is the
+    flight's product (FLIGHT/products/trajectory_<filter>.parquet), reused while its inputs, options
+    (these flags over FLIGHT/aeromap.toml) and code are unchanged."""
+    from aeromap.pipeline import products
+    from aeromap.pipeline.config import load_config
+    from aeromap.pipeline.flight import Flight
+
+    overrides = {}
+    for key, value in (("filter", filter), ("heading", heading), ("gnss", gnss), ("smooth", False if no_smooth else None), ("outages", outages), ("rate_hz", rate),
+                       ("attitude", attitude), ("zupt", True if zupt else None), ("nhc", True if nhc else None),
+                       ("predict_rate_hz", predict_rate)):
+        if value is not None:
+            overrides[key] = value
     with reported_errors():
-        spec = traj.Outages.parse(outages) if outages else None
-        product = traj.compute(flight, filter=filter, smooth=not no_smooth, outages=spec, heading=heading,
-                               rate_hz=rate, gnss_source=gnss, attitude=attitude, zupt=zupt or None,
-                               nhc=nhc or None, predict_rate_hz=predict_rate)
-        path = traj.write(product, out or traj.default_path(flight, filter))
-    m = product.meta
+        f = Flight(flight)
+        section = load_config(f.path, overrides={"trajectory": overrides}).section("trajectory")
+        if out is None:
+            made = products.trajectory(f, section, force=force)
+            path = made.files[0]
+            m = json.loads(Path(str(path) + ".json").read_text())
+            how = "reused: inputs, options and code unchanged (--force to recompute)" if made.reused else \
+                f"{m['wall_time_s']:.2f} s"
+        else:
+            product = traj.compute(f, **products.compute_options(section))
+            path = traj.write(product, out)
+            m = product.meta
+            how = f"{m['wall_time_s']:.2f} s"
     counts = ", ".join(f"{v} {k}" for k, v in m["epoch_counts"].items() if v)
-    Console().print(f"{filter}{'' if m['smoothed'] or filter != 'ins' else ' (forward only)'}: {m['samples']} samples "
-                    f"-> {path}; GNSS epochs: {counts}; {m['wall_time_s']:.2f} s", highlight=False)
+    name = section["filter"]
+    Console().print(f"{name}{'' if m['smoothed'] or name != 'ins' else ' (forward only)'}: {m['samples']} samples "
+                    f"-> {path}; GNSS epochs: {counts}; {how}", highlight=False)

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import dataclass
 from pathlib import Path
 
 import numba as nb
@@ -22,14 +21,12 @@ from aeromap import frames
 from aeromap.cloud.georef import georeference
 from aeromap.cloud.lines import flight_lines
 from aeromap.errors import ConfigError
-from aeromap.formats import las, mip, vlp16
-from aeromap.nav.raw_trajectory import raw_trajectory
-from aeromap.pipeline import trajectory as trajectories
-from aeromap.pipeline.files import atomic_path, map_file
-from aeromap.pipeline.navdata import load_gnss
-from aeromap.pipeline.lidar import DEFAULT_CHUNK_PACKETS, LidarCapture, capture_validity, decode_capture
-from aeromap.pipeline.tables import read_table
-from aeromap.rig import load_flight_toml
+from aeromap.formats import las, vlp16
+from aeromap.pipeline import products
+from aeromap.pipeline.config import ProcessingConfig, load_config
+from aeromap.pipeline.files import atomic_path
+from aeromap.pipeline.flight import Flight
+from aeromap.pipeline.lidar import DEFAULT_CHUNK_PACKETS, LidarCapture, decode_capture
 
 
 def utm_epsg(lat_deg: float, lon_deg: float) -> int:
@@ -38,63 +35,7 @@ def utm_epsg(lat_deg: float, lon_deg: float) -> int:
     return (32600 if lat_deg >= 0 else 32700) + zone
 
 
-@dataclass
-class Trajectory:
-    t_gps: np.ndarray
-    pos_ned: np.ndarray
-    rpy: np.ndarray
-    source: str
-
-
-TRAJECTORIES = ("raw", "truth", "kf12", "kf18", "ins")
 RETURNS = ("all", "strongest", "last")
-
-
-def filtered_trajectory(flight: Path, which: str) -> tuple[Path, bool]:
-    """The flight's ``products/trajectory_<which>.parquet``: reused when newer than the raw
-    files and flight.toml (and smoothed, for ins), else computed and written. (path, reused)."""
-    path = trajectories.default_path(flight, which)
-    inputs = [flight / "flight.toml"] + sorted((flight / "raw").glob("imu.*")) + sorted((flight / "raw").glob("gnss.*"))
-    meta_path = trajectories.sidecars(path)[1]
-    if path.exists() and meta_path.exists():
-        newest = max(p.stat().st_mtime for p in inputs if p.exists())
-        meta = json.loads(meta_path.read_text())
-        if path.stat().st_mtime >= newest and (which != "ins" or meta.get("smoothed")) and not meta.get("outages"):
-            return path, True
-    trajectories.write(trajectories.compute(flight, filter=which), path)
-    return path, False
-
-
-def load_trajectory(flight: Path, which: str, origin) -> Trajectory:
-    """``raw`` (GNSS + the IMU's attitude), ``truth`` (simulated flights), ``kf12``/``kf18``/``ins``
-    (the flight's filtered trajectory, computed if needed) or a trajectory table file."""
-    if which == "raw":
-        rig, _ = load_flight_toml(flight / "flight.toml")
-        ef = mip.parse(map_file(flight / "raw/imu.mip")).tables.get("filter")
-        if ef is None or "roll" not in ef:
-            raise ConfigError(f"{flight}: the raw trajectory needs the IMU's attitude output (MIP 0x82 Euler)")
-        g = load_gnss(flight, rig)  # the same solution the filters read (.pos, NovAtel or NMEA)
-        ant = frames.geodetic_to_ned(g.llh[:, 0], g.llh[:, 1], g.llh[:, 2], *origin)
-        ok = np.isfinite(ef["t_gps"])
-        rpy = np.stack([ef["roll"], ef["pitch"], ef["yaw"]], 1)[ok]
-        cols = raw_trajectory(ef["t_gps"][ok], np.unwrap(rpy, axis=0), g.t, ant, g.lever_body)
-        return Trajectory(cols["t_gps"], np.stack([cols["n"], cols["e"], cols["d"]], 1),
-                          np.stack([cols["roll"], cols["pitch"], cols["yaw"]], 1), "raw")
-    if which in ("kf12", "kf18", "ins"):
-        path, reused = filtered_trajectory(flight, which)
-        label = f"{which} ({'reused' if reused else 'computed'} {path})"
-    else:
-        path = flight / "truth/trajectory.parquet" if which == "truth" else Path(which)
-        label = str(path)
-        if not path.is_file():
-            raise ConfigError(f"--trajectory {which}: one of {', '.join(TRAJECTORIES)} or a trajectory file "
-                              f"({path} does not exist)")
-    t = read_table(path)
-    if {"n", "e", "d"} <= set(t):
-        pos = np.stack([t["n"], t["e"], t["d"]], 1)
-    else:
-        pos = frames.geodetic_to_ned(t["lat"], t["lon"], t["h"], *origin)
-    return Trajectory(t["t_gps"], pos, np.stack([t["roll"], t["pitch"], t["yaw"]], 1), label)
 
 
 class NedToCrs:
@@ -184,10 +125,12 @@ class CloudWriter:
     """LAS/LAZ 1.4 written chunk by chunk (atomically, by the caller's temp path); records the
     bounds; the writing of one chunk overlaps the computing of the next (a second thread)."""
 
-    def __init__(self, tmp: Path, compress: bool, wkt: str | None, time_standard: bool = True):
+    def __init__(self, tmp: Path, compress: bool, wkt: str | None, time_standard: bool = True,
+                 threads: int | None = None):
         from concurrent.futures import ThreadPoolExecutor
 
         self.tmp, self.compress, self.wkt, self.time_standard = tmp, compress, wkt, time_standard
+        self.threads = threads
         self.header = self._writer = None
         self._pool = ThreadPoolExecutor(max_workers=1)
         self._pending = None
@@ -210,6 +153,11 @@ class CloudWriter:
         lo, hi = bounds(np.ascontiguousarray(xyz))
         self.lo, self.hi = np.minimum(self.lo, lo), np.maximum(self.hi, hi)
         self.points += len(xyz)
+
+    def _backend(self):
+        import laspy
+
+        return laspy.LazBackend.Lazrs if self.threads == 1 else laspy.LazBackend.LazrsParallel
 
     def _build_and_write(self, xyz, columns) -> None:
         self._writer.write_points(las.points(self.header, xyz[:, 0], xyz[:, 1], xyz[:, 2], **columns))
@@ -252,27 +200,36 @@ def chunk_packets_for(chunk_seconds: float | None) -> int:
     return max(100, int(chunk_seconds * 1650))
 
 
-def build_cloud(source, out, *, trajectory: str = "ins", crs: str | None = None, t_u: float = 0.05,
+def build_cloud(source, out, *, trajectory="ins", crs: str | None = None, t_u: float = 0.05,
                 min_range: float = 0.5, max_range: float = 130.0, returns: str = "all",
-                chunk_seconds: float | None = None, pose=None, progress=None) -> dict:
+                chunk_seconds: float | None = None, pose=None, progress=None,
+                config: ProcessingConfig | None = None, threads: int | None = None,
+                preview: Path | None = None, preview_points: int = 2_000_000) -> dict:
     """Write the cloud of a flight folder (or of a bare pcap, see :func:`build_sensor_cloud`) to
-    ``out`` (.las/.laz) and ``out``.json; returns the summary."""
+    ``out`` (.las/.laz) and ``out``.json; returns the summary.
+
+    ``trajectory``: a name for :func:`products.resolve_trajectory` (a filtered trajectory is the
+    flight's product for ``config``'s ``[trajectory]`` section, made if needed) or a resolved
+    :class:`products.Trajectory`. ``threads`` 1: compress on this thread only (batch workers).
+    ``preview``: also write a uniform subsample of about ``preview_points`` points there (.npz:
+    ``xyz`` in the output CRS, ``ned`` at the origin, ``gps_time``, ``intensity``, ``line``)."""
     from pyproj import CRS
 
-    source, out = Path(source), Path(out)
+    source, out = Path(source) if not isinstance(source, Flight) else source, Path(out)
     if out.suffix.lower() not in (".las", ".laz"):
         raise ConfigError(f"{out}: the cloud is written as .las or .laz")
     if returns not in RETURNS:
         raise ConfigError(f"--returns {returns!r}: one of {', '.join(RETURNS)} (the VLP-16 has no first return)")
-    if source.is_file():
+    if isinstance(source, Path) and source.is_file():
         return build_sensor_cloud(source, out, min_range=min_range, max_range=max_range, returns=returns,
                                   chunk_seconds=chunk_seconds, pose=pose, progress=progress)
-    flight = source
-    if not (flight / "flight.toml").exists():
-        raise ConfigError(f"{flight}: neither a flight folder (flight.toml) nor a capture file")
-    rig, meta = load_flight_toml(flight / "flight.toml")
-    origin = trajectories.flight_origin(meta, None if "origin_lat_deg" in meta else load_gnss(flight, rig))
-    traj = load_trajectory(flight, trajectory, origin)
+    if isinstance(source, Path) and not (source / "flight.toml").exists():
+        raise ConfigError(f"{source}: neither a flight folder (flight.toml) nor a capture file")
+    flight = Flight.open(source)
+    rig = flight.rig
+    traj = trajectory if isinstance(trajectory, products.Trajectory) else \
+        products.resolve_trajectory(flight, trajectory, config or load_config(flight.path))
+    origin = traj.origin
     lines = flight_lines(traj.t_gps, traj.pos_ned)
     change = np.flatnonzero(np.diff(lines.astype(np.int32))) + 1  # line ids by the few times they change
     change_t, line_after = traj.t_gps[change - 1], np.concatenate([lines[:1], lines[change]])
@@ -287,19 +244,23 @@ def build_cloud(source, out, *, trajectory: str = "ins", crs: str | None = None,
         except Exception as e:  # pyproj's CRSError
             raise ConfigError(f"--crs {crs!r}: {e}") from None
     to_crs = NedToCrs(crs_obj, origin) if crs_obj is not None else None
-    capture = LidarCapture(flight / "raw/lidar.pcap", data_port=rig.lidar.data_port,
+    capture = LidarCapture(flight.raw("lidar.pcap"), data_port=rig.lidar.data_port,
                            position_port=rig.lidar.position_port)
     chunk = chunk_packets_for(chunk_seconds)
-    validity = capture_validity(capture, t_u=t_u, chunk_packets=chunk)
+    lidar_time = products.lidar_time(flight, t_u)
+    validity = lidar_time.validity
     n_in = n_invalid = n_outside = n_filtered = 0
     R, lever = rig.lidar.mounting.C_sensor_to_body, rig.lidar.mounting.lever_arm_m
     timing = {"decode": 0.0, "georeference": 0.0, "project": 0.0, "write": 0.0}
+    sample = PreviewSampler(capture.size, preview_points) if preview is not None else None
     with atomic_path(out) as tmp:
-        writer = CloudWriter(tmp, out.suffix.lower() == ".laz", crs_obj.to_wkt() if crs_obj else None)
+        writer = CloudWriter(tmp, out.suffix.lower() == ".laz", crs_obj.to_wkt() if crs_obj else None,
+                             threads=threads)
         try:
             clock = time.perf_counter()
             for cols, _ in decode_capture(capture, time_ref="nmea", min_range=min_range, max_range=max_range,
-                                          with_packet=True, chunk_packets=chunk, progress=progress):
+                                          with_packet=True, chunk_packets=chunk, progress=progress,
+                                          ref=lidar_time.ref):
                 n_in += len(cols["x"])
                 valid = validity.valid[cols["packet"]]
                 inside = (cols["t_gps"] >= traj.t_gps[0]) & (cols["t_gps"] <= traj.t_gps[-1])
@@ -321,13 +282,16 @@ def build_cloud(source, out, *, trajectory: str = "ins", crs: str | None = None,
                 line = line_after[np.searchsorted(change_t, sel["t_gps"], side="left")]
                 writer.write(xyz, gps_time=sel["t_gps"] - las.ADJUSTED_GPS_OFFSET, point_source_id=line,
                              **_return_columns(sel))
+                if sample is not None:
+                    sample.add(xyz=xyz, ned=pts.astype(np.float32), gps_time=sel["t_gps"],
+                               intensity=sel["intensity"], line=line)
                 clock = time.perf_counter()
                 timing["write"] += clock - now
         finally:
             writer.close()
         if writer.points == 0:
-            raise ConfigError(f"{flight}: no valid lidar return inside the trajectory's time span")
-    result = {"cloud": str(out), "flight": str(flight.resolve()), "trajectory": traj.source,
+            raise ConfigError(f"{flight.path}: no valid lidar return inside the trajectory's time span")
+    result = {"cloud": str(out), "flight": str(flight.path.resolve()), "trajectory": traj.label,
               "crs": crs_obj.to_string() if crs_obj else "local NED", "origin_lat_lon_rad_h_m": list(map(float, origin)),
               "points_in": n_in, "points_out": writer.points, "dropped_invalid_time": n_invalid,
               "dropped_outside_trajectory": n_outside, "dropped_by_return_filter": n_filtered,
@@ -338,8 +302,36 @@ def build_cloud(source, out, *, trajectory: str = "ins", crs: str | None = None,
     if to_crs is not None:
         result["projection"] = {"fitted_chunks": to_crs.fitted_chunks, "exact_chunks": to_crs.exact_chunks,
                                 "worst_fit_error_m": to_crs.worst_fit_error_m}
+    if sample is not None:
+        result["preview_points"] = sample.save(preview, crs=result["crs"], origin=origin)
     _write_summary(out, result)
     return result
+
+
+class PreviewSampler:
+    """A uniform subsample of a cloud while it streams: every k-th point, k from an upper bound of
+    the returns in the capture, thinned again at the end to at most ``points``."""
+
+    def __init__(self, capture_bytes: int, points: int):
+        upper = capture_bytes / 1248 * vlp16.BLOCKS * vlp16.CHANNELS  # data packets x slots
+        self.points = int(points)
+        self.stride = max(1, int(np.ceil(upper / max(self.points, 1))))
+        self.parts: dict[str, list] = {}
+
+    def add(self, **cols) -> None:
+        for k, v in cols.items():
+            self.parts.setdefault(k, []).append(np.asarray(v)[:: self.stride])
+
+    def save(self, path: Path, *, crs: str, origin) -> int:
+        cols = {k: np.concatenate(v) for k, v in self.parts.items()} if self.parts else {}
+        n = len(cols.get("xyz", ()))
+        if n > self.points:
+            pick = np.linspace(0, n - 1, self.points).astype(np.int64)
+            cols = {k: v[pick] for k, v in cols.items()}
+            n = self.points
+        with open(path, "wb") as f:
+            np.savez(f, crs=np.array(crs), origin=np.asarray(origin, np.float64), **cols)
+        return n
 
 
 def _write_summary(out: Path, result: dict) -> None:

@@ -16,7 +16,7 @@ import numpy as np
 from aeromap import frames
 from aeromap.cloud.accuracy import plane_thickness, strip_offsets
 from aeromap.errors import ConfigError, LasError
-from aeromap.rig import load_flight_toml
+from aeromap.pipeline.flight import Flight
 from aeromap.sim.scene import SURFACES, Scene, distance_to_scene
 
 
@@ -74,8 +74,7 @@ def evaluate_cloud(cloud, scene=None, *, flight=None, max_points: int | None = N
             f = Path(flight or meta.get("flight", ""))
             if not (f / "flight.toml").exists():
                 raise ConfigError("the cloud's flight is unknown: give --flight (its origin places the scene)")
-            m = load_flight_toml(f / "flight.toml")[1]
-            origin = (np.radians(m["origin_lat_deg"]), np.radians(m["origin_lon_deg"]), m["origin_h_m"])
+            origin = Flight(f).origin()
         ned = to_ned(xyz, crs, origin)
         dist, surface = distance_to_scene(Scene.from_json(Path(scene).read_text()), ned)
         s = _summary(dist)

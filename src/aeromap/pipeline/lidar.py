@@ -142,18 +142,23 @@ OUTPUT_COLUMNS = ("x", "y", "z", "distance", "azimuth", "elevation", "intensity"
 def decode_capture(capture: LidarCapture, *, model: str = "auto", time_ref: str = "auto",
                    min_range: float = 0.0, max_range: float = 1e9, keep_zero: bool = False,
                    chunk_packets: int = DEFAULT_CHUNK_PACKETS, with_packet: bool = False,
-                   progress: Callable[[int], None] | None = None) -> Iterator[tuple[dict, DecodeSummary]]:
+                   progress: Callable[[int], None] | None = None, ref: TimeReference | None = None
+                   ) -> Iterator[tuple[dict, DecodeSummary]]:
     """Decode a capture chunk by chunk, yielding output tables (sensor frame).
 
     ``time_ref``: ``auto`` (the RMC sentences of the position packets when present,
     else seconds past the hour), ``nmea`` (required), ``host`` (the capture clock
     taken as UTC) or ``none``. The time column is ``t_gps`` when dated, else ``t_toh``.
     ``with_packet`` adds ``packet``: the index of each return's data packet in the capture.
+    ``ref``: the capture's time reference when already read (saves a pass over the capture).
     """
     table = resolve_model(capture, model)
     if time_ref not in ("auto", "nmea", "host", "none"):
         raise ConfigError(f"time reference must be auto, nmea, host or none, got {time_ref!r}")
-    ref = capture.time_reference(chunk_packets) if time_ref in ("auto", "nmea") else None
+    if time_ref not in ("auto", "nmea"):
+        ref = None
+    elif ref is None:
+        ref = capture.time_reference(chunk_packets)
     if time_ref == "nmea" and not ref.dated:
         raise Vlp16Error("position packets with a dated GPRMC sentence", found="none", path=str(capture.path))
     dated = time_ref == "host" or (ref is not None and ref.dated)
@@ -243,12 +248,13 @@ class ValidityResult:
     t_span: tuple = (np.nan, np.nan)
 
 
-def capture_validity(capture: LidarCapture, t_u: float = 0.05, chunk_packets: int = DEFAULT_CHUNK_PACKETS
-                     ) -> ValidityResult:
-    """Thesis 3.2.3 over a whole capture, streamed: see :mod:`aeromap.cloud.validity`."""
+def capture_validity(capture: LidarCapture, t_u: float = 0.05, chunk_packets: int = DEFAULT_CHUNK_PACKETS,
+                     ref: TimeReference | None = None) -> ValidityResult:
+    """Thesis 3.2.3 over a whole capture, streamed: see :mod:`aeromap.cloud.validity`.
+    ``ref``: the capture's time reference when already read."""
     from aeromap.cloud.validity import ValidityFilter
 
-    ref = capture.time_reference(chunk_packets)
+    ref = capture.time_reference(chunk_packets) if ref is None else ref
     if not ref.dated:
         return ValidityResult(np.zeros(0, bool), {"undated": 1}, np.zeros((0, 2)), 0)
     f = ValidityFilter(t_u=t_u)

@@ -91,6 +91,22 @@ def _novatel_quality(pos_type: np.ndarray) -> np.ndarray:
 GGA_TO_Q = {0: 0, 1: rtklib_pos.Q_SINGLE, 2: rtklib_pos.Q_DGPS, 4: rtklib_pos.Q_FIX, 5: rtklib_pos.Q_FLOAT}
 
 
+GNSS_FILES = {"pos": "gnss.pos", "novatel": "gnss.novatel", "nmea": "gnss.nmea"}
+
+
+def gnss_file(flight: Path, source: str = "auto") -> Path:
+    """The raw file a GNSS ``source`` (auto | pos | novatel | nmea) reads: for auto the first
+    of gnss.pos, gnss.novatel, gnss.nmea that exists."""
+    if source != "auto" and source not in GNSS_FILES:
+        raise ConfigError(f"GNSS source {source!r}: one of auto, {', '.join(GNSS_FILES)}")
+    for kind in (GNSS_FILES if source == "auto" else [source]):
+        path = Path(flight) / "raw" / GNSS_FILES[kind]
+        if path.exists():
+            return path
+    raise ConfigError(f"{flight}: no GNSS solution in raw/ (" + (", ".join(GNSS_FILES.values()) if source == "auto"
+                                                               else GNSS_FILES[source]) + ")")
+
+
 def load_gnss(flight: Path, rig: Rig, source: str = "auto") -> GnssTable:
     """The flight's GNSS solution (``source``: auto | pos | novatel | nmea)."""
     raw = Path(flight) / "raw"

@@ -16,7 +16,7 @@ from aeromap import intervals, timebase
 from aeromap.errors import AeromapError
 from aeromap.formats import mip, novatel, rtklib_pos, vlp16
 from aeromap.pipeline.files import map_file
-from aeromap.pipeline.lidar import LidarCapture, capture_validity
+from aeromap.pipeline.lidar import LidarCapture, TimeReference, ValidityResult, capture_validity
 
 GAP_FACTOR = 5.0  # a sensor is invalid across a step longer than this many nominal periods
 
@@ -42,10 +42,13 @@ def _lo_mean_hi(x) -> dict:
     return {"min": float(x.min()), "mean": float(x.mean()), "max": float(x.max())}
 
 
-def lidar_stats(path: Path) -> tuple[dict, np.ndarray, tuple]:
+def lidar_stats(path: Path, ref: TimeReference | None = None, validity: ValidityResult | None = None
+                ) -> tuple[dict, np.ndarray, tuple]:
+    """``ref`` and ``validity``: the capture's time reference and packet validity when already known."""
     cap = LidarCapture(path)
-    pos = cap.time_reference().position
-    validity = capture_validity(cap)  # thesis 3.2.3, the same rule the clouds use
+    ref = cap.time_reference() if ref is None else ref
+    pos = ref.position
+    validity = capture_validity(cap, ref=ref) if validity is None else validity  # thesis 3.2.3, as the clouds
     n_data, n_valid = len(validity.valid), int(validity.valid.sum())
     span = validity.t_span
     time_source = "gprmc"
@@ -108,8 +111,9 @@ def gnss_stats(path: Path) -> tuple[dict, np.ndarray, tuple]:
     return entry, iv, (float(tv.min()), float(tv.max())) if len(tv) else (np.nan, np.nan)
 
 
-def flight_stats(flight) -> dict:
-    """Statistics of a flight folder's ``raw/`` files (see the module docstring)."""
+def flight_stats(flight, lidar_time: tuple[TimeReference, ValidityResult] | None = None) -> dict:
+    """Statistics of a flight folder's ``raw/`` files (see the module docstring). ``lidar_time``:
+    the capture's (time reference, packet validity) when already known."""
     flight = Path(flight)
     raw = flight / "raw"
     if not raw.is_dir():
@@ -122,7 +126,7 @@ def flight_stats(flight) -> dict:
             sensors[name] = {"file": str(path), "records": 0, "valid": 0, "rate_hz": None, "missing": True}
             valid[name] = np.empty((0, 2))
             continue
-        sensors[name], valid[name], span = fn(path)
+        sensors[name], valid[name], span = fn(path, *lidar_time) if name == "lidar" and lidar_time else fn(path)
         spans.append(span)
     starts = [s[0] for s in spans if np.isfinite(s[0])]
     ends = [s[1] for s in spans if np.isfinite(s[1])]

@@ -12,6 +12,7 @@ NIS, flag) and ``<name>.json`` naming the flight, filter, options and counts.
 from __future__ import annotations
 
 import json
+import os
 import time
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
@@ -21,10 +22,10 @@ import numpy as np
 from aeromap import frames
 from aeromap.errors import ConfigError
 from aeromap.nav import align, ins, linear_kf
-from aeromap.pipeline.files import atomic_path
-from aeromap.pipeline.navdata import GnssTable, ImuTable, load_gnss, load_imu
+from aeromap.pipeline.manifest import staged_path
+from aeromap.pipeline.navdata import GnssTable, ImuTable
 from aeromap.pipeline.tables import table_kind, write_table
-from aeromap.rig import Rig, load_flight_toml
+from aeromap.rig import Rig
 
 FILTERS = ("kf12", "kf18", "ins")
 
@@ -239,17 +240,19 @@ class TrajectoryProduct:
 
 def compute(flight, *, filter: str = "ins", smooth: bool = True, outages: Outages | None = None,
             heading: str = "auto", rate_hz: float | None = None, gnss_source: str = "auto", **options) -> TrajectoryProduct:
-    """Run one filter over a flight folder."""
+    """Run one filter over a flight (a folder or an open :class:`~aeromap.pipeline.flight.Flight`)."""
+    from aeromap.pipeline.flight import Flight
+
     if filter not in FILTERS:
         raise ConfigError(f"--filter {filter!r}: one of {', '.join(FILTERS)}")
-    flight = Path(flight)
+    flight = Flight.open(flight)
     started = time.perf_counter()
-    rig, meta = load_flight_toml(flight / "flight.toml")
-    imu = load_imu(flight, rig)
-    gnss = load_gnss(flight, rig, gnss_source)
+    rig = flight.rig
+    imu = flight.imu()
+    gnss = flight.gnss(gnss_source)
     windows = outages.windows(gnss.t[0], gnss.t[-1]) if outages else np.zeros((0, 2))
     withheld = in_windows(gnss.t, windows)
-    origin = flight_origin(meta, gnss)
+    origin = flight.origin(gnss_source)
     opt = ins_options(rig, **{k: v for k, v in options.items() if k in ins.InsOptions.__dataclass_fields__})
     if filter == "ins":
         res, meas, init = run_ins(imu, gnss, opt, heading=heading, smooth=smooth, withheld=withheld,
@@ -296,7 +299,7 @@ def compute(flight, *, filter: str = "ins", smooth: bool = True, outages: Outage
               "innov_d": innov[:, 2], "nis": nis, "flag": flags.astype(np.int64),
               "accepted": np.isin(flags, (ins.ACCEPTED, ins.RESET)), **vel_cols}
     counts = {name: int((flags == code).sum()) for code, name in ins.FLAG_NAMES.items()}
-    meta_out = {"flight": str(flight.resolve()), "filter": filter, "smoothed": bool(smooth),
+    meta_out = {"flight": str(flight.path.resolve()), "filter": filter, "smoothed": bool(smooth),
                 "imu": imu.source, "gnss": gnss.source, "origin_lat_lon_rad_h_m": list(map(float, origin)),
                 "outages": outages.text() if outages else None, "outage_windows": windows.tolist(),
                 "flags": {str(k): v for k, v in ins.FLAG_NAMES.items()}, "epoch_counts": counts,
@@ -313,14 +316,6 @@ def _jsonable(d):
     return d
 
 
-def flight_origin(meta: dict, gnss: GnssTable | None) -> tuple[float, float, float]:
-    """(lat rad, lon rad, h m) of the flight's NED origin: flight.toml, else the first GNSS epoch."""
-    if "origin_lat_deg" in meta:
-        return float(np.radians(meta["origin_lat_deg"])), float(np.radians(meta["origin_lon_deg"])), \
-            float(meta["origin_h_m"])
-    return float(gnss.llh[0, 0]), float(gnss.llh[0, 1]), float(gnss.llh[0, 2])
-
-
 def sidecars(out: Path) -> tuple[Path, Path]:
     """(epochs table, JSON) beside a trajectory file."""
     return out.with_name(out.stem + ".gnss" + out.suffix), out.with_suffix(out.suffix + ".json")
@@ -331,14 +326,34 @@ def default_path(flight, filter: str) -> Path:
 
 
 def write(product: TrajectoryProduct, out) -> Path:
+    """Write the table, its epochs table and its JSON beside it. The JSON goes last and the old one
+    first, so a set without its JSON is visibly incomplete (products go through the manifest)."""
     out = Path(out)
     kind = table_kind(out)
     if kind not in ("parquet", "csv"):
         raise ConfigError(f"{out}: a trajectory is written as .parquet or .csv")
     out.parent.mkdir(parents=True, exist_ok=True)
     epochs_path, json_path = sidecars(out)
-    write_table(out, product.columns, kind)
-    write_table(epochs_path, product.epochs, kind)
-    with atomic_path(json_path) as tmp:
-        tmp.write_text(json.dumps({**product.meta, "trajectory": str(out), "epochs": str(epochs_path)}, indent=1))
+    json_path.unlink(missing_ok=True)
+    order = (out, epochs_path, json_path)
+    staged = {p: staged_path(p) for p in order}
+    try:
+        write_files(product, out, staged)
+        for p in order:
+            os.replace(staged[p], p)
+    finally:
+        for tmp in staged.values():
+            tmp.unlink(missing_ok=True)
     return out
+
+
+def write_files(product: TrajectoryProduct, out: Path, paths: dict) -> None:
+    """Write the three files of a trajectory whose table is ``out`` into ``paths`` (final name ->
+    the name to write now, e.g. a temporary one)."""
+    out = Path(out)
+    kind = table_kind(out)
+    epochs_path, json_path = sidecars(out)
+    write_table(paths[out], product.columns, kind)
+    write_table(paths[epochs_path], product.epochs, kind)
+    paths[json_path].write_text(json.dumps({**product.meta, "trajectory": str(out), "epochs": str(epochs_path)},
+                                           indent=1))
