@@ -117,15 +117,18 @@ def test_demo_runs_end_to_end(tmp_path):
     result = runner.invoke(app, ["demo", "--out", str(tmp_path / "demo"), "--duration", "8"])
     assert result.exit_code == 0, result.output
     demo = tmp_path / "demo"
+    products = demo / "flight/products"
     assert (demo / "flight/raw/lidar.pcap").exists()
     for name in ("kf12", "kf18", "ins"):
-        assert (demo / f"flight/products/trajectory_{name}.parquet").exists()
+        assert (products / f"trajectory_{name}.parquet").exists()
         assert (demo / f"plots/{name}_position_error.png").exists()
     for name in ("raw", "kf12", "kf18", "ins", "truth"):
-        assert (demo / f"cloud_{name}.las").exists()
-    assert (demo / "plots/clouds_topdown.png").exists()
+        assert (products / f"cloud_{name}.laz").exists()
+    assert (demo / "plots/clouds_topdown.png").exists() and (products / "report.html").exists()
+    manifest = json.loads((products / "manifest.json").read_text())["products"]
+    assert {"tables", "trajectory_ins", "cloud_ins", "cloud_raw", "report"} <= set(manifest)
     text = " ".join(result.stdout.split())
-    assert "trajectory against the truth" in text and "map accuracy" in text
+    assert "trajectory against the truth" in text and "map accuracy" in text and "report.html" in text
 
 
 def test_decoded_pcap_round_trips_packets(tmp_path):

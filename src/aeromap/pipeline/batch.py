@@ -73,6 +73,11 @@ def process_day(day, *, workers: int | None = None, scheduler: str | None = None
             client = Client(scheduler, timeout=10)
         except (OSError, TimeoutError) as e:
             raise AeromapError(f"--scheduler {scheduler}: cannot connect ({e})") from None
+        try:
+            client.wait_for_workers(1, timeout=30)
+        except TimeoutError:
+            client.close()
+            raise AeromapError(f"--scheduler {scheduler}: no worker joined within 30 s") from None
         n = len(client.scheduler_info()["workers"])
         threads = 1
     try:

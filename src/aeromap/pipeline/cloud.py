@@ -204,15 +204,15 @@ def build_cloud(source, out, *, trajectory="ins", crs: str | None = None, t_u: f
                 min_range: float = 0.5, max_range: float = 130.0, returns: str = "all",
                 chunk_seconds: float | None = None, pose=None, progress=None,
                 config: ProcessingConfig | None = None, threads: int | None = None,
-                preview: Path | None = None, preview_points: int = 2_000_000) -> dict:
+                preview: Path | None = None, preview_points: int = 200_000) -> dict:
     """Write the cloud of a flight folder (or of a bare pcap, see :func:`build_sensor_cloud`) to
     ``out`` (.las/.laz) and ``out``.json; returns the summary.
 
     ``trajectory``: a name for :func:`products.resolve_trajectory` (a filtered trajectory is the
     flight's product for ``config``'s ``[trajectory]`` section, made if needed) or a resolved
     :class:`products.Trajectory`. ``threads`` 1: compress on this thread only (batch workers).
-    ``preview``: also write a uniform subsample of about ``preview_points`` points there (.npz:
-    ``xyz`` in the output CRS, ``ned`` at the origin, ``gps_time``, ``intensity``, ``line``)."""
+    ``preview``: also write a uniform subsample of at most ``preview_points`` points there
+    (:func:`read_preview`)."""
     from pyproj import CRS
 
     source, out = Path(source) if not isinstance(source, Flight) else source, Path(out)
@@ -310,7 +310,8 @@ def build_cloud(source, out, *, trajectory="ins", crs: str | None = None, t_u: f
 
 class PreviewSampler:
     """A uniform subsample of a cloud while it streams: every k-th point, k from an upper bound of
-    the returns in the capture, thinned again at the end to at most ``points``."""
+    the returns in the capture, thinned again at the end to at most ``points``. Saved compact:
+    coordinates as float32 offsets from ``xyz_offset`` / ``t0_gps`` (sub-millimetre over a survey)."""
 
     def __init__(self, capture_bytes: int, points: int):
         upper = capture_bytes / 1248 * vlp16.BLOCKS * vlp16.CHANNELS  # data packets x slots
@@ -329,9 +330,28 @@ class PreviewSampler:
             pick = np.linspace(0, n - 1, self.points).astype(np.int64)
             cols = {k: v[pick] for k, v in cols.items()}
             n = self.points
+        offset = np.floor(cols["xyz"].min(0)) if n else np.zeros(3)
+        t0 = float(cols["gps_time"].min()) if n else 0.0
+        if n:
+            cols["xyz"] = (cols["xyz"] - offset).astype(np.float32)
+            cols["gps_time"] = (cols["gps_time"] - t0).astype(np.float32)
         with open(path, "wb") as f:
-            np.savez(f, crs=np.array(crs), origin=np.asarray(origin, np.float64), **cols)
+            np.savez_compressed(f, crs=np.array(crs), origin=np.asarray(origin, np.float64), xyz_offset=offset,
+                                t0_gps=np.float64(t0), **cols)
         return n
+
+
+def read_preview(path) -> dict:
+    """A cloud's preview (:class:`PreviewSampler`) with ``xyz`` (float64, output CRS), ``ned``
+    (float64, m at ``origin``), ``t_gps``, ``intensity``, ``line``, ``crs``, ``origin``."""
+    with np.load(path) as z:
+        out = {k: z[k] for k in z.files}
+    if "xyz" in out:
+        out["xyz"] = out["xyz"].astype(np.float64) + out.pop("xyz_offset")
+        out["ned"] = out["ned"].astype(np.float64)
+        out["t_gps"] = out.pop("gps_time").astype(np.float64) + float(out.pop("t0_gps"))
+    out["crs"] = str(out["crs"])
+    return out
 
 
 def _write_summary(out: Path, result: dict) -> None:

@@ -125,10 +125,11 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "format": Key("laz", (str,), "laz or las", one_of("laz", "las")),
         "chunk_seconds": Key(4.0, NUMBER, "capture seconds per processing chunk (memory)", positive),
         "confirm_window_s": Key(0.05, NUMBER, "lidar reorder confirmation window t_u (s)", non_negative),
+        "preview_points": Key(200_000, (int,), "points of the cloud's preview subsample (report image, quick looks)",
+                              positive),
     },
     "report": {
         "enabled": Key(True, (bool,), "write products/report.html"),
-        "cloud_image_points": Key(2_000_000, (int,), "points drawn in the report's top-down cloud image", positive),
     },
 }
 

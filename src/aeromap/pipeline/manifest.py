@@ -201,6 +201,28 @@ def processing_lock(products: Path):
         os.close(fd)
 
 
+def remove_stale_partials(folder: Path) -> list[Path]:
+    """Delete the temporary files (``.NAME.partial-PID...``) left under ``folder`` by processes
+    that no longer run (killed mid-write); returns what was removed."""
+    removed = []
+    for p in Path(folder).rglob(".*.partial-*"):
+        try:
+            pid = int(p.name.split(".partial-", 1)[1].split(".", 1)[0])
+        except ValueError:
+            continue
+        try:
+            os.kill(pid, 0)
+            continue  # still running: its file
+        except ProcessLookupError:
+            pass
+        except PermissionError:
+            continue  # another user's live process
+        with contextlib.suppress(FileNotFoundError):
+            p.unlink()
+            removed.append(p)
+    return removed
+
+
 def staged_path(final: Path) -> Path:
     """A temporary name beside ``final`` with its extension (the naming of ``files.atomic_path``)."""
     final = Path(final)

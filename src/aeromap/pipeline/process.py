@@ -15,7 +15,6 @@ killed run leaves no half product and the next run finishes the job.
 from __future__ import annotations
 
 import json
-import os
 import time
 from pathlib import Path
 from typing import Callable
@@ -24,10 +23,10 @@ import numpy as np
 
 from aeromap.errors import ConfigError
 from aeromap.pipeline import products
-from aeromap.pipeline.cloud import build_cloud, chunk_packets_for
+from aeromap.pipeline.cloud import build_cloud
 from aeromap.pipeline.config import ProcessingConfig, load_config
 from aeromap.pipeline.flight import Flight
-from aeromap.pipeline.manifest import processing_lock
+from aeromap.pipeline.manifest import processing_lock, remove_stale_partials
 
 STAGES = ("tables", "trajectory", "cloud", "report")
 
@@ -60,7 +59,7 @@ def cloud(flight: Flight, config: ProcessingConfig, *, force: bool = False, prog
                               t_u=section["confirm_window_s"], min_range=section["min_range_m"],
                               max_range=section["max_range_m"], returns=section["returns"],
                               chunk_seconds=section["chunk_seconds"], threads=threads,
-                              preview=staged[preview_path],
+                              preview=staged[preview_path], preview_points=section["preview_points"],
                               progress=(lambda pos: progress("cloud", pos / size, "georeferencing")) if progress else None)
         written = Path(str(staged[cloud_path]) + ".json")
         summary["cloud"] = str(cloud_path)
@@ -130,6 +129,7 @@ def process_flight(flight_dir, *, config=None, force: bool | str = False, until:
     made: dict[str, products.Made] = {}
     flight.products.mkdir(parents=True, exist_ok=True)
     with processing_lock(flight.products):
+        remove_stale_partials(flight.products)
         for stage in wanted:
             forced = STAGES.index(stage) >= first_forced
             tell(stage, 0.0, "starting")
@@ -172,9 +172,3 @@ def summarize(flight: Flight, config: ProcessingConfig, made: dict, wall: float,
     out["outputs"] = [str(p) for m in made.values() for p in m.files]
     return out
 
-
-def default_threads() -> int:
-    return max(1, len(os.sched_getaffinity(0)))
-
-
-__all__ = ["STAGES", "process_flight", "cloud", "report", "cloud_paths", "chunk_packets_for", "default_threads"]

@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from aeromap import __version__
+from aeromap.pipeline.cloud import read_preview
 from aeromap.pipeline.tables import read_table
 
 FLAG_COLOURS = {0: "#2a9d8f", 1: "#e63946", 2: "#f4a261", 3: "#adb5bd", 4: "#6c757d", 5: "#ced4da", 6: "#8338ec"}
@@ -230,7 +231,7 @@ def _truth_section(flight, traj_path: Path, preview: dict | None) -> tuple[str, 
     out = {"pos_rmse_3d_m": r["pos_rmse_3d_m"], "nees_mean": r.get("nees_mean")}
     scene_path = flight.path / "truth/scene.json"
     if preview is not None and scene_path.exists():
-        dist, _ = distance_to_scene(Scene.from_json(scene_path.read_text()), preview["ned"].astype(np.float64))
+        dist, _ = distance_to_scene(Scene.from_json(scene_path.read_text()), preview["ned"])
         a = np.abs(dist)
         out["cloud_dist_rmse_m"] = float(np.sqrt(np.mean(a ** 2)))
         parts.append(_table([["cloud (preview points)", len(a), out["cloud_dist_rmse_m"],
@@ -276,8 +277,7 @@ def write_report(flight, config, made: dict, out: Path) -> dict:
         cloud_meta = json.loads(next(p for n, p in files.items() if n.endswith(".json")).read_text())
         prev = next((p for n, p in files.items() if n.endswith(".preview.npz")), None)
         if prev is not None:
-            with np.load(prev) as z:
-                preview = {k: z[k] for k in z.files}
+            preview = read_preview(prev)
         cards += [("points", f"{cloud_meta['points_out']:,}"),
                   ("lidar packets dropped", f"{sum(cloud_meta['packets_dropped'].values()):,}")]
     sections.append(f"<section><h2>Summary</h2>{_cards(cards)}</section>")
