@@ -82,7 +82,9 @@ def main():
     ap.add_argument("--flight", type=Path)
     args = ap.parse_args()
     sys.path.insert(0, str(ROOT / "src"))
-    from aeromap.pipeline import trajectory as tr
+    from aeromap.pipeline import products
+    from aeromap.pipeline.config import load_config
+    from aeromap.pipeline.flight import Flight
     from aeromap.pipeline.simulate import SimulationSpec, run
     from aeromap.rig import load_flight_toml
 
@@ -96,7 +98,7 @@ def main():
             print(f"[setup] simulated {args.duration:.0f} s with lidar in {time.perf_counter() - t0:.0f} s")
         duration = load_flight_toml(flight / "flight.toml")[1].get("duration_s", args.duration)
         t0 = time.perf_counter()
-        tr.write(tr.compute(flight, filter="ins"), tr.default_path(flight, "ins"))
+        products.trajectory(Flight(flight), load_config(flight).section("trajectory"))
         print(f"[setup] ins trajectory in {time.perf_counter() - t0:.1f} s (reused by the cloud runs)")
         _run_cloud(flight, tmp / "warm.las")  # numba cache warm
         for suffix in (".las", ".laz"):

@@ -128,7 +128,7 @@ def test_demo_runs_end_to_end(tmp_path):
     manifest = json.loads((products / "manifest.json").read_text())["products"]
     assert {"tables", "trajectory_ins", "cloud_ins", "cloud_raw", "report"} <= set(manifest)
     text = " ".join(result.stdout.split())
-    assert "trajectory against the truth" in text and "map accuracy" in text and "report.html" in text
+    assert "trajectory against the truth" in text and "map accuracy" in text and "self-contained HTML" in text
 
 
 def test_decoded_pcap_round_trips_packets(tmp_path):
