@@ -34,6 +34,10 @@ class StageBars:
         return self.progress.__exit__(*exc)
 
     def __call__(self, stage: str, fraction: float, message: str) -> None:
+        if not self.tasks:
+            from aeromap.pipeline.process import OVERALL
+
+            self.tasks[OVERALL] = self.progress.add_task("all stages", total=1.0, msg="")
         if stage not in self.tasks:
             self.tasks[stage] = self.progress.add_task(stage, total=1.0, msg="")
         self.progress.update(self.tasks[stage], completed=fraction, msg=message)

@@ -174,9 +174,9 @@ def decode_capture(capture: LidarCapture, *, model: str = "auto", time_ref: str 
         summary.returns += len(cols["x"])
         out = {}
         if dated:
-            pkt_ts = chunk.data.ts_ns[cols["packet"]]
-            ref_unix = pkt_ts / 1e9 if time_ref == "host" else ref.ref_unix_for(pkt_ts)
-            out["t_gps"] = timebase.toh_to_gps(cols["t_toh"], ref_unix)
+            ts = chunk.data.ts_ns
+            ref_unix = ts / 1e9 if time_ref == "host" else ref.ref_unix_for(ts)  # per packet, then per return
+            out["t_gps"] = timebase.toh_to_gps(cols["t_toh"], ref_unix[cols["packet"]])
         else:
             out["t_toh"] = cols["t_toh"]
         for k in OUTPUT_COLUMNS:

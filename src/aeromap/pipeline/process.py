@@ -29,6 +29,7 @@ from aeromap.pipeline.flight import Flight
 from aeromap.pipeline.manifest import processing_lock, remove_stale_partials
 
 STAGES = ("tables", "trajectory", "cloud", "report")
+OVERALL = "overall"  # the progress of the whole run (stages weighted by their estimated durations)
 
 Progress = Callable[[str, float, str], None]
 
@@ -103,8 +104,9 @@ def process_flight(flight_dir, *, config=None, force: bool | str = False, until:
                    on_progress: Progress | None = None, threads: int | None = None) -> dict:
     """Run the stages of one flight; returns the summary (per stage: product, files, reused, seconds).
 
-    ``config``: a :class:`ProcessingConfig`, a configuration file, or None (defaults and
-    ``FLIGHT/aeromap.toml``). ``force``: True reruns every stage, a stage name reruns that
+    ``on_progress(stage, fraction, message)`` is called as each stage advances, and with the stage
+    :data:`OVERALL` for the whole run. ``config``: a :class:`ProcessingConfig`, a configuration
+    file, or None (defaults and ``FLIGHT/aeromap.toml``). ``force``: True reruns every stage, a stage name reruns that
     stage and the ones after it. ``until``: stop after that stage."""
     started = time.perf_counter()
     flight = Flight.open(flight_dir)
@@ -121,10 +123,14 @@ def process_flight(flight_dir, *, config=None, force: bool | str = False, until:
     if not config.values["report"]["enabled"] and "report" in wanted:
         wanted.remove("report")
     estimate = _estimated_seconds(flight, config)
+    weights = {st: max(estimate[st], 0.1) for st in wanted}
+    before = {st: sum(weights[w] for w in wanted[: wanted.index(st)]) for st in wanted}
 
     def tell(stage, fraction, message=""):
         if on_progress is not None:
-            on_progress(stage, float(min(max(fraction, 0.0), 1.0)), message)
+            fraction = float(min(max(fraction, 0.0), 1.0))
+            on_progress(stage, fraction, message)
+            on_progress(OVERALL, (before[stage] + fraction * weights[stage]) / sum(weights.values()), stage)
 
     made: dict[str, products.Made] = {}
     flight.products.mkdir(parents=True, exist_ok=True)
@@ -138,7 +144,7 @@ def process_flight(flight_dir, *, config=None, force: bool | str = False, until:
             elif stage == "trajectory":
                 made[stage] = products.trajectory(flight, config.section("trajectory"), force=forced)
             elif stage == "cloud":
-                made[stage] = cloud(flight, config, force=forced, progress=on_progress, threads=threads)
+                made[stage] = cloud(flight, config, force=forced, progress=tell, threads=threads)
             else:
                 made[stage] = report(flight, config, made, force=forced)
             tell(stage, 1.0, "reused" if made[stage].reused else f"done in {made[stage].seconds:.1f} s")

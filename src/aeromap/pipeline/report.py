@@ -98,6 +98,33 @@ def altitude_attitude_figure(traj: dict) -> str:
     return _png(fig)
 
 
+def filtered_measured_figure(traj: dict, gnss, origin, window_s: float = 20.0) -> str:
+    """N, E, D of the filtered body origin (±3σ) and of the GNSS fixes moved to the body origin
+    with the filtered attitude, over ``window_s`` seconds in the middle of the flight."""
+    from aeromap import frames
+
+    plt = _plt()
+    t = traj["t_gps"]
+    mid = 0.5 * (t[0] + t[-1])
+    w = (t >= mid - window_s / 2) & (t <= mid + window_s / 2)
+    g = (gnss.t >= t[w][0]) & (gnss.t <= t[w][-1]) & (gnss.quality > 0)
+    ant = frames.geodetic_to_ned(gnss.llh[g, 0], gnss.llh[g, 1], gnss.llh[g, 2], *origin)
+    att = {k: np.interp(gnss.t[g], t, np.unwrap(traj[k])) for k in ("roll", "pitch", "yaw")}
+    body = ant - frames.euler_to_dcm(att["roll"], att["pitch"], att["yaw"]) @ gnss.lever_body
+    fig, axes = plt.subplots(3, 1, sharex=True, figsize=(10, 7))
+    for i, (ax, k) in enumerate(zip(axes, ("n", "e", "d"))):
+        v, s = traj[k][w], 3 * traj[f"sd_{k}"][w]
+        ax.fill_between(t[w] - t[0], v - s, v + s, color="C0", alpha=0.25, label="filtered ±3σ")
+        ax.plot(t[w] - t[0], v, color="C0", lw=1, label="filtered")
+        ax.plot(gnss.t[g] - t[0], body[:, i], ".", ms=3, color="C3", label="GNSS (at the body origin)")
+        ax.set_ylabel(f"{k.upper()} (m)")
+    axes[0].legend(loc="upper right", fontsize=8, ncol=3)
+    axes[-1].set_xlabel("time since start (s)")
+    fig.suptitle(f"filtered against measured, {window_s:g} s in the middle of the flight")
+    fig.tight_layout()
+    return _png(fig)
+
+
 def residual_figure(epochs: dict, t0: float) -> str:
     plt = _plt()
     t = epochs["t_gps"] - t0
@@ -294,9 +321,11 @@ def write_report(flight, config, made: dict, out: Path) -> dict:
                         f"epochs: {html.escape(flags)}.</p>"
                         + _img(track_figure(traj, origin), "track")
                         + _img(altitude_attitude_figure(traj), "altitude and attitude")
+                        + _img(filtered_measured_figure(traj, flight.gnss(config.values["trajectory"]["gnss"]),
+                                                        origin), "filtered against measured")
                         + _img(residual_figure(epochs, t0), "GNSS residuals with rejected epochs")
                         + _img(nis_figure(epochs, t0), "NIS of the GNSS epochs") + "</section>")
-        figures += 4
+        figures += 5
     if preview is not None and len(preview.get("xyz", ())):
         sections.append("<section><h2>Point cloud</h2>"
                         + _table([[cloud_meta["points_out"], cloud_meta["points_in"], cloud_meta["flight_lines"],
