@@ -1,9 +1,11 @@
 """``aeromap process-day``: every flight of a day, in parallel on a Dask cluster.
 
-A local cluster (one single-threaded worker process per core by default) or an existing
-cluster named by its scheduler address: that is how a team with more flights than one
-machine scales out. Each flight runs :func:`aeromap.pipeline.process.process_flight` in a
-worker; a flight that fails is reported with its error and never stops the others. The
+A local cluster (one worker process per core by default) or an existing cluster named by
+its scheduler address: that is how a team with more flights than one machine scales out.
+Each flight runs :func:`aeromap.pipeline.process.process_flight` in a worker on one core
+(one thread for its compiled kernels and its LAZ compression): the parallelism of a batch
+is across flights, so N workers use N cores. A flight that fails is reported with its error
+and never stops the others. The
 flights' own locks keep two batches (or a batch and a user) from processing one flight
 at once.
 """
@@ -67,7 +69,6 @@ def process_day(day, *, workers: int | None = None, scheduler: str | None = None
         cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None,
                                host="127.0.0.1", silence_logs=40)
         client = Client(cluster)
-        threads = max(1, cores // n)
     else:
         try:
             client = Client(scheduler, timeout=10)
@@ -79,9 +80,8 @@ def process_day(day, *, workers: int | None = None, scheduler: str | None = None
             client.close()
             raise AeromapError(f"--scheduler {scheduler}: no worker joined within 30 s") from None
         n = len(client.scheduler_info()["workers"])
-        threads = 1
     try:
-        futures = [client.submit(process_one, str(f), str(config) if config else None, force, threads,
+        futures = [client.submit(process_one, str(f), str(config) if config else None, force, 1,
                                  key=f"aeromap-{i}-{f.name}", pure=False) for i, f in enumerate(flights)]
         results = {}
         if on_result:
