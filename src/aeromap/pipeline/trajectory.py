@@ -31,6 +31,7 @@ The trajectory is given on the GNSS time scale (``t_gps`` = IMU time + the time 
 from __future__ import annotations
 
 import json
+import os
 import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -45,11 +46,11 @@ from aeromap.nav import noise as imu_noise
 from aeromap.nav.config import InsConfig, build_config
 from aeromap.nav.states import COV_ATT, COV_POS, TIME_OFF, TIME_RATE, initial_covariance
 from aeromap.nav.strapdown import apply_position_correction
-from aeromap.pipeline.files import atomic_path
-from aeromap.pipeline.navdata import GnssTable, ImuTable, load_gnss, load_imu
+from aeromap.pipeline.manifest import staged_path
+from aeromap.pipeline.navdata import GnssTable, ImuTable
 from aeromap.pipeline.spill import DiskNodeStore
 from aeromap.pipeline.tables import TableWriter, table_kind, write_table
-from aeromap.rig import Rig, load_flight_toml
+from aeromap.rig import Rig
 
 FILTERS = ("kf12", "kf18", "ins")
 TIME_SCALES = ("gnss", "imu")
@@ -499,25 +500,27 @@ def compute(flight, *, filter: str = "ins", smooth: bool = True, outages: Outage
             time_offset="auto", zupt: bool | None = None, nhc: bool | None = None, attitude: str | None = None,
             noise: str | None = None, time_scale: str = "gnss", predict_rate_hz: float | None = None,
             ins_options: dict | None = None) -> TrajectoryProduct:
-    """Run one filter over a flight folder (loads its tables, then :func:`compute_from_tables`)."""
-    flight = Path(flight)
-    rig, meta = load_flight_toml(flight / "flight.toml")
-    imu = load_imu(flight, rig)
-    gnss = load_gnss(flight, rig, gnss_source)
-    return compute_from_tables(imu, gnss, rig, meta, flight=flight, filter=filter, smooth=smooth, outages=outages,
-                               heading=heading, rate_hz=rate_hz, time_offset=time_offset, zupt=zupt, nhc=nhc,
-                               attitude=attitude, noise=noise, time_scale=time_scale, predict_rate_hz=predict_rate_hz,
+    """Run one filter over a flight (a folder or an open :class:`~aeromap.pipeline.flight.Flight`):
+    its tables and origin, then :func:`compute_from_tables`."""
+    from aeromap.pipeline.flight import Flight
+
+    flight = Flight.open(flight)
+    return compute_from_tables(flight.imu(), flight.gnss(gnss_source), flight.rig, flight.origin(gnss_source),
+                               flight=flight.path, filter=filter, smooth=smooth, outages=outages, heading=heading,
+                               rate_hz=rate_hz, time_offset=time_offset, zupt=zupt, nhc=nhc, attitude=attitude,
+                               noise=noise, time_scale=time_scale, predict_rate_hz=predict_rate_hz,
                                ins_options=ins_options)
 
 
-def compute_from_tables(imu: ImuTable, gnss: GnssTable, rig: Rig, meta: dict, *, flight=None, filter: str = "ins",
+def compute_from_tables(imu: ImuTable, gnss: GnssTable, rig: Rig, origin, *, flight=None, filter: str = "ins",
                         smooth: bool = True, outages: Outages | None = None, heading: str = "auto",
                         rate_hz: float | None = None, time_offset="auto", zupt: bool | None = None,
                         nhc: bool | None = None, attitude: str | None = None, noise: str | None = None,
                         time_scale: str = "gnss", predict_rate_hz: float | None = None,
                         ins_options: dict | None = None, store_factory: Callable = DiskNodeStore) -> TrajectoryProduct:
-    """Run one filter over a flight's tables. Every option is explicit; ``ins_options`` sets any
-    other :class:`aeromap.nav.config.InsConfig` field by name (unknown names are refused)."""
+    """Run one filter over a flight's tables (``origin``: lat, lon rad, h m of the NED frame of
+    the n, e, d columns). Every option is explicit; ``ins_options`` sets any other
+    :class:`aeromap.nav.config.InsConfig` field by name (unknown names are refused)."""
     if filter not in FILTERS:
         raise ConfigError(f"--filter {filter!r}: one of {', '.join(FILTERS)}")
     if time_scale not in TIME_SCALES:
@@ -525,7 +528,6 @@ def compute_from_tables(imu: ImuTable, gnss: GnssTable, rig: Rig, meta: dict, *,
     started = time.perf_counter()
     windows = outages.windows(gnss.t[0], gnss.t[-1]) if outages else np.zeros((0, 2))
     withheld = in_windows(gnss.t, windows)
-    origin = flight_origin(meta, gnss, ~withheld)
     cfg = build_config(rig, heading=heading, time_offset=time_offset, zupt=zupt, nhc=nhc, attitude=attitude,
                        noise=noise, **(ins_options or {}))
     meta_out = {"flight": str(Path(flight).resolve()) if flight is not None else None, "filter": filter,
@@ -619,18 +621,6 @@ def _jsonable(d):
     return d
 
 
-def flight_origin(meta: dict, gnss: GnssTable | None, usable=None) -> tuple[float, float, float]:
-    """(lat rad, lon rad, h m) of the flight's NED origin: flight.toml, else the first usable GNSS epoch."""
-    if "origin_lat_deg" in meta:
-        return float(np.radians(meta["origin_lat_deg"])), float(np.radians(meta["origin_lon_deg"])), \
-            float(meta["origin_h_m"])
-    ok = np.isfinite(gnss.llh).all(1) & (gnss.quality > 0)
-    if usable is not None:
-        ok &= usable
-    j = int(np.argmax(ok)) if ok.any() else 0
-    return float(gnss.llh[j, 0]), float(gnss.llh[j, 1]), float(gnss.llh[j, 2])
-
-
 def sidecars(out: Path) -> tuple[Path, Path]:
     """(epochs table, JSON) beside a trajectory file."""
     return out.with_name(out.stem + ".gnss" + out.suffix), out.with_suffix(out.suffix + ".json")
@@ -641,19 +631,39 @@ def default_path(flight, filter: str) -> Path:
 
 
 def write(product: TrajectoryProduct, out) -> Path:
-    """Write the table (streamed from the product's chunks), the epochs table and the JSON."""
+    """Write the table (streamed from the product's chunks), its epochs table and its JSON beside it.
+    The JSON goes last and the old one first, so a set without its JSON is visibly incomplete
+    (products go through the manifest)."""
     out = Path(out)
     kind = table_kind(out)
     if kind not in ("parquet", "csv"):
         raise ConfigError(f"{out}: a trajectory is written as .parquet or .csv")
     out.parent.mkdir(parents=True, exist_ok=True)
     epochs_path, json_path = sidecars(out)
+    json_path.unlink(missing_ok=True)
+    order = (out, epochs_path, json_path)
+    staged = {p: staged_path(p) for p in order}
+    try:
+        write_files(product, out, staged)
+        for p in order:
+            os.replace(staged[p], p)
+    finally:
+        for tmp in staged.values():
+            tmp.unlink(missing_ok=True)
+    return out
+
+
+def write_files(product: TrajectoryProduct, out: Path, paths: dict) -> None:
+    """Write the three files of a trajectory whose table is ``out`` into ``paths`` (final name ->
+    the name to write now, e.g. a temporary one); the table a chunk at a time."""
+    out = Path(out)
+    kind = table_kind(out)
+    epochs_path, json_path = sidecars(out)
     started = time.perf_counter()
-    with TableWriter(out, kind) as w:
+    with TableWriter(paths[out], kind) as w:
         for cols in product.chunks():
             w.write(cols)
-    write_table(epochs_path, product.epochs, kind)
+    write_table(paths[epochs_path], product.epochs, kind)
     product.meta["write_time_s"] = round(time.perf_counter() - started, 3)
-    with atomic_path(json_path) as tmp:
-        tmp.write_text(json.dumps({**product.meta, "trajectory": str(out), "epochs": str(epochs_path)}, indent=1))
-    return out
+    paths[json_path].write_text(json.dumps({**product.meta, "trajectory": str(out), "epochs": str(epochs_path)},
+                                           indent=1))
