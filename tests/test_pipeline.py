@@ -245,8 +245,8 @@ def test_origin_is_fixed_once_and_the_cloud_follows_its_trajectory(flight, tmp_p
     assert r.exit_code == 0, r.output
     a, b = laspy.read(flight / "products/cloud_ins.laz"), laspy.read(tmp_path / "b.laz")
     assert len(a.points) == len(b.points)
-    for axis in "xyz":
-        assert np.abs(np.asarray(getattr(a, axis)) - np.asarray(getattr(b, axis))).max() < 1e-3
+    for axis in "xyz":  # at most one LAS unit (1 mm): a coordinate 1e-9 m from a rounding boundary may flip
+        assert np.abs(np.asarray(getattr(a, axis)) - np.asarray(getattr(b, axis))).max() <= 1e-3 + 1e-9
 
 
 # --- report ------------------------------------------------------------------------------
