@@ -28,8 +28,20 @@ def _windows(text: list[str], what: str) -> list[tuple[float, float]]:
     return out
 
 
+def _angles(text: str) -> tuple:
+    try:
+        values = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        values = ()
+    if len(values) != 3:
+        raise ConfigError(f"--imu-mounting {text!r}: ROLL,PITCH,YAW in degrees")
+    return values
+
+
 def simulate_cmd(outdir: Path = typer.Argument(..., help="Flight folder to write."),
-                 mission: str = typer.Option("survey", help="survey, hover, static or a waypoint CSV file (n,e,d)."),
+                 mission: str = typer.Option("survey", help="survey, hover, static, crab (the survey flown "
+                                                            "sideways), walk (hand-held), vehicle (a car that "
+                                                            "reverses) or a waypoint CSV file (n,e,d)."),
                  duration: float = typer.Option(None, help="Seconds to fly (default: one circuit of the mission)."),
                  seed: int = typer.Option(0, help="Seed of every random process."),
                  no_lidar: bool = typer.Option(False, "--no-lidar", help="Skip the lidar (fast)."),
@@ -42,18 +54,29 @@ def simulate_cmd(outdir: Path = typer.Argument(..., help="Flight folder to write
                  gnss_latency: float = typer.Option(None, help="GNSS solution latency (s)."),
                  pps_lost: list[str] = typer.Option(None, help="Lidar PPS lost START:END (s), repeatable."),
                  heading_offset: float = typer.Option(None, help="Constant yaw error of the IMU's filter (deg)."),
-                 reorder_fraction: float = typer.Option(None, help="Fraction of UDP packets delayed 1-4 ms.")):
+                 reorder_fraction: float = typer.Option(None, help="Fraction of UDP packets delayed 1-4 ms."),
+                 imu_mounting: str = typer.Option(None, help="IMU mounted rotated: ROLL,PITCH,YAW (deg, sensor to "
+                                                             "body; the rig file says so)."),
+                 imu_noise_factor: float = typer.Option(1.0, help="The IMU's noise is this many times the rig's "
+                                                                  "(flight.toml keeps the rig's: a datasheet-only "
+                                                                  "rig)."),
+                 no_imu_attitude: bool = typer.Option(False, "--no-imu-attitude",
+                                                      help="The IMU outputs no attitude of its own (no MIP 0x82).")):
     """Simulate a flight of the thesis's hexacopter; raw files as a real rig records them, plus the truth."""
     with reported_errors():
         rig = load_flight_toml(rig_file)[0] if rig_file else Rig()
         rig = with_faults(rig, gnss_float_per_min=gnss_float_per_min, gnss_outlier_rate=gnss_outlier_rate,
                           gnss_outages=_windows(gnss_outage or [], "gnss-outage") or None, gnss_latency=gnss_latency,
                           pps_lost=_windows(pps_lost or [], "pps-lost") or None, return_mode=return_mode,
-                          heading_offset_deg=heading_offset, reorder_fraction=reorder_fraction)
+                          heading_offset_deg=heading_offset, reorder_fraction=reorder_fraction,
+                          imu_mounting_rpy_deg=_angles(imu_mounting) if imu_mounting else None)
+        if not imu_noise_factor > 0:
+            raise ConfigError(f"--imu-noise-factor {imu_noise_factor}: must be > 0")
         if rig.lidar.return_mode not in ("strongest", "last", "dual"):
             raise ConfigError(f"return mode must be strongest, last or dual, got {rig.lidar.return_mode!r}")
         spec = SimulationSpec(mission=mission, duration_s=duration, seed=seed, with_lidar=not no_lidar, rig=rig,
-                              env=CALM if calm else Environment())
+                              env=CALM if calm else Environment(), imu_noise_factor=imu_noise_factor,
+                              imu_attitude=not no_imu_attitude)
         con = Console(stderr=True)
         with Progress(TextColumn("simulating lidar"), BarColumn(), TimeRemainingColumn(), console=con,
                       transient=True, disable=not con.is_terminal) as bar:

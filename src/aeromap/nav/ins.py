@@ -48,7 +48,7 @@ from numba import njit
 
 from aeromap.nav.gating import (ACCEPTED, FLAG_NAMES, JUMP, OUTLIER, OUTSIDE, RESET, UNUSABLE,  # noqa: F401
                                 WITHHELD, gate_decision, new_run_state)
-from aeromap.nav.states import (ACC_BIAS, ATT, CARRY_ACCEL, CARRY_DT, CARRY_F_SUM, CARRY_LOGLIK, CARRY_N,
+from aeromap.nav.states import (ACC_BIAS, ATT, CARRY_DT, CARRY_F_SUM, CARRY_LOGLIK, CARRY_N,
                                 CARRY_NEXT_ATT, CARRY_NEXT_NHC, CARRY_RESET_AT_NODE, CARRY_W_SUM, CARRY_YAW_CORRECTIONS,
                                 COUNT_EPOCH,
                                 COUNT_NODE, COUNT_VEL_EPOCH, COV_ATT, COV_POS, GYRO_BIAS,
@@ -59,7 +59,7 @@ from aeromap.nav.strapdown import (apply_position_correction, euler_dcm, gravity
                                    rates, rodrigues, skew)
 
 BG, BA = GYRO_BIAS, ACC_BIAS
-ACCEL_SMOOTHING_S = 0.25  # time constant of the NED acceleration the velocity's time-offset Jacobian uses
+ACCEL_WINDOW_S = 0.2  # the acceleration in a velocity's time-offset Jacobian: mean specific force over this, centred
 
 
 # --------------------------------------------------------------------------- the bundles the kernels take
@@ -255,11 +255,12 @@ def ned_offset(pos_to, pos_from):
 def _nis_logdet(S, nu):
     """νᵀ S⁻¹ ν and log det S (through S's Cholesky factor)."""
     L = _cholesky(S)
-    y = _cholesky_solve(L, nu.reshape(-1, 1))[:, 0]
-    logdet = 0.0
+    y = _cholesky_solve(L, nu.reshape(-1, 1))
+    nis, logdet = 0.0, 0.0
     for a in range(len(nu)):
+        nis += nu[a] * y[a, 0]
         logdet += 2.0 * np.log(L[a, a])
-    return nu @ y, logdet
+    return nis, logdet
 
 
 @njit(cache=True)
@@ -381,6 +382,24 @@ def apply_correction(pos, vel, C, bg, ba, toff, dx):
 
 
 @njit(cache=True)
+def _centred_accel(acc, i, half, C, ba, g):
+    """NED acceleration at sample i: the specific force averaged over samples i ± half (the IMU is
+    known ahead: no lag, and the noise averaged down), rotated, gravity added (Coriolis neglected)."""
+    lo, hi = max(0, i - half), min(len(acc), i + half + 1)
+    f = np.zeros(3)
+    for k in range(lo, hi):
+        for a in range(3):
+            f[a] += acc[k, a]
+    out = np.empty(3)
+    for a in range(3):
+        out[a] = 0.0
+        for b in range(3):
+            out[a] += C[a, b] * (f[b] / (hi - lo) - ba[b])
+    out[2] += g
+    return out
+
+
+@njit(cache=True)
 def _blocks(P, out):
     """Position and attitude upper triangles of P into ``out`` (N_COV)."""
     for c in range(6):
@@ -444,6 +463,7 @@ def forward(cfg, imu, gnss, st, ep, nodes, i_end):
         _start_node(imu, st, nodes)
         written = 1
     has_att = cfg.att_rows > 0 and len(imu.att_rpy) == n
+    half = max(1, int(0.5 * ACCEL_WINDOW_S * (n - 1) / max(t[n - 1] - t[0], 1e-9)))
     f_mean = np.empty(3)
     w_mean = np.empty(3)
     for i in range(st.sample[0] + 1, min(i_end, n)):
@@ -477,11 +497,7 @@ def forward(cfg, imu, gnss, st, ep, nodes, i_end):
         nodes.Phi[written] = Phi
         _blocks(P, nodes.cov_prior[written])
         dx = np.zeros(N_ERR)
-        g = gravity(pos[0], pos[2])
-        smoothing = dt_sum / (ACCEL_SMOOTHING_S + dt_sum)
-        for a in range(3):
-            carry[CARRY_ACCEL + a] += smoothing * (f_mean[a] + (g if a == 2 else 0.0) - carry[CARRY_ACCEL + a])
-        accel_ned = carry[CARRY_ACCEL:CARRY_ACCEL + 3].copy()
+        accel_ned = _centred_accel(acc, i, half, C, ba, gravity(pos[0], pos[2]))
         while jv < m and gnss.t[jv] - toff[0] - cfg.vel_lag <= t[i]:
             if gnss.use[jv] and np.isfinite(gnss.vel[jv, 0]):
                 vnis, vlogdet, vok = gnss_velocity(P, dx, vel, C, w_mean, accel_ned, gnss.vel[jv], gnss.vel_var[jv],

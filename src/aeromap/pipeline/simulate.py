@@ -23,7 +23,7 @@ from aeromap import frames, timebase
 from aeromap.formats import mip, nmea, novatel, pcap, rtklib_pos, vlp16
 from aeromap.pipeline.files import atomic_path
 from aeromap.pipeline.tables import write_table
-from aeromap.rig import Rig, dump_flight_toml
+from aeromap.rig import Mounting, PlatformConfig, Rig, dump_flight_toml
 from aeromap.sim import flight, lidar, missions, sensors
 from aeromap.sim.environment import Environment
 from aeromap.sim.scene import Scene, survey_scene
@@ -44,6 +44,8 @@ class SimulationSpec:
     origin_h_m: float = 150.0  # ellipsoidal height of the NED origin (ground), the thesis's site height
     start_utc: str = "2026-05-04T10:00:00"
     lidar_chunk_s: float = 2.0
+    imu_noise_factor: float = 1.0  # the simulated IMU's noise is this times the rig's (which flight.toml keeps)
+    imu_attitude: bool = True  # the IMU outputs its own filter's attitude (MIP 0x82)
 
 
 @dataclass
@@ -64,6 +66,8 @@ def run(spec: SimulationSpec, out, progress: Callable[[float], None] | None = No
     (out / "raw").mkdir(parents=True, exist_ok=True)
     (out / "truth").mkdir(parents=True, exist_ok=True)
     mission = missions.by_name(spec.mission)
+    rig = spec.rig if spec.rig.platform.kind else replace(spec.rig, platform=PlatformConfig(mission.platform))
+    spec = replace(spec, rig=rig)
     duration = spec.duration_s or missions.natural_duration(mission)
     rng = np.random.default_rng(spec.seed)
     truth = flight.fly(mission, duration, env=spec.env, seed=spec.seed)
@@ -72,8 +76,11 @@ def run(spec: SimulationSpec, out, progress: Callable[[float], None] | None = No
     origin = (np.radians(spec.origin_lat_deg), np.radians(spec.origin_lon_deg), spec.origin_h_m)
     scene = survey_scene(spec.seed)
     counts = {}
-    imu = sensors.imu(truth, spec.rig.imu, rng, lat_rad=np.radians(spec.origin_lat_deg))
-    _write_bytes(out / "raw/imu.mip", _mip_stream(imu, spec.rig, start_gps))
+    k = spec.imu_noise_factor
+    imu_cfg = replace(spec.rig.imu, gyro_noise_sd=spec.rig.imu.gyro_noise_sd * k,
+                      accel_noise_sd=spec.rig.imu.accel_noise_sd * k)
+    imu = sensors.imu(truth, imu_cfg, rng, lat_rad=np.radians(spec.origin_lat_deg))
+    _write_bytes(out / "raw/imu.mip", _mip_stream(imu, spec.rig, start_gps, spec.imu_attitude))
     counts["imu_samples"] = len(imu.t)
     gnss = sensors.gnss(truth, spec.rig.gnss, rng)
     nov, pos_text, n_epochs = _gnss_files(gnss, start_gps, origin)
@@ -91,6 +98,7 @@ def run(spec: SimulationSpec, out, progress: Callable[[float], None] | None = No
             "seed": spec.seed, "start_utc": spec.start_utc + "Z", "start_gps": start_gps,
             "origin_lat_deg": spec.origin_lat_deg, "origin_lon_deg": spec.origin_lon_deg,
             "origin_h_m": spec.origin_h_m, "wind_mean_ned": list(spec.env.wind_mean_ned),
+            "imu_noise_factor": spec.imu_noise_factor, "imu_attitude": spec.imu_attitude,
             "truth": "truth/trajectory.parquet", "scene": "truth/scene.json"}
     with atomic_path(out / "flight.toml") as tmp:
         tmp.write_text(dump_flight_toml(spec.rig, meta))
@@ -114,7 +122,7 @@ def _truth_table(truth: flight.FlightTruth, rate_hz: float, start_gps: float, or
             "wx": b["omega_body"][:, 0], "wy": b["omega_body"][:, 1], "wz": b["omega_body"][:, 2]}
 
 
-def _mip_stream(imu: sensors.ImuSamples, rig: Rig, start_gps: float) -> bytes:
+def _mip_stream(imu: sensors.ImuSamples, rig: Rig, start_gps: float, with_filter: bool = True) -> bytes:
     t_gps = start_gps + imu.t
     week, tow = timebase.gps_to_week_tow(t_gps)
     flags = mip.GPS_TIME_PPS_VALID | mip.GPS_TIME_INITIALIZED | mip.GPS_TIME_TOW_VALID | mip.GPS_TIME_WEEK_VALID
@@ -123,6 +131,8 @@ def _mip_stream(imu: sensors.ImuSamples, rig: Rig, start_gps: float) -> bytes:
                 "gyro_x": imu.gyro[:, 0], "gyro_y": imu.gyro[:, 1], "gyro_z": imu.gyro[:, 2],
                 "gps_tow": tow, "gps_week": week, "gps_flags": np.full(n, flags)}
     imu_bytes = mip.serialize_data(mip.SET_IMU, [0x04, 0x05, 0x12], imu_cols)
+    if not with_filter:
+        return imu_bytes
     step = max(1, int(round(rig.imu.rate_hz / rig.imu.filter_rate_hz)))
     sel = np.arange(0, n, step)
     m = len(sel)
@@ -285,8 +295,10 @@ def _rmc_for_seconds(utc_seconds: np.ndarray, lat_deg: float, lon_deg: float) ->
 
 
 def with_faults(rig: Rig, *, gnss_float_per_min=None, gnss_outlier_rate=None, gnss_outages=None, gnss_latency=None,
-                pps_lost=None, return_mode=None, heading_offset_deg=None, reorder_fraction=None) -> Rig:
-    """A copy of ``rig`` with the simulator's fault knobs set (None keeps a value)."""
+                pps_lost=None, return_mode=None, heading_offset_deg=None, reorder_fraction=None,
+                imu_mounting_rpy_deg=None) -> Rig:
+    """A copy of ``rig`` with the simulator's fault knobs set (None keeps a value);
+    ``imu_mounting_rpy_deg`` mounts the IMU rotated (the rig file says so: the data are in its axes)."""
     gnss, lid, imu = rig.gnss, rig.lidar, rig.imu
     if gnss_float_per_min is not None:
         gnss = replace(gnss, float_rate_per_min=gnss_float_per_min)
@@ -304,4 +316,8 @@ def with_faults(rig: Rig, *, gnss_float_per_min=None, gnss_outlier_rate=None, gn
         lid = replace(lid, reorder_fraction=reorder_fraction)
     if heading_offset_deg is not None:
         imu = replace(imu, heading_offset_deg=heading_offset_deg)
+    if imu_mounting_rpy_deg is not None:
+        imu = replace(imu, mounting=Mounting.from_dict({"mounting_rpy_deg": list(imu_mounting_rpy_deg),
+                                                        "lever_arm_m": list(imu.mounting.lever_arm_m)},
+                                                       "--imu-mounting"))
     return replace(rig, gnss=gnss, lidar=lid, imu=imu)

@@ -55,6 +55,7 @@ from aeromap.rig import Rig
 FILTERS = ("kf12", "kf18", "ins")
 TIME_SCALES = ("gnss", "imu")
 REINIT_ATTEMPTS = 2
+DRIFT_SIGNIFICANCE = 3.0  # a time-offset drift smaller than this many of its sds is dropped (the simpler model)
 
 
 @dataclass(frozen=True)
@@ -341,9 +342,21 @@ def solve_ins(imu: ImuTable, gnss: GnssTable, cfg: InsConfig, *, withheld=None, 
         raise AeromapError(f"the trajectory diverged in every attempt ({len(attempts)}: the first heading, then "
                            f"re-initializations with other heading hypotheses and wider initial uncertainty); "
                            f"the GNSS contradicts the INS for minutes: {json.dumps(attempts)}")
+    drift = (float(fp.state.toff[1]), float(np.sqrt(max(fp.state.P[TIME_RATE, TIME_RATE], 0.0))))
+    drift_model = "offset and drift" if start.P[TIME_RATE, TIME_RATE] > 0 else "offset"
+    if drift_model == "offset and drift" and abs(drift[0]) <= DRIFT_SIGNIFICANCE * drift[1]:
+        store.close()  # the data do not show a drift: the simpler model, run again without it
+        start = replace(start, P=_fix_state(start.P, TIME_RATE))
+        store = store_factory()
+        fp = ins.ForwardPass(kcfg, arrays, meas, start, flags0, keep_nodes=True, store=store)
+        fp.advance()
+        verdict = health.assess(meas.t, fp.epochs.flag, fp.epochs.nis, fp.epochs.vel_nis, fp.epochs.vel_ok,
+                                cfg.gate_chi2)
+        drift_model = (f"offset (the drift, {drift[0] * 1e6:.0f} ± {drift[1] * 1e6:.0f} ppm when estimated, is "
+                       f"not significant at {DRIFT_SIGNIFICANCE:g} sd)")
     nodes = fp.nodes()
     smoothed = ins.smooth(nodes, store) if smooth else None
-    toff = time_offset_found(fp, nodes)
+    toff = replace(time_offset_found(fp, nodes), model=drift_model)
     verdict["reinitializations"] = len(attempts) - 1
     verdict["attempts"] = attempts
     heading_init = {k: v for k, v in heading.items() if k not in ("yaw", "sd", "attitude_yaw_ok")}
@@ -367,6 +380,7 @@ class TimeOffset:
     drift_sd: float
     t_ref: float  # IMU clock: the trajectory's first sample
     estimated: bool
+    model: str = "offset"
 
     def at(self, t_imu) -> np.ndarray:
         return self.offset + self.drift * (np.asarray(t_imu, np.float64) - self.t_ref)
@@ -380,6 +394,14 @@ def time_offset_found(fp: ins.ForwardPass, nodes: ins.Nodes) -> TimeOffset:
     tau, rho = float(fp.state.toff[0]), float(fp.state.toff[1])
     return TimeOffset(tau + rho * T, float(np.sqrt(max(var, 0.0))), rho,
                       float(np.sqrt(max(P[TIME_RATE, TIME_RATE], 0.0))), t_ref, bool(P[TIME_OFF, TIME_OFF] > 0))
+
+
+def _fix_state(P: np.ndarray, index: int) -> np.ndarray:
+    """P with one state held fixed (zero row and column)."""
+    P = P.copy()
+    P[index, :] = 0.0
+    P[:, index] = 0.0
+    return P
 
 
 def _inflate(P: np.ndarray, scale: float) -> np.ndarray:
@@ -554,7 +576,7 @@ def compute_from_tables(imu: ImuTable, gnss: GnssTable, rig: Rig, origin, *, fli
             "smoothed": bool(smooth), "time_scale": time_scale, "time_offset_s": toff.offset,
             "time_offset_sd_s": toff.offset_sd, "time_offset_drift_ppm": toff.drift * 1e6,
             "time_offset_drift_sd_ppm": toff.drift_sd * 1e6,
-            "time_offset": ("estimated (filter states: the offset at the first sample and its drift)"
+            "time_offset": (f"estimated: {toff.model} as filter states; the offset at the first sample"
                             if toff.estimated else f"fixed ({cfg.time_offset})"),
             "gnss_velocity_lag": f["gnss_velocity_lag"],
             "platform": {"kind": cfg.platform, "declared": cfg.platform_declared,

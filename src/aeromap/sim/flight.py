@@ -102,6 +102,8 @@ def fly(mission: Mission, duration: float, *, params: MulticopterParams | None =
     rng = np.random.default_rng(seed)
     n = int(round(duration / dt)) + 1
     t = np.arange(n) * dt
+    if mission.motion is not None:
+        return _kinematic(mission, t, params)
     pos_ref, vel_ref, yaw_ref = reference(mission, t)
     if mission.motors_off:
         return _on_ground(t, pos_ref, yaw_ref, params, rng)
@@ -133,3 +135,14 @@ def _on_ground(t, pos_ref, yaw_ref, params: MulticopterParams, rng) -> FlightTru
     f = np.tile(C.T @ np.array([0.0, 0.0, -params.g]), (n, 1))
     zeros = np.zeros((n, 3))
     return FlightTruth(t, state, f, zeros, np.zeros((n, len(params.rotor_xy))), np.zeros(n, bool), zeros, pos_ref)
+
+
+def _kinematic(mission: Mission, t, params: MulticopterParams) -> FlightTruth:
+    """A platform that follows its path exactly (:mod:`aeromap.sim.kinematic`)."""
+    from aeromap.sim.kinematic import kinematic_state, truth_arrays
+
+    pos, vel, roll, pitch, yaw = kinematic_state(mission.motion, mission.legs, mission.hold_s, t)
+    state, f_body, alpha = truth_arrays(pos, vel, roll, pitch, yaw, float(t[1] - t[0]), params.g)
+    n = len(t)
+    zeros = np.zeros((n, 3))
+    return FlightTruth(t, state, f_body, alpha, np.zeros((n, len(params.rotor_xy))), np.zeros(n, bool), zeros, pos)

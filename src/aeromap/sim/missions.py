@@ -4,16 +4,21 @@ Each leg between waypoints is flown with a trapezoidal speed profile (accelerate
 cruise, decelerate to a stop), so a survey's corners are turned from rest, as a survey
 autopilot does. Missions start in hover at the first waypoint; the circuit closes with a
 leg back to it, so a flight longer than one circuit repeats it without a jump.
+
+Platforms other than the multicopter (a hand-held walk, a ground vehicle) are not flown
+by the model: their missions carry a path and a way of holding the body on it
+(:mod:`aeromap.sim.kinematic`), and their truth follows it exactly.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
 
 from aeromap.errors import ConfigError
+from aeromap.sim.kinematic import Leg, Motion, path_duration
 
 
 @dataclass(frozen=True)
@@ -25,6 +30,9 @@ class Mission:
     accel: float = 1.0  # m/s²
     hold_s: float = 2.0  # hover before the first leg and after the last
     motors_off: bool = False
+    platform: str = "multicopter"  # the rig's platform kind it simulates
+    legs: tuple = ()  # kinematic platforms: the path (:class:`aeromap.sim.kinematic.Leg`)
+    motion: Motion | None = None  # kinematic platforms: how the body is held on it
 
 
 def survey(width: float = 60.0, length: float = 80.0, spacing: float = 15.0, altitude: float = 30.0,
@@ -73,6 +81,8 @@ def from_file(path) -> Mission:
 
 
 def by_name(name: str) -> Mission:
+    if name in KINEMATIC_MISSIONS:
+        return KINEMATIC_MISSIONS[name]()
     if name == "survey":
         return survey()
     if name == "hover":
@@ -81,7 +91,8 @@ def by_name(name: str) -> Mission:
         return static()
     if Path(name).is_file():
         return from_file(name)
-    raise ConfigError(f"mission must be survey, hover, static or a waypoint file, got {name!r}")
+    raise ConfigError(f"mission must be survey, hover, static, {', '.join(KINEMATIC_MISSIONS)} or a waypoint file, "
+                      f"got {name!r}")
 
 
 def circuit(m: Mission) -> np.ndarray:
@@ -92,6 +103,8 @@ def circuit(m: Mission) -> np.ndarray:
 
 def natural_duration(m: Mission) -> float:
     """Time to fly the circuit once, holds included (s)."""
+    if m.motion is not None:
+        return path_duration(m.legs, m.hold_s) + m.hold_s
     wp = circuit(m)
     return 2 * m.hold_s + sum(_leg_time(np.linalg.norm(b - a), m.speed, m.accel) for a, b in zip(wp[:-1], wp[1:]))
 
@@ -139,3 +152,36 @@ def reference(m: Mission, t: np.ndarray):
         pos[tau >= last_leg_end] = wp[-1]
         vel[tau >= last_leg_end] = 0.0
     return pos, vel, np.full(len(t), m.yaw)
+
+
+# --------------------------------------------------------------------------- platforms that point elsewhere
+
+
+def crab_survey() -> Mission:
+    """The survey flown with the heading 90° off its lines: every line flown sideways (crab)."""
+    return replace(survey(yaw_deg=90.0), name="crab")
+
+
+def walk() -> Mission:
+    """A hand-held device carried at walking pace (1.2 m/s) round three sides of a rectangle,
+    held 40° off the walking direction and tilted (pitch −25°, roll 5°), stopping at each
+    corner, where it is turned by 30° and held still."""
+    legs = (Leg(25.0, 1.2, stop_s=6.0, ramp_s=3.0), Leg(np.pi, 1.0, turn_deg=90.0, ramp_s=2.0),
+            Leg(12.0, 1.2, stop_s=6.0, ramp_s=3.0), Leg(np.pi, 1.0, turn_deg=90.0, ramp_s=2.0),
+            Leg(25.0, 1.2, stop_s=6.0, ramp_s=3.0))
+    return Mission("walk", np.zeros((1, 3)), 0.0, hold_s=8.0, platform="handheld", legs=legs,
+                   motion=Motion("handheld", yaw_offset_deg=40.0, pitch_deg=-25.0, roll_deg=5.0, height_m=1.2,
+                                 stop_turn_deg=30.0))
+
+
+def vehicle() -> Mission:
+    """A car: parked, off along a road with a left turn, a stop, 15 m reversing with a turn of the
+    wheel (a parking manoeuvre), a stop, then away to the right and along a straight."""
+    legs = (Leg(40.0, 8.0, ramp_s=4.0), Leg(10 * np.pi, 6.0, turn_deg=-90.0, ramp_s=2.0),
+            Leg(30.0, 8.0, stop_s=3.0, ramp_s=3.0), Leg(15.0, 2.0, turn_deg=-20.0, reverse=True, stop_s=3.0),
+            Leg(7.5 * np.pi, 6.0, turn_deg=90.0, ramp_s=2.0), Leg(60.0, 10.0, stop_s=5.0, ramp_s=4.0))
+    return Mission("vehicle", np.zeros((1, 3)), 0.0, hold_s=10.0, platform="ground_vehicle", legs=legs,
+                   motion=Motion("ground_vehicle", height_m=0.5))
+
+
+KINEMATIC_MISSIONS = {"crab": crab_survey, "walk": walk, "vehicle": vehicle}
