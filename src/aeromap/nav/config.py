@@ -123,13 +123,18 @@ class InsConfig:
         return False, float(self.time_offset)
 
     def kernel(self, attitude_rows: int, attitude_sd: float, velocity_lag: float = 0.0) -> "KernelConfig":
-        """The compiled kernels' view: variances, intervals and switches."""
+        """The compiled kernels' view: variances, intervals and switches. The pseudo-measurements
+        (rest: 6 dof, non-holonomic: 2 dof) are gated at the probability of the GNSS gate (3 dof)."""
+        from scipy.stats import chi2
+
+        p = chi2.cdf(self.gate_chi2, 3)
         return KernelConfig(
             node_dt=self.node_interval_s,
             gyro_psd=np.broadcast_to(np.asarray(self.gyro_arw, np.float64) ** 2, 3).copy(),
             accel_psd=np.broadcast_to(np.asarray(self.accel_vrw, np.float64) ** 2, 3).copy(),
             gyro_walk_psd=self.gyro_bias_walk ** 2, accel_walk_psd=self.accel_bias_walk ** 2,
-            gate=self.gate_chi2, reset_after=self.reset_after_s,
+            gate=self.gate_chi2, gate_rest=float(chi2.ppf(p, 6)), gate_nhc=float(chi2.ppf(p, 2)),
+            reset_after=self.reset_after_s,
             lever=np.asarray(self.lever_gnss_body, np.float64),
             zupt_var=self.zupt_vel_sd ** 2, zaru_var=self.zaru_rate_sd ** 2,
             nhc=self.use_nhc, nhc_var=self.nhc_vel_sd ** 2, nhc_every=1.0 / self.nhc_rate_hz,
@@ -147,6 +152,8 @@ class KernelConfig(NamedTuple):
     gyro_walk_psd: float  # (rad/s)²/s
     accel_walk_psd: float  # (m/s²)²/s
     gate: float  # chi-square gate of GNSS positions (and velocities)
+    gate_rest: float  # of the zero-velocity + zero-rate pseudo-measurement (6 dof)
+    gate_nhc: float  # of the non-holonomic one (2 dof)
     reset_after: float  # s of consecutive rejections before a reset
     lever: np.ndarray  # antenna minus IMU, body (m)
     zupt_var: float  # (m/s)²

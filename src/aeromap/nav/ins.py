@@ -178,6 +178,18 @@ def transition(C, f_ned, pos, vel, dt, cfg):
 
 
 @njit(cache=True)
+def gated_update(P, dx, nu, H, R, gate):
+    """:func:`kf_update` when the innovation's NIS is within ``gate`` (pseudo-measurements that do
+    not hold, a rest that is a slow turn, a skid, are tested like any measurement); returns whether."""
+    S = H @ P @ H.T + R
+    nis, _ = _nis_logdet(S, nu)
+    if nis > gate:
+        return False
+    kf_update(P, dx, nu, H, R)
+    return True
+
+
+@njit(cache=True)
 def kf_update(P, dx, nu, H, R):
     """Update in place: K = P Hᵀ S⁻¹, dx += K ν, P −= K S Kᵀ (written as K (P Hᵀ)ᵀ, symmetric
     by construction; the node symmetrizes P again); ν is the innovation net of dx, so updates
@@ -319,8 +331,10 @@ def gnss_velocity(P, dx, vel, C, omega_body, accel_ned, z_vel, var, dtau, lever,
 
 
 @njit(cache=True)
-def stationary_update(P, dx, pos, vel, C, bg, gyro_mean, vel_var, rate_var):
-    """Zero velocity (NED) and zero angular rate (gyro bias observed) updates."""
+def stationary_update(P, dx, pos, vel, C, bg, gyro_mean, vel_var, rate_var, gyro_psd, dt, gate):
+    """Zero velocity (NED) and zero angular rate (gyro bias observed) updates, gated together
+    (6 dof): a platform the IMU finds still but that creeps or turns slowly is not at rest. The
+    rate's variance adds the gyro noise averaged over the interval (``gyro_psd`` / dt per axis)."""
     H = np.zeros((6, N_ERR))
     for a in range(3):
         H[a, VEL + a] = 1.0
@@ -332,12 +346,12 @@ def stationary_update(P, dx, pos, vel, C, bg, gyro_mean, vel_var, rate_var):
     R = np.zeros((6, 6))
     for a in range(3):
         R[a, a] = vel_var
-        R[3 + a, 3 + a] = rate_var
-    kf_update(P, dx, z - H @ dx, H, R)
+        R[3 + a, 3 + a] = rate_var + gyro_psd[a] / dt
+    return gated_update(P, dx, z - H @ dx, H, R, gate)
 
 
 @njit(cache=True)
-def nhc_update(P, dx, vel, C, var, omega_body, lever_sd):
+def nhc_update(P, dx, vel, C, var, omega_body, lever_sd, gate):
     """Non-holonomic constraint: body-frame lateral and vertical velocity are zero.
 
     The constraint holds at the wheels, not at the IMU: turning at rate ω adds ω × (unknown
@@ -354,7 +368,7 @@ def nhc_update(P, dx, vel, C, var, omega_body, lever_sd):
     R = np.zeros((2, 2))
     R[0, 0] = var + (omega_body[2] * lever_sd) ** 2
     R[1, 1] = var + (omega_body[1] * lever_sd) ** 2
-    kf_update(P, dx, z - H @ dx, H, R)
+    return gated_update(P, dx, z - H @ dx, H, R, gate)
 
 
 @njit(cache=True)
@@ -521,9 +535,10 @@ def forward(cfg, imu, gnss, st, ep, nodes, i_end):
             j += 1
         st.counts[COUNT_EPOCH] = j
         if imu.stationary[i]:
-            stationary_update(P, dx, pos, vel, C, bg, w_mean + bg, cfg.zupt_var, cfg.zaru_var)
+            stationary_update(P, dx, pos, vel, C, bg, w_mean + bg, cfg.zupt_var, cfg.zaru_var, cfg.gyro_psd, dt_sum,
+                              cfg.gate_rest)
         elif cfg.nhc and t[i] >= carry[CARRY_NEXT_NHC]:
-            nhc_update(P, dx, vel, C, cfg.nhc_var, w_mean, cfg.nhc_lever_sd)
+            nhc_update(P, dx, vel, C, cfg.nhc_var, w_mean, cfg.nhc_lever_sd, cfg.gate_nhc)
             carry[CARRY_NEXT_NHC] = t[i] + cfg.nhc_every
         if has_att and t[i] >= carry[CARRY_NEXT_ATT] and np.isfinite(imu.att_rpy[i, 0]):
             attitude_update(P, dx, C, imu.att_rpy[i], cfg.att_var, cfg.att_rows)
