@@ -49,3 +49,42 @@ def in_motion(x: np.ndarray, moving: np.ndarray) -> np.ndarray:
     if sel.sum() < 100:
         return np.full(x.shape[1], np.nan)
     return np.sqrt(np.mean(d2[sel] ** 2, axis=0) / 6.0)
+
+
+CV_GAP_S = 10.0  # self-withheld GNSS gaps of the variance-matching pass
+CV_EVERY_S = 30.0
+CV_MAX_GAPS = 40
+CHI2_3_MEDIAN = 2.3660  # median of the chi-square distribution with 3 degrees of freedom
+
+
+def gap_schedule(t_gnss, use, moving_at_gnss, start: float) -> tuple[np.ndarray, np.ndarray]:
+    """GNSS gaps for variance matching: (epochs to hide, index of the first usable epoch after each
+    gap). Gaps of :data:`CV_GAP_S` every :data:`CV_EVERY_S` from ``start``, at most
+    :data:`CV_MAX_GAPS`, kept only where the platform moved through most of the gap (at rest the
+    prediction error says nothing about the IMU's noise)."""
+    t_gnss = np.asarray(t_gnss, np.float64)
+    use = np.asarray(use, bool)
+    hide = np.zeros(len(t_gnss), bool)
+    after = []
+    for a in start + CV_EVERY_S * np.arange(int(max(0.0, t_gnss[-1] - start) / CV_EVERY_S) + 1):
+        inside = use & (t_gnss >= a) & (t_gnss < a + CV_GAP_S)
+        following = np.flatnonzero(use & (t_gnss >= a + CV_GAP_S))
+        if inside.sum() < 2 or not len(following) or np.mean(moving_at_gnss[inside]) < 0.5:
+            continue
+        hide |= inside
+        after.append(following[0])
+        if len(after) == CV_MAX_GAPS:
+            break
+    return hide, np.asarray(after, np.int64)
+
+
+def process_noise_scale(nis_after_gaps) -> tuple[float, int]:
+    """(scale of the process noise's variance, gaps): the filter's prediction over a gap is right
+    when the NIS of the first epoch after it follows chi-square(3); the median (robust to a GNSS
+    jump after a gap) over its expected value is the factor by which the predicted variance is off
+    (the variance grows with the process noise over a gap much longer than the GNSS interval)."""
+    nis = np.asarray(nis_after_gaps, np.float64)
+    nis = nis[np.isfinite(nis)]
+    if len(nis) < 5:
+        return 1.0, len(nis)
+    return float(np.median(nis) / CHI2_3_MEDIAN), len(nis)

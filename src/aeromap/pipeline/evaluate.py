@@ -226,7 +226,7 @@ def evaluate(traj_path, truth_path, *, flight=None, outages: Outages | None = No
     truth_path = Path(truth_path)
     base = {"trajectory": str(traj_path), "truth": str(truth_path), "flight": str(flight) if flight else None,
             "filter": meta.get("filter"), "smoothed": meta.get("smoothed")}
-    if outages is not None:
+    if outages is not None and truth_path.suffix.lower() not in (".parquet", ".csv"):
         return {**base, **against_fixes(traj, meta, truth_path, outages, flight)}
     if not truth_path.is_file():
         raise ConfigError(f"{truth_path}: no such truth file")
@@ -234,5 +234,33 @@ def evaluate(traj_path, truth_path, *, flight=None, outages: Outages | None = No
     if not {"t_gps", "lat", "lon", "h", "roll", "pitch", "yaw"} <= set(truth):
         raise ConfigError(f"{truth_path}: not a trajectory table; to score against a GNSS solution give --outages")
     result = {**base, **against_truth(traj, meta, truth, flight)}
+    if outages is not None:
+        result.update(outages_against_truth(traj, meta, truth, outages))
     result["_traj"], result["_truth"] = traj, truth
     return result
+
+
+def outages_against_truth(traj: dict, meta: dict, truth: dict, outages: Outages) -> dict:
+    """Within the outage windows (the trajectory's own, from its JSON): horizontal error against the
+    truth and its NEES, one sample per second (a simulated flight's version of the held-out fixes)."""
+    windows = np.asarray(meta.get("outage_windows") or [], np.float64).reshape(-1, 2)
+    if not len(windows):
+        raise ConfigError("--outages against a truth: the trajectory was not computed with --outages "
+                          "(its JSON names no outage windows)")
+    t = traj["t_gps"]
+    pick = np.flatnonzero(in_windows(t, windows) & (t >= truth["t_gps"][0]) & (t <= truth["t_gps"][-1]))
+    pick = pick[np.concatenate([[True], np.diff(np.floor(t[pick])) > 0])] if len(pick) else pick
+    if not len(pick):
+        raise ConfigError("no trajectory sample inside the outage windows and the truth's span")
+    tt = t[pick]
+    origin = tuple(meta.get("origin_lat_lon_rad_h_m") or (truth["lat"][0], truth["lon"][0], truth["h"][0]))
+    tru = interpolate(truth, tt, ["lat", "lon", "h"], wrap=False)
+    est = {k: np.asarray(traj[k])[pick] for k in ("lat", "lon", "h", "sd_n", "sd_e", "cov_ne") if k in traj}
+    err = _ned(est, origin) - _ned(tru, origin)
+    h = np.hypot(err[:, 0], err[:, 1])
+    out = {"outages": outages.text(), "outage_samples": int(len(tt)), "outage_h_rmse_m": summary(h)["rmse"],
+           "outage_h_p95_m": summary(h)["p95"], "outage_h_max_m": summary(h)["max"],
+           "outage_v_rmse_m": summary(err[:, 2])["rmse"]}
+    if {"sd_n", "sd_e", "cov_ne"} <= set(est):
+        out.update(outage_nees(err[:, :2], est, tt, windows))
+    return out

@@ -55,6 +55,7 @@ from aeromap.rig import Rig
 FILTERS = ("kf12", "kf18", "ins")
 TIME_SCALES = ("gnss", "imu")
 REINIT_ATTEMPTS = 2
+MATCH_ITERATIONS = 2  # passes of variance matching (the predicted variance is not quite proportional)
 DRIFT_SIGNIFICANCE = 3.0  # a time-offset drift smaller than this many of its sds is dropped (the simpler model)
 
 
@@ -151,6 +152,40 @@ def noise_from_data(cfg: InsConfig, imu: ImuTable, rest: np.ndarray, rate: float
                 gyro_arw=g.tolist(), accel_vrw=a.tolist(), gyro_bias_walk=cfg.gyro_bias_walk,
                 accel_bias_walk=cfg.accel_bias_walk, imu_rate_hz=rate,
                 units="sd per sample at the IMU rate (rad/s, m/s²); densities per √Hz")
+    return cfg, used
+
+
+def match_noise(cfg: InsConfig, used: dict, arrays: ins.ImuArrays, meas: ins.GnssArrays, flags0, base: ins.InsInit,
+                heading: dict, rest, rate: float, att_sd: float, vel_lag: float) -> tuple[InsConfig, dict]:
+    """Variance matching: a forward pass with GNSS gaps of its own (:func:`aeromap.nav.noise.gap_schedule`)
+    measures how far the prediction over a gap is from what the filter expects, and scales the IMU
+    noise by that (:func:`aeromap.nav.noise.process_noise_scale`), between the rig's values (a sensor
+    is no better than its data sheet) and the in-motion estimate scaled as measured."""
+    k = np.clip(np.searchsorted(arrays.t, meas.t - base.time_offset), 0, len(arrays.t) - 1)
+    hide, after = imu_noise.gap_schedule(meas.t, meas.use, ~np.asarray(rest, bool)[k],
+                                         float(arrays.t[base.i0]) + base.time_offset + 60.0)
+    root = np.sqrt(rate)
+    rig_g, rig_a = np.asarray(used["rig_gyro_sd"]) / root, np.asarray(used["rig_accel_sd"]) / root
+    g0 = np.broadcast_to(np.asarray(cfg.gyro_arw, np.float64), 3)
+    a0 = np.broadcast_to(np.asarray(cfg.accel_vrw, np.float64), 3)
+    scale, gaps, g, a = 1.0, len(after), g0, a0
+    for _ in range(MATCH_ITERATIONS if gaps >= 5 else 0):
+        trial = replace(cfg, gyro_arw=tuple(g), accel_vrw=tuple(a))
+        start = with_heading(base, heading["yaw"], max(heading["sd"] or 0.0, cfg.yaw_sd0), cfg.lever_gnss_body)
+        kcfg = trial.kernel(_attitude_rows(cfg, len(arrays.att_rpy) > 0, heading), att_sd, vel_lag)
+        fp = ins.ForwardPass(kcfg, arrays, meas._replace(use=meas.use & ~hide), start,
+                             np.where(hide, ins.WITHHELD, flags0), keep_nodes=False)
+        fp.advance()
+        step, gaps = imu_noise.process_noise_scale(fp.epochs.nis[after])
+        scale *= step
+        g, a = np.maximum(g0 * np.sqrt(scale), rig_g), np.maximum(a0 * np.sqrt(scale), rig_a)
+    cfg = replace(cfg, gyro_arw=tuple(g), accel_vrw=tuple(a))
+    used = {**used, "variance_matching": {"gaps": gaps, "gap_s": imu_noise.CV_GAP_S, "scale": scale},
+            "gyro_sd": (g * root).tolist(), "accel_sd": (a * root).tolist(), "gyro_arw": g.tolist(),
+            "accel_vrw": a.tolist()}
+    if gaps >= 5:
+        used["source"] += (f"; scaled by {np.sqrt(scale):.2f} (sd) to match the prediction errors over {gaps} "
+                           f"GNSS gaps of {imu_noise.CV_GAP_S:g} s")
     return cfg, used
 
 
@@ -280,8 +315,9 @@ def _heading(cfg: InsConfig, kcfg, imu: ImuTable, arrays: ins.ImuArrays, meas, f
     return out
 
 
-def _attitude_rows(cfg: InsConfig, imu: ImuTable, heading: dict) -> int:
-    if imu.rpy is None or cfg.attitude == "off":
+def _attitude_rows(cfg: InsConfig, has_attitude: bool, heading: dict) -> int:
+    """Rows of the IMU-attitude update: 0 none, 2 roll and pitch, 3 with the yaw."""
+    if not has_attitude or cfg.attitude == "off":
         return 0
     if cfg.attitude == "tilt":
         return 2
@@ -309,12 +345,14 @@ def solve_ins(imu: ImuTable, gnss: GnssTable, cfg: InsConfig, *, withheld=None, 
     else:
         vel_lag = {"lag": float(cfg.gnss_velocity_lag), "applied": True, "source": "given"}
     bank_cfg = cfg.kernel(2 if (imu.rpy is not None and cfg.attitude != "off") else 0, att_sd, vel_lag["lag"])
+    heading = _heading(cfg, bank_cfg, imu, arrays, meas, flags0, base, rest, rate)
+    if cfg.noise == "auto":
+        cfg, noise_used = match_noise(cfg, noise_used, arrays, meas, flags0, base, heading, rest, rate, att_sd,
+                                      vel_lag["lag"])
     attempts = []
     exclude: list = []
-    heading = None
     for attempt in range(REINIT_ATTEMPTS + 1):
         if attempt == 0:
-            heading = _heading(cfg, bank_cfg, imu, arrays, meas, flags0, base, rest, rate)
             yaw_sd = max(heading["sd"] or 0.0, cfg.yaw_sd0)
             scale = 1.0
         else:
@@ -326,7 +364,7 @@ def solve_ins(imu: ImuTable, gnss: GnssTable, cfg: InsConfig, *, withheld=None, 
         start = with_heading(base, heading["yaw"], yaw_sd, cfg.lever_gnss_body)
         if scale > 1.0:
             start = replace(start, P=_inflate(start.P, scale))
-        kcfg = cfg.kernel(_attitude_rows(cfg, imu, heading), att_sd, vel_lag["lag"])
+        kcfg = cfg.kernel(_attitude_rows(cfg, imu.rpy is not None, heading), att_sd, vel_lag["lag"])
         store = store_factory()
         fp = ins.ForwardPass(kcfg, arrays, meas, start, flags0, keep_nodes=True, store=store)
         fp.advance()
