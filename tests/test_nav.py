@@ -267,21 +267,26 @@ def test_trajectory_needs_gnss(tmp_path, survey):
 
 @pytest.fixture(scope="module")
 def drive(tmp_path_factory):
+    """The real car drive imported without any time offset (the filter finds it)."""
     from aeromap.rigs import shipped
 
     src = __import__("pathlib").Path(__file__).parent / "data/gnss_imu"
     out = tmp_path_factory.mktemp("drive") / "drive"
     r = runner.invoke(app, ["import", "imu-csv", str(src / "drive_0708_imu_1934.csv"), "--tag",
                             str(src / "drive_0708_imu_1934.csv.tag"), "--gnss", str(src / "drive_0708_gnss_1934_sf.pos"),
-                            "--rig", str(shipped("drive_0708")), "--out", str(out), "--time-offset", "-0.125"])
+                            "--rig", str(shipped("drive_0708")), "--out", str(out)])
     assert r.exit_code == 0, r.output
     return out
 
 
-@pytest.mark.parametrize("smooth,limit_rms", [(False, 2.4), (True, 0.2)])
-def test_real_drive_with_outages_beats_the_peers(drive, smooth, limit_rms):
+@pytest.mark.parametrize("smooth,limit_rms", [(False, 1.2), (True, 0.2)])
+def test_real_drive_with_defaults_only(drive, smooth, limit_rms):
+    """Given the drive (no time offset at import) and nothing but the shipped rig (a ground vehicle),
+    when the trajectory runs with its defaults and GNSS withheld 15 s in every 45, then the held-out
+    RTK fixes are met within 1.2 m RMS forward and 0.2 m smoothed, and the IMU-GNSS time offset
+    found is the logging delay known for this data (-0.125 s) within 10 ms."""
     out = drive / "products" / f"outages_{smooth}.parquet"
-    args = ["trajectory", str(drive), "--heading", "gnss", "--zupt", "--nhc", "--outages", "40:45:15", "--out", str(out)]
+    args = ["trajectory", str(drive), "--outages", "40:45:15", "--out", str(out)]
     r = runner.invoke(app, args + ([] if smooth else ["--no-smooth"]))
     assert r.exit_code == 0, r.output
     r = runner.invoke(app, ["evaluate", "trajectory", str(out), "--truth", str(drive / "raw/gnss.pos"), "--outages",
@@ -289,11 +294,15 @@ def test_real_drive_with_outages_beats_the_peers(drive, smooth, limit_rms):
     assert r.exit_code == 0, r.output
     s = json.loads(r.output)
     assert s["held_out_epochs"] == 652 and len(s["windows"]) == 11
-    for key in ("outage_h_rmse_m", "outage_h_p95_m", "outage_h_max_m", "outage_v_rmse_m"):
-        assert s[key] is not None
+    for key in ("outage_h_rmse_m", "outage_h_p95_m", "outage_h_max_m", "outage_v_rmse_m", "outage_nees_mean"):
+        assert s[key] is not None and np.isfinite(s[key])
     assert s["outage_h_rmse_m"] <= limit_rms
     meta = json.loads(out.with_suffix(".parquet.json").read_text())
     assert meta["epoch_counts"]["withheld"] == 660
+    assert meta["platform"]["kind"] == "ground_vehicle" and meta["constraints"]["nhc"]["used"]
+    assert abs(meta["time_offset_s"] + 0.125) <= 0.010 and meta["time_offset_sd_s"] < 0.010
+    assert meta["gnss_velocity_lag"]["applied"] and abs(meta["gnss_velocity_lag"]["lag"] - 0.125) < 0.01
+    assert meta["heading_init"]["method"] == "align" and meta["health"]["status"] == "ok"
 
 
 def test_evaluate_plots(survey, tmp_path):

@@ -3,7 +3,7 @@
 A filter that agrees with its measurements has GNSS innovations whose NIS follows a
 chi-square distribution with 3 degrees of freedom (median 2.37), whatever a few outliers
 or solution jumps do: the median is robust to them, and after a jump the reset brings the
-filter back, so the median of the next minute is normal again. A filter that has lost
+filter back, so the median of the next seconds is normal again. A filter that has lost
 the trajectory (a heading 180° off, a wrong time offset of seconds) predicts positions
 the GNSS contradicts epoch after epoch, resets after resets do not help, and the median
 NIS stays far above the gate. The verdict per window of :data:`WINDOW_S` of GNSS time:
@@ -16,7 +16,7 @@ import numpy as np
 
 from aeromap.nav.gating import ACCEPTED, JUMP, OUTLIER, RESET
 
-WINDOW_S = 60.0
+WINDOW_S = 20.0
 MIN_EPOCHS = 10
 
 
