@@ -125,15 +125,19 @@ class InsConfig:
     def kernel(self, attitude_rows: int, attitude_sd: float, velocity_lag: float = 0.0) -> "KernelConfig":
         """The compiled kernels' view: variances, intervals and switches. The pseudo-measurements
         (rest: 6 dof, non-holonomic: 2 dof) are gated at the probability of the GNSS gate (3 dof)."""
-        from scipy.stats import chi2
+        from scipy.special import gammainc, gammaincinv
 
-        p = chi2.cdf(self.gate_chi2, 3)
+        p = gammainc(1.5, self.gate_chi2 / 2.0)  # chi-square cdf, 3 dof, and its inverses below
+
+        def gate(dof):
+            return float(2.0 * gammaincinv(dof / 2.0, p))
+
         return KernelConfig(
             node_dt=self.node_interval_s,
             gyro_psd=np.broadcast_to(np.asarray(self.gyro_arw, np.float64) ** 2, 3).copy(),
             accel_psd=np.broadcast_to(np.asarray(self.accel_vrw, np.float64) ** 2, 3).copy(),
             gyro_walk_psd=self.gyro_bias_walk ** 2, accel_walk_psd=self.accel_bias_walk ** 2,
-            gate=self.gate_chi2, gate_rest=float(chi2.ppf(p, 6)), gate_nhc=float(chi2.ppf(p, 2)),
+            gate=self.gate_chi2, gate_rest=gate(6), gate_nhc=gate(2),
             reset_after=self.reset_after_s,
             lever=np.asarray(self.lever_gnss_body, np.float64),
             zupt_var=self.zupt_vel_sd ** 2, zaru_var=self.zaru_rate_sd ** 2,

@@ -47,11 +47,11 @@ class GnssTable:
 IMU_CHUNK_BYTES = 1 << 22  # the MIP stream is parsed this much at a time: memory bounded whatever its length
 
 
-def _mip_columns(path: Path) -> tuple[tuple, tuple]:
-    """(t, gyro, accel) of the IMU packets (0x80) and (t, roll-pitch-yaw, their sds) of the valid
-    filter packets (0x82), parsed chunk by chunk (each chunk ends with its last complete packet;
-    the rest starts the next one) into arrays sized by a first framing pass: memory follows the
-    output, not the file."""
+def _mip_columns(path: Path, C_sensor_to_body: np.ndarray) -> tuple[tuple, tuple]:
+    """(t, gyro, accel) of the IMU packets (0x80, rotated into the body axes) and (t, roll-pitch-yaw,
+    their sds; float32) of the valid filter packets (0x82), parsed chunk by chunk (each chunk ends
+    with its last complete packet; the rest starts the next one) into arrays sized by a first
+    framing pass: memory follows the output, not the file."""
     mapped = MappedFile(path)
     buf = mapped.buf
     cuts, n_imu, n_filter = [], 0, 0
@@ -69,7 +69,8 @@ def _mip_columns(path: Path) -> tuple[tuple, tuple]:
         start += cut
         mapped.release(start)
     imu = (np.empty(n_imu), np.empty((n_imu, 3)), np.empty((n_imu, 3)))
-    ef = (np.empty(n_filter), np.empty((n_filter, 3)), np.full((n_filter, 3), np.nan))
+    ef = (np.empty(n_filter), np.empty((n_filter, 3), np.float32), np.full((n_filter, 3), np.nan, np.float32))
+    R = np.asarray(C_sensor_to_body, np.float64)
     k_imu = k_ef = 0
     for a, b in cuts:
         tables = mip.parse(buf[a:b]).tables
@@ -78,9 +79,9 @@ def _mip_columns(path: Path) -> tuple[tuple, tuple]:
             ok = np.isfinite(c["t_gps"])
             k = k_imu + int(ok.sum())
             imu[0][k_imu:k] = c["t_gps"][ok]
-            for j, axis in enumerate("xyz"):
-                imu[1][k_imu:k, j] = c[f"gyro_{axis}"][ok]
-                imu[2][k_imu:k, j] = c[f"acc_{axis}"][ok]
+            for out, name in ((imu[1], "gyro"), (imu[2], "acc")):
+                sensor = np.stack([c[f"{name}_{axis}"][ok] for axis in "xyz"], 1)
+                np.matmul(sensor, R.T, out=out[k_imu:k])
             k_imu = k
         c = tables.get("filter", {})
         if {"t_gps", "roll"} <= set(c):
@@ -101,7 +102,8 @@ def load_imu(flight: Path, rig: Rig) -> ImuTable:
     path = Path(flight) / "raw/imu.mip"
     if not path.exists():
         raise ConfigError(f"{flight}: no raw/imu.mip")
-    imu, ef = _mip_columns(path)
+    R = rig.imu.mounting.C_sensor_to_body
+    imu, ef = _mip_columns(path, R)
     if imu is None:
         raise ConfigError(f"{path}: needs gyro, accelerometer and GPS-time fields in its IMU packets")
     t, gyro, acc = imu
@@ -111,17 +113,19 @@ def load_imu(flight: Path, rig: Rig) -> ImuTable:
         t, gyro, acc = t[order], gyro[order], acc[order]
         keep = np.concatenate([[True], np.diff(t) > 0])
         t, gyro, acc = t[keep], gyro[keep], acc[keep]
-    R = rig.imu.mounting.C_sensor_to_body
     rpy = rpy_sd = None
     if ef is not None and len(ef[0]) >= 2:
         te, ang, sd = ef
-        ang = np.unwrap(ang, axis=0)
-        rpy = np.stack([np.interp(t, te, ang[:, k], left=np.nan, right=np.nan) for k in range(3)], 1)
+        del ef
+        rpy = np.empty((len(t), 3))
+        for k in range(3):
+            rpy[:, k] = np.interp(t, te, np.unwrap(ang[:, k].astype(np.float64)), left=np.nan, right=np.nan)
         rpy[:, 2] = (rpy[:, 2] + np.pi) % (2 * np.pi) - np.pi
         if np.isfinite(sd).any():
-            rpy_sd = np.stack([np.interp(t, te, sd[:, k]) for k in range(3)], 1).astype(np.float32)
-    return ImuTable(t, gyro @ R.T, acc @ R.T, np.asarray(rig.imu.mounting.lever_arm_m, np.float64), rpy, rpy_sd,
-                    str(path))
+            rpy_sd = np.empty((len(t), 3), np.float32)
+            for k in range(3):
+                rpy_sd[:, k] = np.interp(t, te, sd[:, k])
+    return ImuTable(t, gyro, acc, np.asarray(rig.imu.mounting.lever_arm_m, np.float64), rpy, rpy_sd, str(path))
 
 
 def _novatel_quality(pos_type: np.ndarray) -> np.ndarray:

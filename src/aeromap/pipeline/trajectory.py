@@ -169,24 +169,35 @@ def match_noise(cfg: InsConfig, used: dict, arrays: ins.ImuArrays, meas: ins.Gns
     g0 = np.broadcast_to(np.asarray(cfg.gyro_arw, np.float64), 3)
     a0 = np.broadcast_to(np.asarray(cfg.accel_vrw, np.float64), 3)
     scale, gaps, g, a = 1.0, len(after), g0, a0
+    drift_significant = None
+    i_end = int(np.searchsorted(arrays.t, meas.t[after[-1]] - base.time_offset)) + 1 if len(after) else 0
     for _ in range(MATCH_ITERATIONS if gaps >= 5 else 0):
         trial = replace(cfg, gyro_arw=tuple(g), accel_vrw=tuple(a))
         start = with_heading(base, heading["yaw"], max(heading["sd"] or 0.0, cfg.yaw_sd0), cfg.lever_gnss_body)
         kcfg = trial.kernel(_attitude_rows(cfg, len(arrays.att_rpy) > 0, heading), att_sd, vel_lag)
         fp = ins.ForwardPass(kcfg, arrays, meas._replace(use=meas.use & ~hide), start,
                              np.where(hide, ins.WITHHELD, flags0), keep_nodes=False)
-        fp.advance()
+        fp.advance(i_end)  # the span of the gaps only
         step, gaps = imu_noise.process_noise_scale(fp.epochs.nis[after])
+        drift_significant = _drift_significant(fp)
         scale *= step
         g, a = np.maximum(g0 * np.sqrt(scale), rig_g), np.maximum(a0 * np.sqrt(scale), rig_a)
     cfg = replace(cfg, gyro_arw=tuple(g), accel_vrw=tuple(a))
-    used = {**used, "variance_matching": {"gaps": gaps, "gap_s": imu_noise.CV_GAP_S, "scale": scale},
+    used = {**used, "variance_matching": {"gaps": gaps, "gap_s": imu_noise.CV_GAP_S, "scale": scale,
+                                          "drift_significant": drift_significant},
             "gyro_sd": (g * root).tolist(), "accel_sd": (a * root).tolist(), "gyro_arw": g.tolist(),
             "accel_vrw": a.tolist()}
     if gaps >= 5:
         used["source"] += (f"; scaled by {np.sqrt(scale):.2f} (sd) to match the prediction errors over {gaps} "
                            f"GNSS gaps of {imu_noise.CV_GAP_S:g} s")
     return cfg, used
+
+
+def _drift_significant(fp: ins.ForwardPass) -> bool | None:
+    """Is the time-offset drift estimated by a pass more than :data:`DRIFT_SIGNIFICANCE` sds from 0?
+    None when the pass held it fixed."""
+    var = fp.state.P[TIME_RATE, TIME_RATE]
+    return bool(abs(fp.state.toff[1]) > DRIFT_SIGNIFICANCE * np.sqrt(var)) if var > 0 else None
 
 
 def level_start(imu: ImuTable, meas: ins.GnssArrays, rest: np.ndarray, cfg: InsConfig, rate: float) -> ins.InsInit:
@@ -349,6 +360,9 @@ def solve_ins(imu: ImuTable, gnss: GnssTable, cfg: InsConfig, *, withheld=None, 
     if cfg.noise == "auto":
         cfg, noise_used = match_noise(cfg, noise_used, arrays, meas, flags0, base, heading, rest, rate, att_sd,
                                       vel_lag["lag"])
+    drift_checked = noise_used.get("variance_matching", {}).get("drift_significant")
+    if drift_checked is False:  # the matching passes found no drift: the simpler model from the start
+        base = replace(base, P=_fix_state(base.P, TIME_RATE))
     attempts = []
     exclude: list = []
     for attempt in range(REINIT_ATTEMPTS + 1):
@@ -382,7 +396,9 @@ def solve_ins(imu: ImuTable, gnss: GnssTable, cfg: InsConfig, *, withheld=None, 
                            f"the GNSS contradicts the INS for minutes: {json.dumps(attempts)}")
     drift = (float(fp.state.toff[1]), float(np.sqrt(max(fp.state.P[TIME_RATE, TIME_RATE], 0.0))))
     drift_model = "offset and drift" if start.P[TIME_RATE, TIME_RATE] > 0 else "offset"
-    if drift_model == "offset and drift" and abs(drift[0]) <= DRIFT_SIGNIFICANCE * drift[1]:
+    if drift_checked is False:
+        drift_model = "offset (no significant drift in the variance-matching passes)"
+    elif drift_model == "offset and drift" and _drift_significant(fp) is False:
         store.close()  # the data do not show a drift: the simpler model, run again without it
         start = replace(start, P=_fix_state(start.P, TIME_RATE))
         store = store_factory()
@@ -467,8 +483,9 @@ def euler_sd_from_phi(roll, pitch, yaw, cov6) -> np.ndarray:
     return np.sqrt(np.maximum(out, 0.0))
 
 
-def trajectory_columns(t, pos_ned, vel_ned, rpy, pos_cov6, rpy_sd, origin) -> dict:
-    lat, lon, h = frames.ned_to_geodetic(pos_ned, *origin)
+def trajectory_columns(t, pos_ned, vel_ned, rpy, pos_cov6, rpy_sd, origin, llh=None) -> dict:
+    """The trajectory table's columns (``llh``: the positions' geodetic coordinates when known)."""
+    lat, lon, h = frames.ned_to_geodetic(pos_ned, *origin) if llh is None else (llh[:, 0], llh[:, 1], llh[:, 2])
     return {"t_gps": t, "lat": lat, "lon": lon, "h": h, "n": pos_ned[:, 0], "e": pos_ned[:, 1], "d": pos_ned[:, 2],
             "vn": vel_ned[:, 0], "ve": vel_ned[:, 1], "vd": vel_ned[:, 2],
             "roll": rpy[:, 0], "pitch": rpy[:, 1], "yaw": rpy[:, 2],
@@ -483,14 +500,24 @@ def ins_column_chunks(sol: InsSolution, origin, gnss_time: bool) -> Iterable[dic
     lever = np.asarray(sol.cfg.lever_imu_body, np.float64)
     for ch in ins.sample_chunks(sol.imu, sol.nodes, sol.smoothed):
         C = ch.C_body_to_ned
-        p_imu = frames.geodetic_to_ned(ch.llh[:, 0], ch.llh[:, 1], ch.llh[:, 2], *origin)
-        pos_body = p_imu - C @ lever
+        llh = _shifted(ch.llh, -(C @ lever))
+        pos_body = frames.geodetic_to_ned(llh[:, 0], llh[:, 1], llh[:, 2], *origin)
         vel_body = ch.vel_ned - np.einsum("nij,nj->ni", C, np.cross(sol.imu.gyro[ch.i], lever))
         roll, pitch, yaw = frames.dcm_to_euler(C)
         t = ch.t + sol.time_offset.at(ch.t) if gnss_time else ch.t
         yield trajectory_columns(t, pos_body, vel_body, np.stack([roll, pitch, yaw], 1),
                                  ch.cov[:, COV_POS:COV_POS + 6],
-                                 euler_sd_from_phi(roll, pitch, yaw, ch.cov[:, COV_ATT:COV_ATT + 6]), origin)
+                                 euler_sd_from_phi(roll, pitch, yaw, ch.cov[:, COV_ATT:COV_ATT + 6]), origin, llh)
+
+
+def _shifted(llh: np.ndarray, offset_ned: np.ndarray) -> np.ndarray:
+    """Geodetic positions moved by small NED offsets (m; the lever arm: curvature error ~ offset²/R)."""
+    lat, h = llh[:, 0], llh[:, 2]
+    s2 = np.sin(lat) ** 2
+    d = 1.0 - frames.WGS84_E2 * s2
+    rn, re = frames.WGS84_A * (1.0 - frames.WGS84_E2) / d ** 1.5, frames.WGS84_A / np.sqrt(d)
+    return np.stack([lat + offset_ned[:, 0] / (rn + h), llh[:, 1] + offset_ned[:, 1] / ((re + h) * np.cos(lat)),
+                     h - offset_ned[:, 2]], 1)
 
 
 ANGLES = ("roll", "pitch", "yaw")
@@ -565,7 +592,8 @@ def compute(flight, *, filter: str = "ins", smooth: bool = True, outages: Outage
     from aeromap.pipeline.flight import Flight
 
     flight = Flight.open(flight)
-    return compute_from_tables(flight.imu(), flight.gnss(gnss_source), flight.rig, flight.origin(gnss_source),
+    gnss = flight.gnss(gnss_source)  # first: its parse is the larger transient, better with no IMU table yet
+    return compute_from_tables(flight.imu(), gnss, flight.rig, flight.origin(gnss_source),
                                flight=flight.path, filter=filter, smooth=smooth, outages=outages, heading=heading,
                                rate_hz=rate_hz, time_offset=time_offset, zupt=zupt, nhc=nhc, attitude=attitude,
                                noise=noise, time_scale=time_scale, predict_rate_hz=predict_rate_hz,
