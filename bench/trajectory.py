@@ -1,18 +1,26 @@
-"""Benchmark the trajectory filters: speed, and accuracy on the real drive next to the peers, in one run.
+"""Benchmark the trajectory filters: speed, memory, and accuracy on the real drive and on simulated platforms, next to the peers, in one run.
 
-Run: ``pip install -e ".[bench]" && python bench/trajectory.py [--kf-gins BIN] [--gnss-imu DIR]``
+Run: ``pip install -e ".[bench]" && python bench/trajectory.py [--baseline REV] [--kf-gins BIN] [--gnss-imu DIR]``
 
-1. Speed: ``ins`` forward + RTS smoother over one hour of 250 Hz IMU with 20 Hz GNSS on one
-   core (a rig at rest with sensor noise: the cost per sample does not depend on motion).
-2. The real car drive (``tests/data/gnss_imu``), GNSS withheld in 11 windows of 15 s
-   (``--outages 40:45:15``), scored on the 652 held-out RTK fixes by ``aeromap evaluate``:
-   aeromap forward and smoothed; KF-GINS (i2Nav-WHU, C++; give its binary, built outside
-   this repository) with the data's README noise, its initial attitude from our alignment
-   (it has none) and the GNSS file without the withheld epochs; GNSS_IMU (rtklibexplorer,
-   Python; give its checkout with ``imu_1934_sf.csv`` converted by its own script), run with
-   its own drive config, forward and with its velocity matching. Every program is scored by
-   the same code on the same epochs; wall times measured here.
-3. kf18 against the same filter written with filterpy's KalmanFilter on a simulated flight
+1. Speed: ``ins`` forward + RTS smoother + per-sample outputs over one hour of 250 Hz IMU with
+   20 Hz GNSS on one core (a rig at rest with sensor noise: the cost per sample does not depend on
+   motion), wall and CPU time (the machine is shared: CPU time is the steadier figure).
+2. End to end: ``aeromap trajectory`` on simulated flights of 6 min and 1 h (survey, no lidar),
+   wall, CPU and peak RSS of the process, and the peak's growth per hour of flight; with
+   ``--baseline REV`` the same runs with the code of that git revision, in the same run.
+3. The real car drive (``tests/data/gnss_imu``) imported *without* a time offset, GNSS withheld
+   in 11 windows of 15 s (``--outages 40:45:15``), scored on the 652 held-out RTK fixes by
+   ``aeromap evaluate``: aeromap with its defaults only (forward and smoothed; time offset, heading,
+   noise found from the data), and the peers: KF-GINS (i2Nav-WHU, C++; give its binary) with the
+   data's README noise, its initial attitude from our alignment and the GNSS file without the
+   withheld epochs; GNSS_IMU (rtklibexplorer, Python; give its checkout with ``imu_1934_sf.csv``
+   converted by its own script), forward and with its velocity matching.
+4. Simulated platforms with the defaults only: a survey flown sideways (crab), a hand-held walk,
+   a reversing car (no IMU attitude output: the heading comes from the data), a survey whose GNSS
+   is 0.15 s late and one whose IMU is 20x noisier than its rig file says: heading found at the
+   start, heading error 10 s after the motion starts, forward and smoothed errors against the
+   truth, NEES, and outages of 10 s every 30 s (error and NEES in them).
+5. kf18 against the same filter written with filterpy's KalmanFilter on a simulated flight
    (same model, same measurements, no gating), with the states compared.
 """
 
@@ -22,7 +30,6 @@ import argparse
 import json
 import os
 import re
-import resource
 import shutil
 import subprocess
 import sys
@@ -41,6 +48,8 @@ OUTAGES = "40:45:15"
 
 def speed_one_hour(hours: float = 1.0) -> None:
     from aeromap.nav import ins
+    from aeromap.nav.config import InsConfig
+    from aeromap.nav.states import initial_covariance
     from aeromap.nav.strapdown import OMEGA_IE, gravity
 
     rate, grate = 250.0, 20.0
@@ -54,23 +63,74 @@ def speed_one_hour(hours: float = 1.0) -> None:
     m = int(hours * 3600 * grate)
     tg = t[0] + np.arange(m) / grate
     llh = np.tile([lat, lon, h], (m, 1)) + rng.normal(0, 1, (m, 3)) * np.array([0.33 / 6.4e6, 0.33 / 4.1e6, 0.33])
-    gnss = {"t": tg, "llh": llh, "var_ned": np.full((m, 3), 0.33 ** 2), "quality": np.ones(m, int),
-            "use": np.ones(m, bool), "flag": np.zeros(m, int)}
-    opt = ins.InsOptions(gyro_arw=6.7e-3 / np.sqrt(rate), accel_vrw=6.7e-3 / np.sqrt(rate))
-    init = ins.InsInit(0, np.array([lat, lon, h]), np.zeros(3), np.eye(3), np.zeros(3), np.zeros(3),
-                       ins.initial_covariance(opt), {})
-    small = slice(0, 5000)
-    ins.run_batch(t[small], gyro[small], acc[small], {k: v[:400] for k, v in gnss.items()}, init, opt,
-                  lever_gnss_body=np.zeros(3))  # compile outside the timing
+    var = np.full((m, 3), 0.33 ** 2)
+    gnss = ins.GnssArrays(tg, llh, var, var, np.ones(m), np.ones(m, bool), np.full((m, 3), np.nan),
+                          np.full((m, 3), 0.01))
+    cfg = InsConfig(gyro_arw=6.7e-3 / np.sqrt(rate), accel_vrw=6.7e-3 / np.sqrt(rate), lever_gnss_body=(0, 0, -0.25))
+    kcfg = cfg.kernel(0, 0.01)
+    P = initial_covariance(0.5, 0.3, np.radians(2), np.radians(5), 1e-3, 0.05, 0.3, 1e-3)
+    init = ins.InsInit(0, np.array([lat, lon, h]), np.zeros(3), np.eye(3), np.zeros(3), np.zeros(3), 0.0, 0.0, P, {})
+    flags = np.zeros(m, np.int64)
+
+    def run(k):
+        imu = ins.ImuArrays(t[:k], gyro[:k], acc[:k], np.zeros(k, bool), np.zeros((0, 3)))
+        fp = ins.ForwardPass(kcfg, imu, gnss, init, flags)
+        fp.advance()
+        nodes = fp.nodes()
+        sm = ins.smooth(nodes, fp.store)
+        for _ in ins.sample_chunks(imu, nodes, sm):
+            pass
+        return len(nodes.t)
+
+    run(5000)  # compile outside the timing
+    w0, c0 = time.perf_counter(), time.process_time()
+    nodes = run(n)
+    wall, cpu = time.perf_counter() - w0, time.process_time() - c0
+    print(f"[speed] ins forward + RTS smoother + per-sample outputs, {hours:g} h of {rate:g} Hz IMU + {grate:g} Hz "
+          f"GNSS ({n} samples, {nodes} nodes), one core: wall {wall:.2f} s = {hours * 3600 / wall:.0f}x real time, "
+          f"CPU {cpu:.2f} s = {hours * 3600 / cpu:.0f}x")
+
+
+def _run_cli(args, pythonpath: str) -> dict:
+    """Run ``aeromap ARGS`` in a process of its own: wall, CPU (user + system) and peak RSS."""
+    env = {**os.environ, "PYTHONPATH": pythonpath, "NUMBA_NUM_THREADS": "1"}
     t0 = time.perf_counter()
-    res = ins.run_batch(t, gyro, acc, gnss, init, opt, lever_gnss_body=np.array([0.0, 0.0, -0.25]), smooth=True)
-    wall = time.perf_counter() - t0
-    print(f"[speed] ins forward + RTS smoother, {hours:g} h of {rate:g} Hz IMU + {grate:g} Hz GNSS "
-          f"({n} samples, {len(res.node_t)} nodes): {wall:.2f} s = {hours * 3600 / wall:.0f}x real time, one core; "
-          f"peak RSS {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MB")
+    proc = subprocess.Popen([sys.executable, "-c", "from aeromap.cli.main import app; app()", *args], env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    out = proc.stdout.read().decode(errors="replace")
+    _, status, usage = os.wait4(proc.pid, 0)
+    proc.returncode = os.waitstatus_to_exitcode(status)
+    if proc.returncode != 0:
+        raise RuntimeError(f"aeromap {' '.join(args)} failed: {out[-800:]}")
+    return {"wall": time.perf_counter() - t0, "cpu": usage.ru_utime + usage.ru_stime, "rss_mb": usage.ru_maxrss / 1024}
+
+
+def end_to_end(tmp: Path, baseline: str | None) -> None:
+    """``aeromap trajectory`` on 6-min and 1-h simulated flights: this code, and ``baseline`` if given."""
+    trees = {"this": str(ROOT / "src")}
+    if baseline:
+        old = tmp / "baseline"
+        old.mkdir()
+        archive = subprocess.run(["git", "-C", str(ROOT), "archive", baseline, "src"], capture_output=True, check=True)
+        subprocess.run(["tar", "-x", "-C", str(old)], input=archive.stdout, check=True)
+        trees[baseline] = str(old / "src")
+    flights = {}
+    for minutes in (6, 60):
+        f = tmp / f"sim_{minutes}min"
+        _run_cli(["simulate", str(f), "--duration", str(minutes * 60), "--no-lidar", "--seed", "1"], trees["this"])
+        flights[minutes] = f
+    for name, tree in trees.items():
+        _run_cli(["trajectory", str(flights[6]), "--out", str(tmp / "warm.parquet")], tree)  # numba caches
+        r = {m: _run_cli(["trajectory", str(f), "--out", str(tmp / f"{name}_{m}.parquet")], tree)
+             for m, f in flights.items()}
+        slope = (r[60]["rss_mb"] - r[6]["rss_mb"]) / 0.9
+        print(f"[end to end] {name}: 1 h of 250 Hz IMU + 20 Hz GNSS: wall {r[60]['wall']:.1f} s, CPU "
+              f"{r[60]['cpu']:.1f} s = {3600 / r[60]['cpu']:.0f}x real time; peak RSS {r[6]['rss_mb']:.0f} MB (6 min) "
+              f"-> {r[60]['rss_mb']:.0f} MB (1 h): {slope:.0f} MB per hour of flight")
 
 
 def _import_drive(tmp: Path) -> Path:
+    """The drive imported as it comes: no time offset (the filter finds it)."""
     from typer.testing import CliRunner
 
     from aeromap.cli.main import app
@@ -80,7 +140,7 @@ def _import_drive(tmp: Path) -> Path:
     r = CliRunner().invoke(app, ["import", "imu-csv", str(DATA / "drive_0708_imu_1934.csv"), "--tag",
                                  str(DATA / "drive_0708_imu_1934.csv.tag"), "--gnss",
                                  str(DATA / "drive_0708_gnss_1934_sf.pos"), "--rig", str(shipped("drive_0708")),
-                                 "--out", str(out), "--time-offset", "-0.125"])
+                                 "--out", str(out)])
     assert r.exit_code == 0, r.output
     return out
 
@@ -118,28 +178,36 @@ def drive(tmp: Path, kf_gins: str | None, gnss_imu: str | None) -> None:
 
     flight = _import_drive(tmp)
     spec = tr.Outages.parse(OUTAGES)
-    tr.compute(flight, filter="ins", outages=spec, heading="gnss", zupt=True, nhc=True)  # compile
+    tr.compute(flight, outages=spec, smooth=False)  # compile
     rows, results = [], {}
     for smooth in (False, True):
         t0 = time.perf_counter()
-        product = tr.compute(flight, filter="ins", smooth=smooth, outages=spec, heading="gnss", zupt=True, nhc=True)
-        wall = time.perf_counter() - t0
+        product = tr.compute(flight, smooth=smooth, outages=spec)
         path = tr.write(product, tmp / f"aeromap_{smooth}.parquet")
+        wall = time.perf_counter() - t0
         s = _score(path, flight)
         results["aeromap_smooth" if smooth else "aeromap_forward"] = (s, wall)
-        rows.append(_line(f"aeromap ins {'+ RTS smoother' if smooth else 'forward'}", s, wall,
-                          "(load + filter + outputs)"))
+        m = product.meta
+        rows.append(_line(f"aeromap ins {'+ RTS smoother' if smooth else 'forward'} (defaults)", s, wall,
+                          f"NEES {s['outage_nees_mean']:.2f} (band {s['outage_nees_band95'][0]:.2f}-"
+                          f"{s['outage_nees_band95'][1]:.2f})"))
+    print(f"  found: time offset {m['time_offset_s'] * 1e3:.1f} ± {m['time_offset_sd_s'] * 1e3:.1f} ms at the start, "
+          f"drift {m['time_offset_drift_ppm']:.0f} ± {m['time_offset_drift_sd_ppm']:.0f} ppm ({m['time_offset']}); "
+          f"GNSS velocity lag {m['gnss_velocity_lag']['lag'] * 1e3:.1f} ms; heading {m['heading_init']['yaw_deg']:.2f} "
+          f"± {m['heading_init']['sd_deg']:.2f} deg ({m['heading_init']['method']}); noise {m['noise_used']['source']}; "
+          f"health {m['health']['status']}, {m['health']['rejected_fraction'] * 100:.2f} % of epochs rejected, "
+          f"velocity NIS {m['vel_nis_mean']:.2f}")
     if kf_gins:
-        s, wall = run_kf_gins(Path(kf_gins), flight, tmp, spec)
+        s, wall = run_kf_gins(Path(kf_gins), flight, tmp, spec, m["heading_init"]["yaw_deg"])
         results["kf_gins"] = (s, wall)
-        rows.append(_line("KF-GINS forward", s, wall, "(its process, reading and writing text files)"))
+        rows.append(_line("KF-GINS forward (-0.125 s given)", s, wall, "(its process, reading and writing text)"))
     if gnss_imu:
         for vel_match in (False, True):
             s, wall = run_gnss_imu(Path(gnss_imu), flight, tmp, vel_match)
             results[f"gnss_imu_{vel_match}"] = (s, wall)
             rows.append(_line(f"GNSS_IMU {'velocity matching' if vel_match else 'forward'}", s, wall))
-    print(f"[drive] real car drive, GNSS withheld {OUTAGES} ({results['aeromap_forward'][0]['held_out_epochs']} "
-          f"held-out fixes):")
+    print(f"[drive] real car drive imported without a time offset, GNSS withheld {OUTAGES} "
+          f"({results['aeromap_forward'][0]['held_out_epochs']} held-out fixes):")
     print("\n".join(rows))
     fwd, sm = results["aeromap_forward"][0]["outage_h_rmse_m"], results["aeromap_smooth"][0]["outage_h_rmse_m"]
     peers_fwd = [results[k][0]["outage_h_rmse_m"] for k in ("kf_gins", "gnss_imu_False") if k in results]
@@ -148,42 +216,96 @@ def drive(tmp: Path, kf_gins: str | None, gnss_imu: str | None) -> None:
     if "gnss_imu_True" in results:
         print(f"  ratio aeromap smoother / GNSS_IMU velocity matching: "
               f"{sm / results['gnss_imu_True'][0]['outage_h_rmse_m']:.2f}")
-    if "kf_gins" in results:
-        print(f"  wall ratio aeromap forward / KF-GINS: {results['aeromap_forward'][1] / results['kf_gins'][1]:.2f}")
 
 
-def run_kf_gins(binary: Path, flight: Path, tmp: Path, spec) -> tuple[dict, float]:
+PLATFORM_CASES = (("crab (survey flown sideways)", ["--mission", "crab", "--no-imu-attitude"]),
+                  ("walk (hand-held, 40 deg off the path)", ["--mission", "walk", "--no-imu-attitude"]),
+                  ("vehicle (reversing car)", ["--mission", "vehicle", "--no-imu-attitude"]),
+                  ("survey, GNSS 0.15 s late", ["--duration", "120", "--gnss-latency", "0.15"]),
+                  ("survey, IMU 20x its rig's noise", ["--duration", "120", "--imu-noise-factor", "20"]))
+
+
+def platforms(tmp: Path) -> None:
+    from typer.testing import CliRunner
+
     from aeromap import frames
-    from aeromap.nav import align
+    from aeromap.cli.main import app
+    from aeromap.pipeline import evaluate
+    from aeromap.pipeline import trajectory as tr
+    from aeromap.pipeline.tables import read_table
+
+    print("[platforms] simulated, defaults only: heading at the start (error / sd), heading error 10 s after the "
+          "motion starts (forward), time offset found, position and yaw RMS against the truth, NEES; outages of "
+          "10 s every 30 s:")
+    spec = tr.Outages.parse("20:30:10:10")
+    for k, (name, args) in enumerate(PLATFORM_CASES):
+        flight = tmp / f"platform_{k}"
+        r = CliRunner().invoke(app, ["simulate", str(flight), "--no-lidar", "--seed", "1", *args])
+        assert r.exit_code == 0, r.output
+        truth = read_table(flight / "truth/trajectory.parquet")
+        speed = np.hypot(truth["vn"], truth["ve"])
+        t10 = truth["t_gps"][np.argmax(speed > 0.1)] + 10.0
+        scores = {}
+        for smooth, outages in ((False, None), (True, None), (False, spec), (True, spec)):
+            p = tr.compute(flight, smooth=smooth, outages=outages, time_scale="imu")
+            path = tr.write(p, flight / f"products/b_{smooth}_{outages is not None}.parquet")
+            s = evaluate.evaluate(path, flight / "truth/trajectory.parquet", flight=flight, outages=outages)
+            if outages is None and not smooth:
+                cols = read_table(path)
+                i, j = np.searchsorted(cols["t_gps"], t10), np.searchsorted(truth["t_gps"], t10)
+                s["yaw10"] = float(np.degrees(frames.wrap_angle(cols["yaw"][i] - truth["yaw"][j])))
+                m = p.meta
+                yaw0 = truth["yaw"][np.searchsorted(truth["t_gps"], cols["t_gps"][0])]
+                h = m["heading_init"]
+                s["yaw0"] = float(np.degrees(frames.wrap_angle(np.radians(h["yaw_deg"]) - yaw0)))
+                s["meta"] = m
+            scores[(smooth, outages is not None)] = s
+        f, sm, fo, so = scores[(False, False)], scores[(True, False)], scores[(False, True)], scores[(True, True)]
+        m = f["meta"]
+        print(f"  {name:<36} heading {m['heading_init']['method']} {f['yaw0']:+.2f} deg (sd "
+              f"{m['heading_init']['sd_deg'] or 0:.2f}), at +10 s {f['yaw10']:+.2f} deg; time offset "
+              f"{m['time_offset_s'] * 1e3:.1f} ± {m['time_offset_sd_s'] * 1e3:.1f} ms; h RMS fwd {f['pos_rmse_h_m']:.3f} "
+              f"RTS {sm['pos_rmse_h_m']:.3f} m, yaw RMS fwd {f['yaw_rmse_deg']:.2f} RTS {sm['yaw_rmse_deg']:.2f} deg, "
+              f"NEES fwd {f['nees_mean']:.2f} RTS {sm['nees_mean']:.2f} (band {sm['nees_band95'][0]:.2f}-"
+              f"{sm['nees_band95'][1]:.2f}); outages h RMS fwd {fo['outage_h_rmse_m']:.3f} RTS "
+              f"{so['outage_h_rmse_m']:.3f} m, NEES fwd {fo['outage_nees_mean']:.2f} RTS {so['outage_nees_mean']:.2f} "
+              f"(band {fo['outage_nees_band95'][0]:.2f}-{fo['outage_nees_band95'][1]:.2f})")
+
+
+def run_kf_gins(binary: Path, flight: Path, tmp: Path, spec, yaw_deg: float) -> tuple[dict, float]:
+    from dataclasses import replace
+
+    from aeromap import frames, timebase
+    from aeromap.nav.config import build_config
     from aeromap.pipeline import trajectory as tr
     from aeromap.pipeline.navdata import load_gnss, load_imu
     from aeromap.rig import load_flight_toml
 
     rig, _ = load_flight_toml(flight / "flight.toml")
     imu, gnss = load_imu(flight, rig), load_gnss(flight, rig)
-    opt = tr.ins_options(rig)
+    imu = replace(imu, t=imu.t - 0.125)  # its authors' logging delay: KF-GINS estimates no time offset
+    cfg = build_config(rig, time_offset="off")
     withheld = tr.in_windows(gnss.t, spec.windows(gnss.t[0], gnss.t[-1]))
-    meas = tr.gnss_measurements(gnss, opt, withheld, rig.gnss.noise_sd_m)
-    speed = np.hypot(gnss.vel_ned[:, 0], gnss.vel_ned[:, 1])
-    known = meas["use"]
-    still = align.detect_stationary(imu.t, imu.gyro_body, imu.accel_body, gnss_t=gnss.t[known],
-                                    gnss_speed=speed[known])
-    init = tr.initialize(imu, meas, gnss.vel_ned, opt, "gnss", still)
+    meas, _, _ = tr.gnss_measurements(gnss, cfg, withheld)
+    rate = 1.0 / np.median(np.diff(imu.t[:2000]))
+    init = tr.with_heading(tr.level_start(imu, meas, tr.rest_mask(imu, meas), cfg, rate), np.radians(yaw_deg),
+                           cfg.yaw_sd0, cfg.lever_gnss_body)
     work = tmp / "kfgins"
     work.mkdir()
-    week = np.floor(imu.t[0] / 604800)
-    tow = imu.t - week * 604800
+    week, tow = timebase.gps_to_week_tow(imu.t[0])
+    week = float(week)
+    tow = imu.t - week * timebase.SECONDS_PER_WEEK
     dt = np.diff(imu.t, prepend=imu.t[0] - 0.01)
     np.savetxt(work / "imu.txt", np.column_stack([tow, imu.gyro_body * dt[:, None], imu.accel_body * dt[:, None]]),
                fmt="%.9f")
-    use = meas["use"]
-    np.savetxt(work / "gnss.txt", np.column_stack([gnss.t[use] - week * 604800, np.degrees(gnss.llh[use, 0]),
+    use = meas.use
+    np.savetxt(work / "gnss.txt", np.column_stack([gnss.t[use] - week * timebase.SECONDS_PER_WEEK, np.degrees(gnss.llh[use, 0]),
                                                    np.degrees(gnss.llh[use, 1]), gnss.llh[use, 2],
-                                                   np.sqrt(meas["var_ned"][use])]), fmt="%.9f")
+                                                   np.sqrt(meas.var[use])]), fmt="%.9f")
     roll, pitch, yaw = np.degrees(frames.dcm_to_euler(init.C_body_to_ned))
     lever = gnss.lever_body - imu.lever_body
-    imu_llh = tr._antenna_to_imu(init.llh, init.C_body_to_ned, lever)
-    t_start = imu.t[init.i0] - week * 604800
+    imu_llh = init.llh
+    t_start = imu.t[init.i0] - week * timebase.SECONDS_PER_WEEK
     cfg = f"""imupath: "{work / 'imu.txt'}"
 gnsspath: "{work / 'gnss.txt'}"
 outputpath: "{work}"
@@ -221,7 +343,7 @@ antlever: [{lever[0]:.3f}, {lever[1]:.3f}, {lever[2]:.3f}]
     if m:
         print(f"  (KF-GINS reports {float(m.group(1)):.2f} s of processing; {wall:.2f} s wall including its I/O)")
     nav = np.loadtxt(work / "KF_GINS_Navresult.nav")
-    t = week * 604800 + nav[:, 1]  # its week column is 0: it only knows the seconds of week we gave it
+    t = week * timebase.SECONDS_PER_WEEK + nav[:, 1]  # its week column is 0: it only knows the seconds of week we gave it
     rpy = np.radians(nav[:, 8:11])
     path = _write_peer_trajectory(tmp / "kf_gins.parquet", flight, t, np.radians(nav[:, 2]), np.radians(nav[:, 3]),
                                   nav[:, 4], rpy, imu.lever_body)
@@ -267,6 +389,7 @@ def filterpy_comparison(tmp: Path, duration: float = 120.0) -> None:
 
     from aeromap.cli.main import app
     from aeromap.nav import linear_kf
+    from aeromap.nav.config import build_config
     from aeromap.pipeline import trajectory as tr
     from aeromap.pipeline.navdata import load_gnss, load_imu
     from aeromap.rig import load_flight_toml
@@ -278,13 +401,13 @@ def filterpy_comparison(tmp: Path, duration: float = 120.0) -> None:
     imu, gnss = load_imu(flight, rig), load_gnss(flight, rig)
     opt = linear_kf.options_from_rig(rig, "kf18")
     opt.gate_chi2 = 1e30
-    meas = tr.gnss_measurements(gnss, tr.ins_options(rig), np.zeros(len(gnss.t), bool))
+    meas, flags, _ = tr.gnss_measurements(gnss, build_config(rig), np.zeros(len(gnss.t), bool))
     origin = (np.radians(meta["origin_lat_deg"]), np.radians(meta["origin_lon_deg"]), meta["origin_h_m"])
     t_ours = float("inf")
     for _ in range(5):  # the first run also compiles nothing (cache) but warms memory; best of five
         t0 = time.perf_counter()
-        ours = linear_kf.run_batch("kf18", imu.t, imu.gyro_body, imu.accel_body, imu.rpy, meas, gnss.lever_body,
-                                   origin, opt)
+        ours = linear_kf.run_batch("kf18", imu.t, imu.gyro_body, imu.accel_body, imu.rpy, meas, flags,
+                                   gnss.lever_body, origin, opt)
         t_ours = min(t_ours, time.perf_counter() - t0)
     t_fp = float("inf")
     for _ in range(3):
@@ -334,7 +457,7 @@ def _filterpy_kf18(imu, gnss, meas, opt, origin, ours):
     kf.P = np.eye(18)
     i = int(np.searchsorted(imu.t, grid[0]))
     j = int(np.searchsorted(gnss.t, grid[0]))
-    kf.P[L["pos"], L["pos"]] = np.diag(meas["var_ned"][j])
+    kf.P[L["pos"], L["pos"]] = np.diag(meas.var[j])
     kf.P[L["euler"], L["euler"]] = np.eye(3) * max(opt.euler_var, np.radians(2) ** 2)
     for k in range(len(grid)):
         if k > 0:
@@ -350,20 +473,25 @@ def _filterpy_kf18(imu, gnss, meas, opt, origin, ours):
             kf.update(z.reshape(9, 1), R=Rm, H=H_imu)
         while j < len(gnss.t) and gnss.t[j] <= grid[k]:
             body = ant[j] - C_imu[max(i - 1, 0)] @ gnss.lever_body
-            kf.update(body.reshape(3, 1), R=np.diag(meas["var_ned"][j]), H=H_g)
+            kf.update(body.reshape(3, 1), R=np.diag(meas.var[j]), H=H_g)
             j += 1
     return kf, L
 
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--baseline", help="git revision to run end to end next to this code (e.g. main, 966bf2b)")
     ap.add_argument("--kf-gins", help="path of the built KF-GINS binary")
     ap.add_argument("--gnss-imu", help="GNSS_IMU checkout with data/drive_0708/imu_1934_sf.csv")
     ap.add_argument("--hours", type=float, default=1.0)
+    ap.add_argument("--skip-end-to-end", action="store_true", help="skip the 1-h simulated flights (slow)")
     args = ap.parse_args()
     speed_one_hour(args.hours)
     with tempfile.TemporaryDirectory() as tmp:
+        if not args.skip_end_to_end:
+            end_to_end(Path(tmp), args.baseline)
         drive(Path(tmp), args.kf_gins, args.gnss_imu)
+        platforms(Path(tmp))
         filterpy_comparison(Path(tmp))
 
 
