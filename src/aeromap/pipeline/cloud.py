@@ -27,6 +27,7 @@ from aeromap.nav.raw_trajectory import raw_trajectory
 from aeromap.pipeline import trajectory as trajectories
 from aeromap.pipeline.files import atomic_path, map_file
 from aeromap.pipeline.navdata import load_gnss
+from aeromap.pipeline.las_writer import CloudWriter, bounds, return_columns
 from aeromap.pipeline.lidar import DEFAULT_CHUNK_PACKETS, LidarCapture, capture_validity, decode_capture
 from aeromap.pipeline.tables import read_table
 from aeromap.rig import load_flight_toml
@@ -149,21 +150,6 @@ class NedToCrs:
         return out
 
 
-@nb.njit(cache=True)
-def bounds(pts):
-    """(min, max) per column of an (n, 3) array in one pass."""
-    lo = pts[0].copy()
-    hi = pts[0].copy()
-    for i in range(1, len(pts)):
-        for c in range(3):
-            v = pts[i, c]
-            if v < lo[c]:
-                lo[c] = v
-            elif v > hi[c]:
-                hi[c] = v
-    return lo, hi
-
-
 @nb.njit(cache=True, parallel=True)
 def evaluate_cubic(pts, centre, half, coef, out):
     """out = basis((pts − centre) / half) @ coef, with :meth:`NedToCrs._basis`'s 17 terms, in one pass."""
@@ -180,58 +166,7 @@ def evaluate_cubic(pts, centre, half, coef, out):
             out[i, c] = acc
 
 
-class CloudWriter:
-    """LAS/LAZ 1.4 written chunk by chunk (atomically, by the caller's temp path); records the
-    bounds; the writing of one chunk overlaps the computing of the next (a second thread)."""
-
-    def __init__(self, tmp: Path, compress: bool, wkt: str | None, time_standard: bool = True):
-        from concurrent.futures import ThreadPoolExecutor
-
-        self.tmp, self.compress, self.wkt, self.time_standard = tmp, compress, wkt, time_standard
-        self.header = self._writer = None
-        self._pool = ThreadPoolExecutor(max_workers=1)
-        self._pending = None
-        self.points = 0
-        self.lo, self.hi = np.full(3, np.inf), np.full(3, -np.inf)
-
-    def write(self, xyz, **columns) -> None:
-        import laspy
-
-        if not len(xyz):
-            return
-        if self._writer is None:
-            self.header = las.make_header(np.floor(xyz[0] / 1000) * 1000, wkt=self.wkt,
-                                          gps_time_standard=self.time_standard)
-            self._writer = laspy.open(self.tmp, mode="w", header=self.header, do_compress=self.compress,
-                                      laz_backend=laspy.LazBackend.LazrsParallel if self.compress else None)
-        if self._pending is not None:
-            self._pending.result()
-        self._pending = self._pool.submit(self._build_and_write, xyz, columns)
-        lo, hi = bounds(np.ascontiguousarray(xyz))
-        self.lo, self.hi = np.minimum(self.lo, lo), np.maximum(self.hi, hi)
-        self.points += len(xyz)
-
-    def _build_and_write(self, xyz, columns) -> None:
-        self._writer.write_points(las.points(self.header, xyz[:, 0], xyz[:, 1], xyz[:, 2], **columns))
-
-    def close(self) -> None:
-        try:
-            if self._pending is not None:
-                self._pending.result()
-        finally:
-            self._pool.shutdown()
-            if self._writer is not None:
-                self._writer.close()
-
-
 _WRITTEN = ("t_gps", "x", "y", "z", "intensity", "return_type", "elevation", "ring", "laser_id")
-
-
-def _return_columns(sel: dict) -> dict:
-    rt = sel["return_type"]
-    return {"intensity": sel["intensity"], "return_number": np.where(rt == vlp16.RETURN_LAST, 2, 1),
-            "number_of_returns": np.where(rt == vlp16.RETURN_STRONGEST, 1, 2),
-            "scan_angle_deg": np.degrees(sel["elevation"]), "extra": {"ring": sel["ring"], "laser_id": sel["laser_id"]}}
 
 
 def _keep_returns(cols: dict, returns: str) -> np.ndarray:
@@ -320,7 +255,7 @@ def build_cloud(source, out, *, trajectory: str = "ins", crs: str | None = None,
                 timing["project"] += now - clock
                 line = line_after[np.searchsorted(change_t, sel["t_gps"], side="left")]
                 writer.write(xyz, gps_time=sel["t_gps"] - las.ADJUSTED_GPS_OFFSET, point_source_id=line,
-                             **_return_columns(sel))
+                             **return_columns(sel))
                 clock = time.perf_counter()
                 timing["write"] += clock - now
         finally:
@@ -389,7 +324,7 @@ def build_sensor_cloud(pcap_path: Path, out: Path, *, min_range: float, max_rang
                 sel = {k: v[wanted] for k, v in cols.items()}
                 xyz = np.stack([sel["x"], sel["y"], sel["z"]], 1) @ C.T + offset
                 t = sel["t_gps"] - las.ADJUSTED_GPS_OFFSET if dated else sel["t_toh"]
-                writer.write(xyz, gps_time=t, point_source_id=np.ones(len(xyz), np.uint16), **_return_columns(sel))
+                writer.write(xyz, gps_time=t, point_source_id=np.ones(len(xyz), np.uint16), **return_columns(sel))
         finally:
             if writer is not None:
                 writer.close()

@@ -199,30 +199,21 @@ def write_decoded(capture: LidarCapture, out_path, **options) -> DecodeSummary:
 
 
 def _write_las(capture: LidarCapture, out_path, compress: bool, **options) -> DecodeSummary:
-    import laspy
-
     from aeromap.formats import las
     from aeromap.pipeline.files import atomic_path
+    from aeromap.pipeline.las_writer import CloudWriter, return_columns
 
     summary = DecodeSummary()
     with atomic_path(out_path) as tmp:
-        header = None
         writer = None
         try:
             for cols, summary in decode_capture(capture, **options):
-                if header is None:
-                    header = las.make_header([0.0, 0.0, 0.0], gps_time_standard=summary.time_column == "t_gps")
-                    writer = laspy.open(tmp, mode="w", header=header, do_compress=compress,
-                                        laz_backend=laspy.LazBackend.LazrsParallel if compress else None)
+                if writer is None:
+                    writer = CloudWriter(tmp, compress, None, time_standard=summary.time_column == "t_gps")
                 t = cols.get("t_gps")
                 gps_time = t - las.ADJUSTED_GPS_OFFSET if t is not None else cols["t_toh"]
-                rt = cols["return_type"]
-                rec = las.points(header, cols["x"], cols["y"], cols["z"], gps_time=gps_time,
-                                 intensity=cols["intensity"], return_number=np.where(rt == vlp16.RETURN_LAST, 2, 1),
-                                 number_of_returns=np.where(rt == vlp16.RETURN_STRONGEST, 1, 2),
-                                 scan_angle_deg=np.degrees(cols["elevation"]),
-                                 extra={"ring": cols["ring"], "laser_id": cols["laser_id"]})
-                writer.write_points(rec)
+                writer.write(np.stack([cols["x"], cols["y"], cols["z"]], 1), gps_time=gps_time,
+                             **return_columns(cols))
         finally:
             if writer is not None:
                 writer.close()
