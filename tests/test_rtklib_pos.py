@@ -47,8 +47,8 @@ cols_strategy = st.integers(1, 40).flatmap(lambda n: st.tuples(st.just(n), st.in
 
 @settings(max_examples=40, deadline=None)
 @given(cols_strategy, st.sampled_from(["calendar", "week"]), st.sampled_from(["GPST", "UTC", "JST"]),
-       st.sampled_from(["llh", "xyz", "enu"]), st.booleans())
-def test_round_trip(ns, time_format, scale, layout, velocity):
+       st.sampled_from(["llh", "xyz", "enu"]), st.booleans(), st.sampled_from([" ", ",", ";", "|"]))
+def test_round_trip(ns, time_format, scale, layout, velocity, separator):
     n, seed = ns
     rng = np.random.default_rng(seed)
     t = np.round(1.3e9 + np.cumsum(rng.uniform(0.05, 2, n)), 3)
@@ -66,11 +66,13 @@ def test_round_trip(ns, time_format, scale, layout, velocity):
         cols[k] = np.round(rng.uniform(-2, 2, n), 4)
     cols["age"], cols["ratio"] = np.round(rng.uniform(0, 9, n), 2), np.round(rng.uniform(0, 99, n), 1)
     if velocity:
-        for k in rp.VELOCITY:
+        for k in rp.VELOCITY_ECEF if layout == "xyz" else rp.VELOCITY:
             cols[k] = np.round(rng.normal(0, 3, n), 5)
-    text = rp.serialize(cols, layout=layout, time_format=time_format, time_scale=scale, velocity=velocity)
+    text = rp.serialize(cols, layout=layout, time_format=time_format, time_scale=scale, velocity=velocity,
+                        separator=separator)
     back = rp.parse(text)
     assert back.layout == layout and back.time_scale == scale and back.time_format == time_format
+    assert back.separator == (None if separator == " " else separator)
     assert np.allclose(back.columns["t_gps"], t, atol=1e-6)
     for k, v in cols.items():
         if k != "t_gps":
@@ -93,3 +95,13 @@ def test_unusable_file_raises():
         rp.parse("% only a header\n")
     with pytest.raises(RtklibPosError):
         rp.parse("% x\nthis is not a solution\n")
+
+
+def test_times_are_rounded_not_truncated():
+    """The simulator's epochs every 50 ms come back exactly (float -> ms truncation wrote 90 of 601 early)."""
+    t = 1.3e9 + np.arange(601) * 0.05
+    zero = np.zeros(601)
+    for fmt in ("calendar", "week"):
+        text = rp.serialize({"t_gps": t, "lat_deg": zero, "lon_deg": zero, "h": zero, "q": zero + 1, "ns": zero + 9},
+                            time_format=fmt)
+        assert np.abs(rp.parse(text).columns["t_gps"] - t).max() < 1e-6, fmt

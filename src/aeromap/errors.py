@@ -18,6 +18,10 @@ class ConfigError(AeromapError):
     """A configuration value (rig file, CLI option) is missing or out of range."""
 
 
+class GeoidError(ConfigError):
+    """A height conversion needs a geoid model or grid that is not available."""
+
+
 class FormatError(AeromapError):
     """A file or byte buffer cannot be used as the format it was given as.
 

@@ -87,6 +87,9 @@ class GnssConfig:
     outlier_sigma: float = 10.0  # size of a gross error in reported sigmas
     outages: tuple = ()  # ((start_s, end_s), ...) from the flight start
     latency_s: float = 0.0
+    # the geoid of an RTKLIB solution written with geodetic heights (out-height=geodetic): "rtklib"
+    # (RTKLIB's embedded model, its default out-geoid=internal), "EGM96", "EGM2008" or "EPSG:XXXX"
+    pos_geoid: str = "rtklib"
     port: str = "/dev/ttyUSB0"
     baud: int = 115200
 

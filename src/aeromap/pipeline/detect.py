@@ -6,8 +6,8 @@ from pathlib import Path
 
 import numpy as np
 
-from aeromap.errors import UnknownFormatError
-from aeromap.formats import mip, nmea, novatel, pcap
+from aeromap.errors import RtklibPosError, UnknownFormatError
+from aeromap.formats import mip, nmea, novatel, pcap, rtklib_pos
 
 FORMATS = ("pcap", "mip", "novatel", "rtklib_pos", "nmea")
 _PROBE = 65536
@@ -46,5 +46,10 @@ def detect(path, head: np.ndarray | None = None) -> str:
 
 
 def _looks_like_pos(lines) -> bool:
-    data = [ln for ln in lines if not ln.startswith(b"%")][:20]
-    return bool(data) and all(len(ln.split()) >= 15 for ln in data)
+    """Most of the first solution lines parse as RTKLIB solution lines (any output mode)."""
+    probe = [ln for ln in lines if ln.startswith(b"%")][-30:] + [ln for ln in lines if not ln.startswith(b"%")][:20]
+    try:
+        pos = rtklib_pos.parse(b"\n".join(probe))
+    except RtklibPosError:
+        return False
+    return 2 * len(pos.columns["t_gps"]) > sum(1 for ln in probe if not ln.startswith(b"%"))

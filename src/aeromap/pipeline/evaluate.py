@@ -25,7 +25,7 @@ from scipy import stats as sps
 from aeromap import frames
 from aeromap.errors import ConfigError
 from aeromap.formats import rtklib_pos
-from aeromap.pipeline.navdata import load_gnss, load_imu
+from aeromap.pipeline.navdata import load_gnss, load_imu, pos_table
 from aeromap.pipeline.tables import read_table
 from aeromap.pipeline.trajectory import Outages, in_windows, interpolate, sidecars
 from aeromap.rig import load_flight_toml
@@ -163,21 +163,20 @@ def raw_scores(flight: Path, truth: dict, origin, t0: float, t1: float) -> dict:
 
 def against_fixes(traj: dict, meta: dict, pos_path: Path, outages: Outages, flight: Path | None) -> dict:
     """Score on the held-out RTK-fixed epochs inside the outage windows."""
-    sol = rtklib_pos.parse(Path(pos_path).read_bytes()).columns
-    t_fix = sol["t_gps"]
+    rig = load_flight_toml(Path(flight) / "flight.toml")[0] if flight is not None else None
+    lever = np.asarray(rig.gnss.antenna.lever_arm_m, np.float64) if rig is not None else np.zeros(3)
+    sol = pos_table(Path(pos_path), lever, geoid_model=rig.gnss.pos_geoid if rig is not None else "rtklib")
+    t_fix = sol.t
     windows = outages.windows(t_fix[0], t_fix[-1])
-    held = in_windows(t_fix, windows) & (sol["q"] == rtklib_pos.Q_FIX)
+    held = in_windows(t_fix, windows) & (sol.quality == rtklib_pos.Q_FIX)
     held &= (t_fix >= traj["t_gps"][0]) & (t_fix <= traj["t_gps"][-1])
     if not held.any():
         raise ConfigError(f"{pos_path}: no RTK-fixed epoch inside the outage windows and the trajectory's span")
-    lever = np.zeros(3)
-    if flight is not None:
-        lever = np.asarray(load_flight_toml(Path(flight) / "flight.toml")[0].gnss.antenna.lever_arm_m, np.float64)
     t = t_fix[held]
     est = interpolate(traj, t, ["lat", "lon", "h", "roll", "pitch", "yaw"], wrap=False)
     C = frames.euler_to_dcm(est["roll"], est["pitch"], est["yaw"])
-    fix_lat, fix_lon = np.radians(sol["lat_deg"][held]), np.radians(sol["lon_deg"][held])
-    fix_ecef = frames.geodetic_to_ecef(fix_lat, fix_lon, sol["h"][held])
+    fix_lat, fix_lon, fix_h = sol.llh[held].T
+    fix_ecef = frames.geodetic_to_ecef(fix_lat, fix_lon, fix_h)
     body_ecef = frames.geodetic_to_ecef(est["lat"], est["lon"], est["h"])
     R = frames.C_ecef_to_ned(fix_lat, fix_lon)
     body_ned = np.einsum("nij,nj->ni", R, body_ecef - fix_ecef)

@@ -193,8 +193,10 @@ def _rtklib(path) -> dict:
     q, counts = np.unique(c["q"], return_counts=True)
     return {"records": int(len(c["t_gps"])), "errors": pos.skipped.total,
             "t_start_gps": stats["t_start_gps"], "t_end_gps": stats["t_end_gps"],
-            "layout": pos.layout, "time_scale": pos.time_scale, "time_format": pos.time_format,
-            "velocity": "vn" in c, "rate_hz": stats["rate_hz"], "gaps": stats["gaps"], "max_gap_s": stats["max_gap_s"],
+            "layout": pos.layout, "layout_from": pos.layout_from, "time_scale": pos.time_scale,
+            "time_format": pos.time_format, "angles": ("d m s" if pos.dms else "degrees") if pos.layout == "llh" else None, "separator": pos.separator,
+            "height": pos.height, "datum": pos.datum, "ref_pos": list(pos.ref_pos) if pos.ref_pos else None,
+            "ref_pos_kind": pos.ref_pos_kind, "velocity": pos.velocity, "rate_hz": stats["rate_hz"], "gaps": stats["gaps"], "max_gap_s": stats["max_gap_s"],
             "quality": {rtklib_pos.Q_NAMES.get(int(k), str(k)): int(n) for k, n in zip(q, counts)},
             "quality_switches": int((np.diff(c["q"]) != 0).sum()), "skipped": pos.skipped.as_dict()}
 

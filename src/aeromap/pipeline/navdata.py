@@ -6,6 +6,15 @@ their reported sd when present). GNSS: the post-processed solution ``raw/gnss.po
 (RTKLIB) when present, else NovAtel BESTPOS (+ BESTVEL) from ``raw/gnss.novatel``, else
 NMEA GGA from ``raw/gnss.nmea``. Solution qualities are mapped onto RTKLIB's Q codes
 (1 fix, 2 float, 4 DGNSS, 5 single, 0 none).
+
+RTKLIB solutions in every output mode become geodetic WGS84 with ellipsoidal heights and
+NED sd/velocity: x/y/z-ecef positions (and ECEF velocity and covariance) are converted at
+each epoch; e/n/u baselines are added to the header's base position (``% ref pos``; a clear
+error without it); geodetic heights (above RTKLIB's geoid) are made ellipsoidal with the
+geoid named by the rig's ``gnss.pos_geoid`` (default ``rtklib``: RTKLIB's own embedded model),
+through PROJ's grids (:mod:`aeromap.geoid`; a clear error when the grid is missing). A
+velocity whose reported sd is zero on every axis was not estimated (RTKLIB's single mode
+writes zeros): it is NaN here, never a zero-velocity measurement.
 """
 
 from __future__ import annotations
@@ -15,7 +24,8 @@ from pathlib import Path
 
 import numpy as np
 
-from aeromap.errors import ConfigError
+from aeromap import frames, geoid
+from aeromap.errors import ConfigError, GeoidError
 from aeromap.formats import mip, nmea, novatel, rtklib_pos
 from aeromap.pipeline.files import map_file
 from aeromap.rig import Rig
@@ -42,6 +52,7 @@ class GnssTable:
     vel_sd_ned: np.ndarray  # (n, 3) m/s
     lever_body: np.ndarray  # antenna position in the body frame (m)
     source: str
+    height: str = "ellipsoidal"  # "geodetic" only from pos_table(..., geoid_model=None)
 
 
 def load_imu(flight: Path, rig: Rig) -> ImuTable:
@@ -91,6 +102,82 @@ def _novatel_quality(pos_type: np.ndarray) -> np.ndarray:
 GGA_TO_Q = {0: 0, 1: rtklib_pos.Q_SINGLE, 2: rtklib_pos.Q_DGPS, 4: rtklib_pos.Q_FIX, 5: rtklib_pos.Q_FLOAT}
 
 
+def pos_table(path: Path, lever_body, *, geoid_model: str | None = geoid.RTKLIB_INTERNAL) -> GnssTable:
+    """An RTKLIB solution file (any layout, see the module docstring) -> :class:`GnssTable`.
+
+    ``geoid_model`` None leaves geodetic heights as written (``GnssTable.height`` says which),
+    for callers that use no absolute height."""
+    pos = rtklib_pos.parse(Path(path).read_bytes())
+    c = pos.columns
+    n = len(c["t_gps"])
+    if pos.datum.upper() != "WGS84":
+        raise ConfigError(f"{path}: solution datum {pos.datum!r}; aeromap reads WGS84 solutions only "
+                          "(RTKLIB: out-datum=wgs84)")
+    if pos.layout == "llh":
+        lat, lon, h = np.radians(c["lat_deg"]), np.radians(c["lon_deg"]), c["h"]
+        if pos.height == "geodetic" and geoid_model is not None:
+            try:
+                h = geoid.geoid_to_ellipsoidal(lat, lon, h, geoid_model)
+            except GeoidError as e:
+                raise GeoidError(f"{path}: heights above the geoid (rig gnss.pos_geoid = {geoid_model!r}): {e}") \
+                    from None
+        cov_ned = _cov_from_sd(c["sdn"], c["sde"], c["sdu"], c["sdne"], -c["sdeu"], -c["sdun"])
+    elif pos.layout == "xyz":
+        ecef = np.stack([c["x"], c["y"], c["z"]], 1)
+        lat, lon, h = frames.ecef_to_geodetic(ecef)
+        C = frames.C_ecef_to_ned(lat, lon)
+        cov = _cov_from_sd(c["sdx"], c["sdy"], c["sdz"], c["sdxy"], c["sdyz"], c["sdzx"])
+        cov_ned = C @ cov @ np.swapaxes(C, -1, -2)
+    else:
+        base = _base_ecef(pos, path)
+        lat0, lon0, _ = frames.ecef_to_geodetic(base)
+        C0 = frames.C_ecef_to_ned(lat0, lon0)
+        baseline_ned = np.stack([c["n"], c["e"], -c["u"]], 1)
+        lat, lon, h = frames.ecef_to_geodetic(base + baseline_ned @ C0)
+        cov_base = _cov_from_sd(c["sdn"], c["sde"], c["sdu"], c["sden"], -c["sdue"], -c["sdnu"])
+        R = frames.C_ecef_to_ned(lat, lon) @ C0.T  # base NED -> rover NED
+        cov_ned = R @ cov_base @ np.swapaxes(R, -1, -2)
+    sd_ned = np.sqrt(np.abs(np.diagonal(cov_ned, axis1=-2, axis2=-1)))
+    vel = np.full((n, 3), np.nan)
+    vsd = np.full((n, 3), np.nan)
+    if "vn" in c:
+        vel = np.stack([c["vn"], c["ve"], -c["vu"]], 1)
+        vsd = np.stack([c["sdvn"], c["sdve"], c["sdvu"]], 1)
+    elif "vx" in c:
+        C = frames.C_ecef_to_ned(lat, lon)
+        vel = np.einsum("nij,nj->ni", C, np.stack([c["vx"], c["vy"], c["vz"]], 1))
+        cov_v = _cov_from_sd(c["sdvx"], c["sdvy"], c["sdvz"], c["sdvxy"], c["sdvyz"], c["sdvzx"])
+        vsd = np.sqrt(np.abs(np.diagonal(C @ cov_v @ np.swapaxes(C, -1, -2), axis1=-2, axis2=-1)))
+    not_estimated = np.all(vsd == 0, axis=1)
+    vel[not_estimated] = np.nan
+    vsd[not_estimated] = np.nan
+    height = "geodetic" if pos.height == "geodetic" and geoid_model is None else "ellipsoidal"
+    return GnssTable(c["t_gps"], np.stack([lat, lon, h], 1), sd_ned, c["q"].astype(np.int64), vel, vsd,
+                     np.asarray(lever_body, np.float64), str(path), height)
+
+
+def _cov_from_sd(s1, s2, s3, s12, s23, s31) -> np.ndarray:
+    """(n, 3, 3) covariances from RTKLIB's sd columns (off-diagonals as sign(c)·sqrt|c|)."""
+    def c(v):
+        return np.asarray(v, np.float64) * np.abs(np.asarray(v, np.float64))
+
+    d1, d2, d3 = c(s1), c(s2), c(s3)
+    c12, c23, c31 = c(s12), c(s23), c(s31)
+    return np.stack([np.stack([d1, c12, c31], -1), np.stack([c12, d2, c23], -1), np.stack([c31, c23, d3], -1)], -2)
+
+
+def _base_ecef(pos: rtklib_pos.PosFile, path) -> np.ndarray:
+    """The base position (ECEF m) of an e/n/u-baseline solution, from its header."""
+    if pos.ref_pos is None:
+        raise ConfigError(f"{path}: an e/n/u-baseline solution needs its base position, and the header has no "
+                          "'% ref pos' line (RTKLIB omits it in moving-base mode); write the solution as "
+                          "lat/lon/height or x/y/z-ecef instead (rnx2rtkp without -a)")
+    if pos.ref_pos_kind == "xyz":
+        return np.asarray(pos.ref_pos, np.float64)
+    lat_deg, lon_deg, h = pos.ref_pos
+    return frames.geodetic_to_ecef(np.radians(lat_deg), np.radians(lon_deg), h)
+
+
 def load_gnss(flight: Path, rig: Rig, source: str = "auto") -> GnssTable:
     """The flight's GNSS solution (``source``: auto | pos | novatel | nmea)."""
     raw = Path(flight) / "raw"
@@ -98,13 +185,7 @@ def load_gnss(flight: Path, rig: Rig, source: str = "auto") -> GnssTable:
     candidates = ["pos", "novatel", "nmea"] if source == "auto" else [source]
     for kind in candidates:
         if kind == "pos" and (raw / "gnss.pos").exists():
-            c = rtklib_pos.parse((raw / "gnss.pos").read_bytes()).columns
-            n = len(c["t_gps"])
-            vel = np.stack([c["vn"], c["ve"], -c["vu"]], 1) if "vn" in c else np.full((n, 3), np.nan)
-            vsd = np.stack([c["sdvn"], c["sdve"], c["sdvu"]], 1) if "sdvn" in c else np.full((n, 3), 0.1)
-            return GnssTable(c["t_gps"], np.stack([np.radians(c["lat_deg"]), np.radians(c["lon_deg"]), c["h"]], 1),
-                             np.stack([c["sdn"], c["sde"], c["sdu"]], 1), c["q"].astype(np.int64), vel, vsd, lever,
-                             str(raw / "gnss.pos"))
+            return pos_table(raw / "gnss.pos", lever, geoid_model=rig.gnss.pos_geoid)
         if kind == "novatel" and (raw / "gnss.novatel").exists():
             logs = novatel.parse(map_file(raw / "gnss.novatel")).logs
             if "bestpos" not in logs:

@@ -8,17 +8,16 @@ import numpy as np
 
 from aeromap import frames
 from aeromap.errors import AeromapError
-from aeromap.formats import mip, novatel, rtklib_pos
+from aeromap.formats import mip, novatel
 from aeromap.nav.noise import identify
 from aeromap.pipeline.files import atomic_path, map_file
+from aeromap.pipeline.navdata import pos_table
 
 
 def _gnss_ned(raw: Path):
     if (raw / "gnss.pos").exists():
-        c = rtklib_pos.parse((raw / "gnss.pos").read_bytes()).columns
-        lat, lon, h, sd = np.radians(c["lat_deg"]), np.radians(c["lon_deg"]), c["h"], np.stack(
-            [c["sdn"], c["sde"], c["sdu"]], 1)
-        t = c["t_gps"]
+        g = pos_table(raw / "gnss.pos", np.zeros(3), geoid_model=None)  # any layout; relative heights only
+        (lat, lon, h), sd, t = g.llh.T, g.sd_ned, g.t
     elif (raw / "gnss.novatel").exists():
         bp = novatel.parse(map_file(raw / "gnss.novatel")).logs["bestpos"]
         lat, lon, h = np.radians(bp["lat_deg"]), np.radians(bp["lon_deg"]), bp["h"]

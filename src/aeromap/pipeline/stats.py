@@ -17,6 +17,7 @@ from aeromap.errors import AeromapError
 from aeromap.formats import mip, novatel, rtklib_pos, vlp16
 from aeromap.pipeline.files import map_file
 from aeromap.pipeline.lidar import LidarCapture, capture_validity
+from aeromap.pipeline.navdata import pos_table
 
 GAP_FACTOR = 5.0  # a sensor is invalid across a step longer than this many nominal periods
 
@@ -86,9 +87,9 @@ def imu_stats(path: Path) -> tuple[dict, np.ndarray, tuple]:
 
 def gnss_stats(path: Path) -> tuple[dict, np.ndarray, tuple]:
     if path.suffix == ".pos":
-        c = rtklib_pos.parse(path.read_bytes()).columns
-        t, ok, sd = c["t_gps"], (c["q"] >= 1) & (c["q"] <= 6), np.hypot(c.get("sdn", 0), c.get("sde", 0))
-        quality = {rtklib_pos.Q_NAMES.get(int(q), str(q)): int(n) for q, n in zip(*np.unique(c["q"], return_counts=True))}
+        g = pos_table(path, np.zeros(3), geoid_model=None)  # any layout; heights unused here
+        t, ok, sd = g.t, (g.quality >= 1) & (g.quality <= 6), np.hypot(g.sd_ned[:, 0], g.sd_ned[:, 1])
+        quality = {rtklib_pos.Q_NAMES.get(int(q), str(q)): int(n) for q, n in zip(*np.unique(g.quality, return_counts=True))}
         errors = 0
     else:
         data = novatel.parse(map_file(path))
