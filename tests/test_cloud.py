@@ -46,7 +46,8 @@ def test_map_accuracy_goals(flight, tmp_path):
     assert summary["trajectory"].startswith("ins") and summary["flight_lines"] >= 1
     assert (flight / "products/trajectory_ins.parquet").exists()
     las = laspy.read(out)
-    assert las.header.parse_crs().to_epsg() == 32633
+    crs = las.header.parse_crs()  # compound: UTM + ellipsoidal height
+    assert crs.to_2d().to_epsg() == 32633 and crs.axis_info[2].name == "Ellipsoidal height"
     assert len(np.unique(las.point_source_id)) >= 2  # a line and the turn or hover (0)
 
 

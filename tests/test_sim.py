@@ -196,7 +196,7 @@ def test_cloud_from_truth_and_raw_trajectories(sim, tmp_path):
         assert result.exit_code == 0, result.output
         cloud = laspy.read(out)
         crs = cloud.header.parse_crs()
-        assert crs is not None and crs.to_epsg() == 32633  # UTM zone of Prague, from the flight's location
+        assert crs is not None and crs.to_2d().to_epsg() == 32633  # UTM zone of Prague (+ ellipsoidal height)
         summary = json.loads((tmp_path / f"{which}.laz.json").read_text())
         assert summary["points_out"] == len(cloud.points) and summary["packets_dropped"]["lock_lost"] > 0
         back = Transformer.from_crs(CRS.from_epsg(32633).to_3d(), "EPSG:4979", always_xy=True)

@@ -110,6 +110,31 @@ def test_dual_pairs_share_time_and_azimuth():
     assert cols["t_toh"].max() == pytest.approx((11 * 55.296 + 15 * 2.304) * 1e-6)
 
 
+def test_return_numbers_count_the_echoes_of_each_pulse():
+    """Two echoes: strongest 1 of 2, last 2 of 2; coinciding echoes, or one empty: 1 of 1."""
+    az = np.repeat(np.arange(6) * 40, 2)[None]
+    dist = np.zeros((1, 12, 32), int)
+    dist[0, 0::2] = 2000  # last
+    dist[0, 1::2] = 1000  # strongest, nearer
+    dist[0, 1, :8] = 2000  # channels 0-7 of pair 0: both echoes the same
+    dist[0, 3, :8] = 0  # channels 0-7 of pair 1: no strongest echo
+    pkt = vlp16.serialize_data(az, dist, np.zeros((1, 12, 32)), [0], return_mode=vlp16.MODE_DUAL)
+    c, _ = vlp16.decode_data(pkt, [0], vlp16.MODELS["VLP-16"])
+    rt, rn, nr = c["return_type"], c["return_number"], c["number_of_returns"]
+    both = rt == vlp16.RETURN_BOTH
+    assert both.sum() == 8 and (rn[both] == 1).all() and (nr[both] == 1).all()
+    two = nr == 2
+    assert two.sum() == 2 * (6 * 32 - 16)
+    assert (rn[two & (rt == vlp16.RETURN_STRONGEST)] == 1).all() and (rn[two & (rt == vlp16.RETURN_LAST)] == 2).all()
+    assert (c["distance"][two & (rn == 1)] == 2.0).all() and (c["distance"][two & (rn == 2)] == 4.0).all()
+    lone = (nr == 1) & (rt == vlp16.RETURN_LAST)
+    assert lone.sum() == 8 and set(c["laser_id"][lone]) == set(range(8)) and (rn[lone] == 1).all()
+    single = vlp16.serialize_data(np.zeros((1, 12)), np.full((1, 12, 32), 500), np.zeros((1, 12, 32)), [0],
+                                  return_mode=vlp16.MODE_LAST)
+    c, _ = vlp16.decode_data(single, [0], vlp16.MODELS["VLP-16"])
+    assert (c["return_number"] == 1).all() and (c["number_of_returns"] == 1).all()
+
+
 def test_hdl32e_table_timing():
     table = vlp16.MODELS["HDL-32E"]
     offsets = table.firing_table_us(False)

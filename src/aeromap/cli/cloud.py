@@ -17,7 +17,15 @@ def cloud_cmd(source: Path = typer.Argument(..., help="Flight folder, or a bare 
                                                          "products/), raw (GNSS + IMU attitude), truth (simulated "
                                                          "flights) or a trajectory file."),
               crs: str = typer.Option(None, help="utm (default: the flight's zone), ned, or any EPSG code / CRS "
-                                                 "string (ellipsoidal heights unless it has a vertical CRS)."),
+                                                 "string (projected or geographic; a compound CRS brings its "
+                                                 "own vertical)."),
+              vertical: str = typer.Option("ellipsoidal", help="Heights: ellipsoidal (WGS84), EGM2008, EGM96 or "
+                                                               "EPSG:XXXX of a vertical CRS (through PROJ's "
+                                                               "geoid grid; an error if it is not installed)."),
+              las_version: str = typer.Option("1.4", "--las-version", help="1.4 (point format 6) or 1.2 (point "
+                                                                           "format 3, for LAS 1.2/1.3 readers)."),
+              wkt: str = typer.Option("WKT1", help="CRS record of LAS 1.4: WKT1 (the spec's, as PDAL writes) or "
+                                                   "WKT2."),
               t_u: float = typer.Option(0.05, "--confirm-window", help="Reorder confirmation window t_u (s)."),
               min_range: float = typer.Option(0.5, help="Drop returns nearer than this (m)."),
               max_range: float = typer.Option(130.0, help="Drop returns farther than this (m)."),
@@ -34,6 +42,7 @@ def cloud_cmd(source: Path = typer.Argument(..., help="Flight folder, or a bare 
             task = bar.add_task("cloud", total=size)
             s = build_cloud(source, out, trajectory=trajectory, crs=crs, t_u=t_u, min_range=min_range,
                             max_range=max_range, returns=returns, chunk_seconds=chunk_seconds, pose=pose,
+                            vertical=vertical, las_version=las_version, wkt=wkt,
                             progress=lambda pos: bar.update(task, completed=pos))
     con = Console()
     if "trajectory" in s:
@@ -41,7 +50,7 @@ def cloud_cmd(source: Path = typer.Argument(..., help="Flight folder, or a bare 
                   f"{s['trajectory']}, {s['flight_lines']} flight lines); packets dropped {s['packets_dropped']}; "
                   f"summary {out}.json", highlight=False)
     else:
-        con.print(f"{s['points_out']} of {s['points_in']} returns -> {out} ({s['frame']} frame, no CRS; times: "
+        con.print(f"{s['points_out']} of {s['points_in']} returns -> {out} ({s['frame']} frame, no map CRS; times: "
                   f"{s['time']}); summary {out}.json", highlight=False)
         for w in s["warnings"]:
             con.print(f"[yellow]warning:[/yellow] {w}", highlight=False)

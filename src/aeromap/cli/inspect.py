@@ -14,7 +14,7 @@ from aeromap.pipeline.inspect import inspect_file
 from aeromap.timebase import format_gps
 
 
-def inspect_cmd(files: list[Path] = typer.Argument(..., help="Raw files (pcap, MIP, NovAtel, RTKLIB .pos, NMEA)."),
+def inspect_cmd(files: list[Path] = typer.Argument(..., help="Raw files (pcap, MIP, NovAtel, RTKLIB .pos, NMEA) or products (Parquet tables, LAS/LAZ clouds)."),
                 as_json: bool = typer.Option(False, "--json", help="One JSON object per file, one per line.")):
     """Autodetect the format of raw files and print what they hold."""
     failed = 0
@@ -47,6 +47,11 @@ def _print(s: dict) -> None:
                       f"  ({s['t_end_gps'] - s['t_start_gps']:.3f} s)")
     for key, value in s.items():
         if key in ("file", "format", "records", "errors", "skipped", "t_start_gps", "t_end_gps"):
+            continue
+        if key == "columns":  # a table product: one line per column
+            for name, info in value.items():
+                table.add_row(f"  {name}", "  ".join(str(v) if k != "values" else f"values {v}"
+                                                     for k, v in info.items()))
             continue
         if isinstance(value, float):
             value = f"{value:.6g}"

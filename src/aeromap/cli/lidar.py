@@ -24,16 +24,20 @@ def decode_cmd(pcap_file: Path = typer.Argument(..., help="Velodyne capture (pca
                max_range: float = typer.Option(1e9, help="Drop returns farther than this (m)."),
                keep_zero: bool = typer.Option(False, "--keep-zero", help="Keep zero-distance (no return) slots."),
                data_port: int = typer.Option(vlp16.DATA_PORT, help="UDP port of data packets."),
-               position_port: int = typer.Option(vlp16.POSITION_PORT, help="UDP port of position packets.")):
+               position_port: int = typer.Option(vlp16.POSITION_PORT, help="UDP port of position packets."),
+               las_version: str = typer.Option("1.4", "--las-version", help="LAS output: 1.4 (point format 6) or "
+                                                                            "1.2 (point format 3)."),
+               wkt: str = typer.Option("WKT1", help="LAS 1.4 CRS record: WKT1 or WKT2.")):
     """Decode every return of a capture (sensor frame) into a table or LAS/LAZ file."""
     with reported_errors():
         capture = LidarCapture(pcap_file, data_port=data_port, position_port=position_port)
         with byte_progress(capture.size, "decoding") as bar:
             task = bar.add_task("decoding", total=capture.size)
             summary = write_decoded(capture, out, model=model, time_ref=time_ref, min_range=min_range,
-                                    max_range=max_range, keep_zero=keep_zero,
+                                    max_range=max_range, keep_zero=keep_zero, las_version=las_version, wkt=wkt,
                                     progress=lambda pos: bar.update(task, completed=pos))
         skipped = summary.skipped.as_dict()
         console.print(f"{summary.returns} returns from {summary.packets} data packets ({summary.model}, "
-                      f"time column {summary.time_column}) -> {out}" + (f"; skipped {skipped}" if skipped else ""),
+                      f"time column {summary.time_column}: {summary.time_source}) -> {out}"
+                      + (f"; skipped {skipped}" if skipped else ""),
                       highlight=False)

@@ -4,6 +4,13 @@
 
 with the trajectory interpolated at every point time: position linearly, attitude by
 quaternion slerp.
+
+Scan angle as LAS defines it: the angle of the emitted pulse from the vertical of the data's
+frame (0 = nadir, down), with the aircraft's attitude, negative to the left of the direction
+of flight. The pulse direction is the beam's (azimuth, elevation) in the lidar frame (not the
+point's direction, which holds the beam's vertical offset); its magnitude is the full angle
+from nadir (0..180°), its sign that of the pulse's component along the body's right axis
+projected on the horizontal.
 """
 
 from __future__ import annotations
@@ -15,7 +22,7 @@ from aeromap import frames
 
 
 @nb.njit(cache=True, parallel=True)
-def _georef(t, xyz, t_traj, pos, quat, R, lever, out):
+def _georef(t, xyz, t_traj, pos, quat, R, lever, out, az, el, scan_deg):
     n_traj = len(t_traj)
     for j in nb.prange(len(t)):
         i = np.searchsorted(t_traj, t[j]) - 1
@@ -49,16 +56,49 @@ def _georef(t, xyz, t_traj, pos, quat, R, lever, out):
             + (1 - 2 * (x * x + z * z)) * b1 + 2 * (y * z - w * x) * b2
         out[j, 2] = pos[i, 2] * (1 - f) + pos[i + 1, 2] * f + 2 * (x * z - w * y) * b0 \
             + 2 * (y * z + w * x) * b1 + (1 - 2 * (x * x + y * y)) * b2
+        if len(scan_deg):
+            ce = np.cos(el[j])
+            ux, uy, uz = ce * np.cos(az[j]), -ce * np.sin(az[j]), np.sin(el[j])  # beam, lidar frame
+            v0 = R[0, 0] * ux + R[0, 1] * uy + R[0, 2] * uz
+            v1 = R[1, 0] * ux + R[1, 1] * uy + R[1, 2] * uz
+            v2 = R[2, 0] * ux + R[2, 1] * uy + R[2, 2] * uz
+            dn = (1 - 2 * (y * y + z * z)) * v0 + 2 * (x * y - w * z) * v1 + 2 * (x * z + w * y) * v2
+            de = 2 * (x * y + w * z) * v0 + (1 - 2 * (x * x + z * z)) * v1 + 2 * (y * z - w * x) * v2
+            dd = 2 * (x * z - w * y) * v0 + 2 * (y * z + w * x) * v1 + (1 - 2 * (x * x + y * y)) * v2
+            right_n, right_e = 2 * (x * y - w * z), 1 - 2 * (x * x + z * z)  # body y axis in NED
+            angle = np.degrees(np.arccos(min(max(dd, -1.0), 1.0)))
+            scan_deg[j] = -angle if dn * right_n + de * right_e < 0 else angle
 
 
-def georeference(t, xyz_lidar, t_traj, pos_ned, rpy, C_lidar_to_body, lever_arm_body) -> np.ndarray:
+def georeference(t, xyz_lidar, t_traj, pos_ned, rpy, C_lidar_to_body, lever_arm_body, *, azimuth=None,
+                 elevation=None):
     """Points (n, 3) in the lidar frame at times ``t`` -> NED (m), along a trajectory.
 
     ``t_traj`` (sorted), ``pos_ned`` (m, n_traj x 3) and ``rpy`` (rad, n_traj x 3) of the body origin.
+    With the beams' ``azimuth`` and ``elevation`` (rad, lidar frame: x at azimuth 0, azimuth
+    clockwise about z up) returns ``(points, scan_angle_deg)`` (LAS scan angle, see the module).
     """
     quat = frames.euler_to_quat(rpy[:, 0], rpy[:, 1], rpy[:, 2])
     out = np.empty((len(t), 3))
+    with_scan = azimuth is not None
+    scan = np.empty(len(t) if with_scan else 0)
+    az = np.asarray(azimuth if with_scan else scan, np.float64)
+    el = np.asarray(elevation if with_scan else scan, np.float64)
     _georef(np.asarray(t, np.float64), np.ascontiguousarray(xyz_lidar, np.float64),
             np.asarray(t_traj, np.float64), np.ascontiguousarray(pos_ned, np.float64), np.ascontiguousarray(quat),
-            np.ascontiguousarray(C_lidar_to_body, np.float64), np.asarray(lever_arm_body, np.float64), out)
-    return out
+            np.ascontiguousarray(C_lidar_to_body, np.float64), np.asarray(lever_arm_body, np.float64), out,
+            az, el, scan)
+    return (out, scan) if with_scan else out
+
+
+def scan_angle_deg(azimuth, elevation, C_lidar_to_frame, down, right) -> np.ndarray:
+    """LAS scan angle (deg) of beams (rad, lidar frame) for a static pose: the angle of each
+    pulse from ``down`` (unit vector of the data frame), signed by its component along the
+    horizontal part of ``right`` (the platform's right axis in the data frame)."""
+    ce = np.cos(elevation)
+    u = np.stack([ce * np.cos(azimuth), -ce * np.sin(azimuth), np.sin(elevation)], 1) @ np.asarray(C_lidar_to_frame).T
+    down = np.asarray(down, np.float64)
+    right = np.asarray(right, np.float64)
+    right = right - down * (right @ down)
+    angle = np.degrees(np.arccos(np.clip(u @ down, -1.0, 1.0)))
+    return np.where(u @ right < 0, -angle, angle)

@@ -87,7 +87,9 @@ def parse(text: bytes | str) -> PosFile:
     if sep:
         table = str.maketrans({c: " " for c in sep})
         data = [ln.translate(table) for ln in data]
-    tokens = [ln.split() for ln in data]
+    tokens = [t for t in (ln.split() for ln in data) if t]
+    if not tokens:
+        raise RtklibPosError("solution lines after the % header", found="only separators")
     scale, layout, dms, velocity, layout_from = "GPST", None, False, None, "column line"
     col_line = next((ln for ln in reversed(header) if _COLUMN_LINE.match(ln)), None)
     if col_line is not None:

@@ -206,7 +206,7 @@ def _count(buf, offsets, min_raw, max_raw, keep_zero, status, counts):
 @nb.njit(cache=True, parallel=True)
 def _decode(buf, offsets, status, starts, min_raw, max_raw, keep_zero, res, lasers, tab_single, tab_dual,
             block_us, el, cos_el, sin_el, voff, ring, az_off_rad,
-            o_t, o_az, o_el, o_d, o_int, o_laser, o_ring, o_rt, o_x, o_y, o_z, o_pkt):
+            o_t, o_az, o_el, o_d, o_int, o_laser, o_ring, o_rt, o_x, o_y, o_z, o_pkt, o_rn, o_nr):
     cdeg = np.pi / 18000.0
     for p in nb.prange(len(offsets)):
         if status[p] != 0:
@@ -230,13 +230,22 @@ def _decode(buf, offsets, status, starts, min_raw, max_raw, keep_zero, res, lase
             for c in range(CHANNELS):
                 d = _dist(buf, b + 4 + 3 * c)
                 rt = single_rt
+                rn, nr = 1, 1  # return number and number of returns of this pulse
                 if dual:
-                    if k % 2 == 1:
-                        if d == _dist(buf, b - 100 + 4 + 3 * c):
+                    if k % 2 == 1:  # strongest (or second strongest): earlier than the last
+                        partner = _dist(buf, b - 100 + 4 + 3 * c)
+                        if d == partner:
                             continue
                         rt = 1
+                        if partner != 0:
+                            nr = 2
                     else:
-                        rt = 3 if _dist(buf, b + 104 + 3 * c) == d else 2
+                        partner = _dist(buf, b + 104 + 3 * c)
+                        rt = 3 if partner == d else 2
+                        if partner != d and partner != 0:
+                            rn, nr = 2, 2
+                if d == 0:
+                    rn, nr = 0, 0
                 if d == 0:
                     if not keep_zero:
                         continue
@@ -270,11 +279,13 @@ def _decode(buf, offsets, status, starts, min_raw, max_raw, keep_zero, res, lase
                 o_y[n] = -xy * sa
                 o_z[n] = r * sin_el[laser] + voff[laser]
                 o_pkt[n] = p
+                o_rn[n] = rn
+                o_nr[n] = nr
                 n += 1
 
 
 RETURN_COLUMNS = ("t_toh", "azimuth", "elevation", "distance", "intensity", "laser_id", "ring",
-                  "return_type", "x", "y", "z", "packet")
+                  "return_type", "x", "y", "z", "packet", "return_number", "number_of_returns")
 
 
 def decode_data(buf, offsets, table: LaserTable, *, min_range: float = 0.0, max_range: float = 1e9,
@@ -283,8 +294,11 @@ def decode_data(buf, offsets, table: LaserTable, *, min_range: float = 0.0, max_
 
     Columns: ``t_toh`` (float64 s past the UTC hour, the return's own firing time),
     ``azimuth``/``elevation`` (rad), ``distance`` (m), ``intensity`` (reflectivity byte),
-    ``laser_id``, ``ring``, ``return_type``, ``x``/``y``/``z`` (m, sensor frame) and
-    ``packet`` (index into ``offsets``). Zero distances are dropped unless ``keep_zero``;
+    ``laser_id``, ``ring``, ``return_type``, ``x``/``y``/``z`` (m, sensor frame),
+    ``packet`` (index into ``offsets``) and, per emitted pulse as LAS counts them,
+    ``return_number`` / ``number_of_returns``: 1 of 1 in single-return modes and for a dual-mode
+    pulse whose two echoes coincide (or whose other echo is empty), else the strongest (earlier)
+    echo 1 of 2 and the last 2 of 2; 0 of 0 for kept zero-distance slots. Zero distances are dropped unless ``keep_zero``;
     other returns outside [min_range, max_range] m are dropped.
     """
     b = as_u8(buf)
@@ -306,6 +320,7 @@ def decode_data(buf, offsets, table: LaserTable, *, min_range: float = 0.0, max_
         "ring": np.empty(total, np.uint8), "return_type": np.empty(total, np.uint8),
         "x": np.empty(total, np.float32), "y": np.empty(total, np.float32),
         "z": np.empty(total, np.float32), "packet": np.empty(total, np.int64),
+        "return_number": np.empty(total, np.uint8), "number_of_returns": np.empty(total, np.uint8),
     }
     el = np.radians(np.asarray(table.elevation_deg, np.float64))
     az_off = np.radians(np.asarray(table.azimuth_offset_deg or (0.0,) * table.lasers, np.float64))

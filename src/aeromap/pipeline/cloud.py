@@ -1,11 +1,13 @@
 """``aeromap cloud``: georeferenced point clouds from a flight folder (or a bare pcap), as LAS/LAZ.
 
 Streams the capture in chunks: decode, time validity (thesis 3.2.3), georeference each
-return at its firing time along a trajectory, project to the output CRS, write LAS 1.4
-(point format 6, mm scale, adjusted standard GPS time, return number/count, scan angle,
-point source id = flight line, ring and laser id as extra bytes, CRS as WKT) atomically,
-plus a JSON summary beside it. Writing a chunk (LAZ: compressed on both cores by lazrs)
-overlaps the decoding and georeferencing of the next.
+return at its firing time along a trajectory, project to the output CRS (horizontal +
+vertical: ellipsoidal heights or a geoid through PROJ's grids), write LAS 1.4 point format 6
+(or 1.2 point format 3; see :mod:`aeromap.pipeline.las_writer`: CRS as WKT1/WKT2 or GeoTIFF
+keys, scales from the CRS's units, adjusted standard GPS time, the pulse's return number and
+count, the LAS scan angle, point source id = flight line (0 outside the flight lines), ring
+and laser id as extra bytes) atomically, plus a JSON summary beside it. Writing a chunk
+(LAZ: compressed on both cores by lazrs) overlaps the decoding and georeferencing of the next.
 """
 
 from __future__ import annotations
@@ -27,7 +29,8 @@ from aeromap.nav.raw_trajectory import raw_trajectory
 from aeromap.pipeline import trajectory as trajectories
 from aeromap.pipeline.files import atomic_path, map_file
 from aeromap.pipeline.navdata import load_gnss
-from aeromap.pipeline.las_writer import CloudWriter, bounds, return_columns
+from aeromap.pipeline.las_writer import (NED_AXES, SENSOR_AXES, CloudWriter, bounds, crs_target, local_target,
+                                         return_columns, sensor_frame_records)
 from aeromap.pipeline.lidar import DEFAULT_CHUNK_PACKETS, LidarCapture, capture_validity, decode_capture
 from aeromap.pipeline.tables import read_table
 from aeromap.rig import load_flight_toml
@@ -99,22 +102,26 @@ def load_trajectory(flight: Path, which: str, origin) -> Trajectory:
 
 
 class NedToCrs:
-    """NED (m, at the flight origin) -> a projected CRS, fast and exact to well under a millimetre.
+    """NED (m, at the flight origin) -> a 3-D CRS, fast and exact to a fraction of the LAS quantum.
 
     Per chunk, a cubic polynomial in (n, e, d) is fitted to pyproj's exact transform on a grid
-    spanning the chunk's points and checked on other points; if its worst error exceeds
-    ``tolerance_m`` the exact transform is used for that chunk. (Map projections are smooth
-    over a survey site: the fit's error is typically microns, and it is 10-20x faster.)
+    spanning the chunk's points and checked on other points; if its worst error on any axis
+    exceeds ``tolerance`` (CRS units per axis) the exact transform is used for that chunk.
+    (Map projections and geoid grids are smooth over a survey site: the fit's error is typically
+    microns, and it is 10-20x faster.) The exact transform is PROJ's most accurate one; a
+    missing grid raises :class:`aeromap.errors.GeoidError` rather than a ballpark result.
     """
 
-    def __init__(self, crs, origin, tolerance_m: float = 2e-4):
-        from pyproj import Transformer
+    def __init__(self, crs, origin, tolerance):
+        from aeromap.geoid import best_transformer
 
         self.origin = origin
-        self.tolerance_m = tolerance_m
-        self._to = Transformer.from_crs("EPSG:4979", crs.to_3d(), always_xy=True)
+        self.tolerance = np.broadcast_to(np.asarray(tolerance, np.float64), (3,))
+        self._to = best_transformer("EPSG:4979", crs, f"--crs {crs.name!r}")
+        self.transformation = {"description": self._to.description,
+                               "accuracy_m": self._to.accuracy if self._to.accuracy >= 0 else None}
         self.exact_chunks = self.fitted_chunks = 0
-        self.worst_fit_error_m = 0.0
+        self.worst_fit_error = 0.0  # in units of the tolerance
 
     def exact(self, pts: np.ndarray) -> np.ndarray:
         lat, lon, h = frames.ned_to_geodetic(pts, *self.origin)
@@ -139,9 +146,9 @@ class NedToCrs:
         A = self._basis(grid)
         coef, *_ = np.linalg.lstsq(A, self.exact(centre + grid * half), rcond=None)
         check = pts[np.random.default_rng(len(pts)).choice(len(pts), 64, replace=False)]
-        err = np.abs(self._basis((check - centre) / half) @ coef - self.exact(check)).max()
-        self.worst_fit_error_m = max(self.worst_fit_error_m, float(err))
-        if err > self.tolerance_m:
+        err = (np.abs(self._basis((check - centre) / half) @ coef - self.exact(check)) / self.tolerance).max()
+        self.worst_fit_error = max(self.worst_fit_error, float(err))
+        if err > 1.0:
             self.exact_chunks += 1
             return self.exact(pts)
         self.fitted_chunks += 1
@@ -166,7 +173,8 @@ def evaluate_cubic(pts, centre, half, coef, out):
             out[i, c] = acc
 
 
-_WRITTEN = ("t_gps", "x", "y", "z", "intensity", "return_type", "elevation", "ring", "laser_id")
+_WRITTEN = ("t_gps", "x", "y", "z", "intensity", "return_type", "return_number", "number_of_returns", "azimuth",
+            "elevation", "ring", "laser_id")
 
 
 def _keep_returns(cols: dict, returns: str) -> np.ndarray:
@@ -189,39 +197,39 @@ def chunk_packets_for(chunk_seconds: float | None) -> int:
 
 def build_cloud(source, out, *, trajectory: str = "ins", crs: str | None = None, t_u: float = 0.05,
                 min_range: float = 0.5, max_range: float = 130.0, returns: str = "all",
-                chunk_seconds: float | None = None, pose=None, progress=None) -> dict:
+                chunk_seconds: float | None = None, pose=None, vertical: str = "ellipsoidal",
+                las_version: str = "1.4", wkt: str = "WKT1", progress=None) -> dict:
     """Write the cloud of a flight folder (or of a bare pcap, see :func:`build_sensor_cloud`) to
-    ``out`` (.las/.laz) and ``out``.json; returns the summary."""
-    from pyproj import CRS
+    ``out`` (.las/.laz) and ``out``.json; returns the summary.
 
+    ``crs``: utm (default: the flight's zone), ned (local frame at the flight origin), or any
+    CRS pyproj reads (projected or geographic; a compound CRS brings its own vertical);
+    ``vertical``: ellipsoidal, EGM2008, EGM96 or EPSG:XXXX (heights above that geoid, through
+    PROJ's grid); ``las_version``: 1.4 (point format 6) or 1.2 (point format 3, GeoTIFF keys);
+    ``wkt``: WKT1 (LAS 1.4 R15, as PDAL writes) or WKT2."""
     source, out = Path(source), Path(out)
     if out.suffix.lower() not in (".las", ".laz"):
         raise ConfigError(f"{out}: the cloud is written as .las or .laz")
     if returns not in RETURNS:
         raise ConfigError(f"--returns {returns!r}: one of {', '.join(RETURNS)} (the VLP-16 has no first return)")
     if source.is_file():
+        if vertical not in (None, "ellipsoidal") or crs not in (None, "ned"):
+            raise ConfigError(f"{source}: a bare capture is written in its sensor (or --pose) frame; --crs and "
+                              "--vertical need a flight folder")
         return build_sensor_cloud(source, out, min_range=min_range, max_range=max_range, returns=returns,
-                                  chunk_seconds=chunk_seconds, pose=pose, progress=progress)
+                                  chunk_seconds=chunk_seconds, pose=pose, las_version=las_version, wkt=wkt,
+                                  progress=progress)
     flight = source
     if not (flight / "flight.toml").exists():
         raise ConfigError(f"{flight}: neither a flight folder (flight.toml) nor a capture file")
     rig, meta = load_flight_toml(flight / "flight.toml")
     origin = trajectories.flight_origin(meta, None if "origin_lat_deg" in meta else load_gnss(flight, rig))
+    target = output_target(crs, origin, vertical=vertical, wkt=wkt, las_version=las_version)
+    to_crs = NedToCrs(target.crs, origin, 0.2 * target.scales) if target.crs is not None else None
     traj = load_trajectory(flight, trajectory, origin)
     lines = flight_lines(traj.t_gps, traj.pos_ned)
     change = np.flatnonzero(np.diff(lines.astype(np.int32))) + 1  # line ids by the few times they change
     change_t, line_after = traj.t_gps[change - 1], np.concatenate([lines[:1], lines[change]])
-    lat0_deg, lon0_deg = np.degrees(origin[0]), np.degrees(origin[1])
-    if crs in (None, "utm"):
-        crs_obj = CRS.from_epsg(utm_epsg(lat0_deg, lon0_deg))
-    elif crs == "ned":
-        crs_obj = None
-    else:
-        try:
-            crs_obj = CRS.from_user_input(crs)
-        except Exception as e:  # pyproj's CRSError
-            raise ConfigError(f"--crs {crs!r}: {e}") from None
-    to_crs = NedToCrs(crs_obj, origin) if crs_obj is not None else None
     capture = LidarCapture(flight / "raw/lidar.pcap", data_port=rig.lidar.data_port,
                            position_port=rig.lidar.position_port)
     chunk = chunk_packets_for(chunk_seconds)
@@ -230,7 +238,8 @@ def build_cloud(source, out, *, trajectory: str = "ins", crs: str | None = None,
     R, lever = rig.lidar.mounting.C_sensor_to_body, rig.lidar.mounting.lever_arm_m
     timing = {"decode": 0.0, "georeference": 0.0, "project": 0.0, "write": 0.0}
     with atomic_path(out) as tmp:
-        writer = CloudWriter(tmp, out.suffix.lower() == ".laz", crs_obj.to_wkt() if crs_obj else None)
+        writer = CloudWriter(tmp, out.suffix.lower() == ".laz", target,
+                             system_identifier=f"{rig.name}: {rig.lidar.model}")
         try:
             clock = time.perf_counter()
             for cols, _ in decode_capture(capture, time_ref="nmea", min_range=min_range, max_range=max_range,
@@ -246,8 +255,9 @@ def build_cloud(source, out, *, trajectory: str = "ins", crs: str | None = None,
                 sel = {k: cols[k][keep] for k in _WRITTEN}
                 now = time.perf_counter()
                 timing["decode"] += now - clock
-                pts = georeference(sel["t_gps"], np.stack([sel["x"], sel["y"], sel["z"]], 1), traj.t_gps,
-                                   traj.pos_ned, traj.rpy, R, lever)
+                pts, scan = georeference(sel["t_gps"], np.stack([sel["x"], sel["y"], sel["z"]], 1), traj.t_gps,
+                                         traj.pos_ned, traj.rpy, R, lever, azimuth=sel["azimuth"],
+                                         elevation=sel["elevation"])
                 clock = time.perf_counter()
                 timing["georeference"] += clock - now
                 xyz = to_crs(pts) if to_crs is not None else pts
@@ -255,7 +265,7 @@ def build_cloud(source, out, *, trajectory: str = "ins", crs: str | None = None,
                 timing["project"] += now - clock
                 line = line_after[np.searchsorted(change_t, sel["t_gps"], side="left")]
                 writer.write(xyz, gps_time=sel["t_gps"] - las.ADJUSTED_GPS_OFFSET, point_source_id=line,
-                             **return_columns(sel))
+                             **return_columns(sel, scan))
                 clock = time.perf_counter()
                 timing["write"] += clock - now
         finally:
@@ -263,7 +273,10 @@ def build_cloud(source, out, *, trajectory: str = "ins", crs: str | None = None,
         if writer.points == 0:
             raise ConfigError(f"{flight}: no valid lidar return inside the trajectory's time span")
     result = {"cloud": str(out), "flight": str(flight.resolve()), "trajectory": traj.source,
-              "crs": crs_obj.to_string() if crs_obj else "local NED", "origin_lat_lon_rad_h_m": list(map(float, origin)),
+              "crs": _crs_label(target), "crs_name": target.name, "vertical": target.vertical,
+              "las_version": target.las_version, "point_format": las.POINT_FORMATS[target.las_version],
+              "crs_record": wkt if target.wkt else ("GeoTIFF keys" if target.geokeys else None),
+              "scales": target.scales.tolist(), "origin_lat_lon_rad_h_m": list(map(float, origin)),
               "points_in": n_in, "points_out": writer.points, "dropped_invalid_time": n_invalid,
               "dropped_outside_trajectory": n_outside, "dropped_by_return_filter": n_filtered,
               "packets_dropped": validity.dropped, "valid_intervals": validity.intervals.tolist(),
@@ -272,9 +285,36 @@ def build_cloud(source, out, *, trajectory: str = "ins", crs: str | None = None,
               "stage_seconds": {k: round(v, 3) for k, v in timing.items()}}
     if to_crs is not None:
         result["projection"] = {"fitted_chunks": to_crs.fitted_chunks, "exact_chunks": to_crs.exact_chunks,
-                                "worst_fit_error_m": to_crs.worst_fit_error_m}
+                                "worst_fit_error_of_tolerance": to_crs.worst_fit_error,
+                                "tolerance": to_crs.tolerance.tolist(), **to_crs.transformation}
     _write_summary(out, result)
     return result
+
+
+def output_target(crs: str | None, origin, *, vertical: str, wkt: str, las_version: str):
+    """The :class:`~aeromap.pipeline.las_writer.LasTarget` of ``--crs`` at the flight origin."""
+    from pyproj import CRS
+    from pyproj.exceptions import CRSError
+
+    lat0_deg, lon0_deg, h0 = np.degrees(origin[0]), np.degrees(origin[1]), origin[2]
+    if crs == "ned":
+        if vertical not in (None, "ellipsoidal"):
+            raise ConfigError(f"--vertical {vertical!r}: the ned frame is local; use a map CRS (utm, EPSG:...)")
+        return local_target(f"aeromap local NED at {lat0_deg:.9f} N {lon0_deg:.9f} E {h0:.3f} m WGS84",
+                            NED_AXES, wkt=wkt, las_version=las_version)
+    try:
+        crs_obj = CRS.from_epsg(utm_epsg(lat0_deg, lon0_deg)) if crs in (None, "utm") else CRS.from_user_input(crs)
+    except CRSError as e:
+        raise ConfigError(f"--crs {crs!r}: {e}") from None
+    return crs_target(crs_obj, vertical=vertical, wkt=wkt, las_version=las_version)
+
+
+def _crs_label(target) -> str:
+    if target.crs is None:
+        return "local NED"
+    parts = [c.to_string() for c in (target.crs.sub_crs_list if target.crs.is_compound else [target.crs.to_2d()])]
+    return "+".join(p.replace("EPSG:", "") if i else p for i, p in enumerate(parts)) + \
+        (" + ellipsoidal height" if target.vertical == "ellipsoidal" and not target.crs.is_geocentric else "")
 
 
 def _write_summary(out: Path, result: dict) -> None:
@@ -296,10 +336,12 @@ def parse_pose(text: str | None) -> tuple[np.ndarray, np.ndarray]:
 
 
 def build_sensor_cloud(pcap_path: Path, out: Path, *, min_range: float, max_range: float, returns: str,
-                       chunk_seconds: float | None, pose: str | None, progress=None) -> dict:
+                       chunk_seconds: float | None, pose: str | None, las_version: str = "1.4", wkt: str = "WKT1",
+                       progress=None) -> dict:
     """A bare capture without a trajectory: points in the sensor frame (x, y, z as decoded), or
-    placed by one static pose into a local frame. No CRS. GPS time when the position packets
-    date the lidar clock, else the lidar's time past the hour (LAS week-time encoding)."""
+    placed by one static pose into a local NED frame; a local engineering CRS names the frame.
+    Adjusted standard GPS time, dated by the position packets' GPRMC, else by the capture clock
+    (the lidar's time past the hour placed in the capture clock's hour)."""
     capture = LidarCapture(pcap_path)
     ref = capture.time_reference()
     pos = ref.position
@@ -307,39 +349,46 @@ def build_sensor_cloud(pcap_path: Path, out: Path, *, min_range: float, max_rang
     pps_locked = float(np.mean(pos["pps"] == 2)) if n_pos else 0.0
     rmc_valid = float(np.mean(pos["rmc_valid"].astype(bool))) if n_pos else 0.0
     offset, C = parse_pose(pose)
+    target = local_target("sensor frame" if pose is None else f"local NED frame of --pose {pose}",
+                          SENSOR_AXES if pose is None else NED_AXES, wkt=wkt, las_version=las_version)
     chunk = chunk_packets_for(chunk_seconds)
     n_in = n_filtered = 0
-    dated = None
+    summary = None
     with atomic_path(out) as tmp:
         writer = None
         try:
-            for cols, summary in decode_capture(capture, time_ref="auto", min_range=min_range, max_range=max_range,
-                                                chunk_packets=chunk, progress=progress):
+            for cols, summary in decode_capture(capture, time_ref="nmea" if ref.dated else "host", min_range=min_range,
+                                                max_range=max_range, chunk_packets=chunk, progress=progress):
                 if writer is None:
-                    dated = summary.time_column == "t_gps"
-                    writer = CloudWriter(tmp, out.suffix.lower() == ".laz", None, time_standard=dated)
+                    writer = CloudWriter(tmp, out.suffix.lower() == ".laz", target,
+                                         system_identifier=f"{summary.model} capture")
                 n_in += len(cols["x"])
                 wanted = _keep_returns(cols, returns)
                 n_filtered += int((~wanted).sum())
                 sel = {k: v[wanted] for k, v in cols.items()}
-                xyz = np.stack([sel["x"], sel["y"], sel["z"]], 1) @ C.T + offset
-                t = sel["t_gps"] - las.ADJUSTED_GPS_OFFSET if dated else sel["t_toh"]
-                writer.write(xyz, gps_time=t, point_source_id=np.ones(len(xyz), np.uint16), **return_columns(sel))
+                if pose is None:
+                    xyz, columns = sensor_frame_records(sel)
+                else:
+                    xyz, columns = sensor_frame_records(sel, C, offset, down=(0.0, 0.0, 1.0))
+                writer.write(xyz, point_source_id=np.ones(len(xyz), np.uint16), **columns)
         finally:
             if writer is not None:
                 writer.close()
         if writer is None or writer.points == 0:
             raise ConfigError(f"{pcap_path}: no lidar return to write")
     warnings = []
-    if n_pos == 0:
-        warnings.append("no position packets: lidar times are the sensor's own clock (time past the hour)")
+    if not ref.dated:
+        warnings.append("no dated GPRMC in the position packets: times are the lidar clock placed in the capture "
+                        "clock's hour (GPS time only as good as both clocks)")
     elif pps_locked < 1.0:
         warnings.append(f"PPS locked in {100 * pps_locked:.0f} % of the position packets: the lidar clock is not "
                         "disciplined by GNSS, so these times cannot be matched to a trajectory")
     result = {"cloud": str(out), "capture": str(pcap_path), "frame": "sensor" if pose is None else f"local (pose {pose})",
-              "crs": None, "time": "adjusted GPS time" if dated else "lidar time past the hour (s)",
-              "position_packets": n_pos, "pps_locked_fraction": pps_locked, "gprmc_valid_fraction": rmc_valid,
-              "points_in": n_in, "points_out": writer.points, "dropped_by_return_filter": n_filtered,
-              "bounds_min": writer.lo.tolist(), "bounds_max": writer.hi.tolist(), "warnings": warnings}
+              "crs": None, "crs_name": target.name, "las_version": las_version,
+              "time": f"adjusted standard GPS time, dated by {summary.time_source}",
+              "time_source": summary.time_source, "position_packets": n_pos, "pps_locked_fraction": pps_locked,
+              "gprmc_valid_fraction": rmc_valid, "points_in": n_in, "points_out": writer.points,
+              "dropped_by_return_filter": n_filtered, "bounds_min": writer.lo.tolist(),
+              "bounds_max": writer.hi.tolist(), "warnings": warnings}
     _write_summary(out, result)
     return result

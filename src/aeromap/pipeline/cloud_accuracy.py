@@ -46,11 +46,12 @@ def read_cloud(path: Path) -> tuple[np.ndarray, np.ndarray, object]:
 
 
 def to_ned(xyz: np.ndarray, crs, origin) -> np.ndarray:
-    if crs is None:
+    """File coordinates -> NED at ``origin``; a local (engineering) frame is taken as that NED."""
+    if crs is None or crs.is_engineering:
         return xyz
-    from pyproj import Transformer
+    from aeromap.geoid import best_transformer
 
-    back = Transformer.from_crs(crs.to_3d() if not crs.is_geographic else crs, "EPSG:4979", always_xy=True)
+    back = best_transformer(crs.to_3d(), "EPSG:4979", f"the cloud's CRS {crs.name!r}")
     lon, lat, h = back.transform(xyz[:, 0], xyz[:, 1], xyz[:, 2])
     return frames.geodetic_to_ned(np.radians(lat), np.radians(lon), h, *origin)
 

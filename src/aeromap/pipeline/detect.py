@@ -9,7 +9,7 @@ import numpy as np
 from aeromap.errors import RtklibPosError, UnknownFormatError
 from aeromap.formats import mip, nmea, novatel, pcap, rtklib_pos
 
-FORMATS = ("pcap", "mip", "novatel", "rtklib_pos", "nmea")
+FORMATS = ("pcap", "mip", "novatel", "rtklib_pos", "nmea", "parquet", "las")
 _PROBE = 65536
 
 
@@ -21,12 +21,16 @@ def detect(path, head: np.ndarray | None = None) -> str:
             head = np.frombuffer(f.read(_PROBE), np.uint8)
     if len(head) == 0:
         raise UnknownFormatError("a non-empty file", found="0 bytes", path=str(path))
+    text = head.tobytes()
+    if text.startswith(b"PAR1"):
+        return "parquet"
+    if text.startswith(b"LASF"):
+        return "las"
     try:
         pcap.open_capture(head)
         return "pcap"
     except Exception:
         pass
-    text = head.tobytes()
     _, _, mip_len, _ = mip.frame(head)
     mip_bytes = int((mip_len + 6).sum())
     nov_bytes = int(novatel.parse(head).frames["length"].sum())
@@ -41,7 +45,7 @@ def detect(path, head: np.ndarray | None = None) -> str:
         return "nmea"
     if _looks_like_pos(lines) and path.suffix.lower() == ".pos":
         return "rtklib_pos"
-    raise UnknownFormatError("pcap, MIP, NovAtel OEM, RTKLIB .pos or NMEA", found=f"{text[:16]!r}...",
+    raise UnknownFormatError("pcap, MIP, NovAtel OEM, RTKLIB .pos, NMEA, Parquet or LAS/LAZ", found=f"{text[:16]!r}...",
                              offset=0, path=str(path))
 
 

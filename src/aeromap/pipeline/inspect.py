@@ -214,4 +214,54 @@ def _nmea(path) -> dict:
             "skipped": skipped.as_dict()}
 
 
-_INSPECTORS = {"pcap": _pcap, "mip": _mip, "novatel": _novatel, "rtklib_pos": _rtklib, "nmea": _nmea}
+def _parquet(path) -> dict:
+    """A table product: its rows, file metadata and each column's type, unit and frame."""
+    import pyarrow.parquet as pq
+
+    from aeromap.pipeline.tables import read_table_metadata
+
+    m = read_table_metadata(path)
+    stats = time_stats(pq.read_table(path, columns=["t_gps"]).column(0).to_numpy()) if "t_gps" in m["types"] \
+        else time_stats([])
+    return {"records": m["rows"], "errors": 0, "t_start_gps": stats["t_start_gps"], "t_end_gps": stats["t_end_gps"],
+            "product": m["file"].get("product"), "metadata": m["file"],
+            "columns": {name: {"type": kind, **m["fields"].get(name, {})} for name, kind in m["types"].items()}}
+
+
+def _las(path) -> dict:
+    """A LAS/LAZ cloud: header, CRS (horizontal and vertical), time encoding and span, returns."""
+    import laspy
+
+    from aeromap.errors import LasError
+
+    try:
+        with laspy.open(path) as f:
+            h = f.header
+            lo, hi = np.inf, -np.inf
+            for chunk in f.chunk_iterator(2_000_000):
+                t = np.asarray(chunk.gps_time)
+                if len(t):
+                    lo, hi = min(lo, float(t.min())), max(hi, float(t.max()))
+    except (laspy.errors.LaspyException, OSError, ValueError) as e:
+        raise LasError("a LAS/LAZ point cloud", found=str(e), path=str(path)) from None
+    crs = h.parse_crs()
+    standard = h.global_encoding.gps_time_type == laspy.header.GpsTimeType.STANDARD
+    subs = crs.sub_crs_list if crs is not None and crs.is_compound else []
+    vertical = subs[1].name if subs else ("ellipsoidal height" if crs is not None and len(crs.axis_info) == 3
+                                          and crs.axis_info[2].name == "Ellipsoidal height" else None)
+    return {"records": int(h.point_count), "errors": 0,
+            "t_start_gps": lo + 1e9 if standard and np.isfinite(lo) else None,
+            "t_end_gps": hi + 1e9 if standard and np.isfinite(hi) else None,
+            "las_version": str(h.version), "point_format": h.point_format.id, "compressed": h.are_points_compressed,
+            "crs": crs.name if crs is not None else None, "crs_type": crs.type_name if crs is not None else None,
+            "vertical": vertical, "wkt_flag": bool(h.global_encoding.wkt),
+            "gps_time": "adjusted standard GPS time" if standard else "GPS week time",
+            "generating_software": h.generating_software, "system_identifier": h.system_identifier,
+            "guid": str(h.uuid), "scales": h.scales.tolist(), "offsets": h.offsets.tolist(),
+            "bounds_min": h.mins.tolist(), "bounds_max": h.maxs.tolist(),
+            "points_by_return": [int(n) for n in h.number_of_points_by_return if n],
+            "extra_bytes": {d.name: d.description for d in h.point_format.extra_dimensions}}
+
+
+_INSPECTORS = {"pcap": _pcap, "mip": _mip, "novatel": _novatel, "rtklib_pos": _rtklib, "nmea": _nmea,
+               "parquet": _parquet, "las": _las}

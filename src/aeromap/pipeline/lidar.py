@@ -127,6 +127,9 @@ def resolve_model(capture: LidarCapture, model: str) -> vlp16.LaserTable:
     return vlp16.MODELS[model]
 
 
+TIME_SOURCES = {"nmea": "gprmc", "host": "capture clock", "none": "undated: lidar time past the hour"}
+
+
 @dataclass
 class DecodeSummary:
     packets: int = 0
@@ -134,9 +137,11 @@ class DecodeSummary:
     time_column: str = "t_toh"
     model: str = ""
     skipped: SkipCounts = field(default_factory=SkipCounts)
+    time_source: str = TIME_SOURCES["none"]
 
 
-OUTPUT_COLUMNS = ("x", "y", "z", "distance", "azimuth", "elevation", "intensity", "laser_id", "ring", "return_type")
+OUTPUT_COLUMNS = ("x", "y", "z", "distance", "azimuth", "elevation", "intensity", "laser_id", "ring", "return_type",
+                  "return_number", "number_of_returns")
 
 
 def decode_capture(capture: LidarCapture, *, model: str = "auto", time_ref: str = "auto",
@@ -157,7 +162,8 @@ def decode_capture(capture: LidarCapture, *, model: str = "auto", time_ref: str 
     if time_ref == "nmea" and not ref.dated:
         raise Vlp16Error("position packets with a dated GPRMC sentence", found="none", path=str(capture.path))
     dated = time_ref == "host" or (ref is not None and ref.dated)
-    summary = DecodeSummary(time_column="t_gps" if dated else "t_toh", model=table.name)
+    summary = DecodeSummary(time_column="t_gps" if dated else "t_toh", model=table.name,
+                            time_source=TIME_SOURCES["host" if time_ref == "host" else "nmea" if dated else "none"])
     if ref is not None:
         summary.skipped.merge(ref.skipped)
     for chunk in capture.chunks(chunk_packets):
@@ -184,36 +190,74 @@ def decode_capture(capture: LidarCapture, *, model: str = "auto", time_ref: str 
     summary.skipped.merge(capture.skipped)
 
 
-def write_decoded(capture: LidarCapture, out_path, **options) -> DecodeSummary:
-    """Decode a capture into ``out_path`` (.parquet, .csv, .las or .laz), atomically."""
+_SENSOR = "sensor frame: x at azimuth 0, y left, z up (spin axis)"
+RETURN_FIELDS = {
+    "t_toh": {"unit": "s", "frame": "lidar clock: time past the UTC hour", "description": "firing time"},
+    **{k: {"unit": "m", "frame": _SENSOR} for k in ("x", "y", "z")},
+    "distance": {"unit": "m", "description": "range along the beam"},
+    "azimuth": {"unit": "rad", "frame": _SENSOR, "description": "clockwise about z from x"},
+    "elevation": {"unit": "rad", "frame": _SENSOR, "description": "beam angle above the x-y plane"},
+    "intensity": {"unit": "1", "description": "calibrated reflectivity 0-255"},
+    "laser_id": {"description": "laser in firing order"},
+    "ring": {"description": "laser by elevation, 0 = lowest"},
+    "return_type": {"values": {str(vlp16.RETURN_STRONGEST): "strongest", str(vlp16.RETURN_LAST): "last",
+                               str(vlp16.RETURN_BOTH): "both (dual mode, equal echoes)"}},
+    "return_number": {"description": "echo of its pulse, LAS convention (0 = no echo)"},
+    "number_of_returns": {"description": "echoes of its pulse, LAS convention"},
+}
+
+
+def write_decoded(capture: LidarCapture, out_path, *, las_version: str = "1.4", wkt: str = "WKT1",
+                  **options) -> DecodeSummary:
+    """Decode a capture into ``out_path`` (.parquet, .csv, .las or .laz), atomically; Parquet
+    files describe their columns and how the times were dated (see :mod:`aeromap.pipeline.tables`)."""
     from aeromap.pipeline.tables import TableWriter, table_kind
 
     kind = table_kind(out_path)
     if kind in ("las", "laz"):
-        return _write_las(capture, out_path, kind == "laz", **options)
+        return _write_las(capture, out_path, kind == "laz", las_version=las_version, wkt=wkt, **options)
     summary = DecodeSummary()
-    with TableWriter(out_path, kind) as writer:
+    with TableWriter(out_path, kind, fields=RETURN_FIELDS) as writer:
         for cols, summary in decode_capture(capture, **options):
+            if writer.rows == 0:
+                writer.metadata.update(product="lidar returns", capture=str(capture.path), model=summary.model,
+                                       time_source=summary.time_source,
+                                       **({} if summary.time_column == "t_gps" else
+                                          {"time_scale": "lidar clock: s past the UTC hour (t_toh)"}),
+                                       configuration={k: v for k, v in options.items() if k != "progress"})
             writer.write(cols)
     return summary
 
 
-def _write_las(capture: LidarCapture, out_path, compress: bool, **options) -> DecodeSummary:
-    from aeromap.formats import las
-    from aeromap.pipeline.files import atomic_path
-    from aeromap.pipeline.las_writer import CloudWriter, return_columns
+def las_time_ref(capture: LidarCapture, time_ref: str) -> str:
+    """How a LAS file's GPS time is dated: ``auto`` takes the GPRMC of the position packets,
+    else the capture clock (LAS has no "time past the hour"); ``none`` cannot fill it."""
+    if time_ref == "none":
+        raise ConfigError("--time-ref none: LAS points carry GPS time; use auto, nmea or host")
+    if time_ref == "auto":
+        return "nmea" if capture.time_reference().dated else "host"
+    return time_ref
 
+
+def _write_las(capture: LidarCapture, out_path, compress: bool, **options) -> DecodeSummary:
+    """Returns in the sensor frame as LAS/LAZ: adjusted standard GPS time (dated by GPRMC or,
+    without it, by the capture clock), a local engineering CRS naming the frame."""
+    from aeromap.pipeline.files import atomic_path
+    from aeromap.pipeline.las_writer import SENSOR_AXES, CloudWriter, local_target, sensor_frame_records
+
+    las_version, wkt = options.pop("las_version", "1.4"), options.pop("wkt", "WKT1")
+    options["time_ref"] = las_time_ref(capture, options.get("time_ref", "auto"))
     summary = DecodeSummary()
     with atomic_path(out_path) as tmp:
         writer = None
         try:
             for cols, summary in decode_capture(capture, **options):
                 if writer is None:
-                    writer = CloudWriter(tmp, compress, None, time_standard=summary.time_column == "t_gps")
-                t = cols.get("t_gps")
-                gps_time = t - las.ADJUSTED_GPS_OFFSET if t is not None else cols["t_toh"]
-                writer.write(np.stack([cols["x"], cols["y"], cols["z"]], 1), gps_time=gps_time,
-                             **return_columns(cols))
+                    target = local_target(f"{summary.model} sensor frame", SENSOR_AXES, wkt=wkt,
+                                          las_version=las_version)
+                    writer = CloudWriter(tmp, compress, target, system_identifier=f"{summary.model} capture")
+                xyz, columns = sensor_frame_records(cols)
+                writer.write(xyz, **columns)
         finally:
             if writer is not None:
                 writer.close()

@@ -22,7 +22,7 @@ import numpy as np
 from aeromap import frames, timebase
 from aeromap.formats import mip, nmea, novatel, pcap, rtklib_pos, vlp16
 from aeromap.pipeline.files import atomic_path
-from aeromap.pipeline.tables import write_table
+from aeromap.pipeline.tables import origin_metadata, write_table
 from aeromap.rig import Rig, dump_flight_toml
 from aeromap.sim import flight, lidar, missions, sensors
 from aeromap.sim.environment import Environment
@@ -82,7 +82,9 @@ def run(spec: SimulationSpec, out, progress: Callable[[float], None] | None = No
     counts["gnss_epochs"] = n_epochs
     counts["gnss_float_epochs"] = int((~gnss.fixed).sum())
     counts["gnss_outliers"] = int(gnss.outlier.sum())
-    write_table(out / "truth/trajectory.parquet", _truth_table(truth, spec.rig.imu.rate_hz, start_gps, origin))
+    write_table(out / "truth/trajectory.parquet", _truth_table(truth, spec.rig.imu.rate_hz, start_gps, origin),
+                metadata={"product": "simulated truth of the body origin", "origin": origin_metadata(origin),
+                          "configuration": {"mission": str(spec.mission), "seed": spec.seed}})
     with atomic_path(out / "truth/scene.json") as tmp:
         tmp.write_text(scene.to_json())
     if spec.with_lidar:

@@ -20,10 +20,11 @@ import numpy as np
 
 from aeromap import frames
 from aeromap.errors import ConfigError
+from aeromap.formats import rtklib_pos
 from aeromap.nav import align, ins, linear_kf
 from aeromap.pipeline.files import atomic_path
 from aeromap.pipeline.navdata import GnssTable, ImuTable, load_gnss, load_imu
-from aeromap.pipeline.tables import table_kind, write_table
+from aeromap.pipeline.tables import origin_metadata, table_kind, write_table
 from aeromap.rig import Rig, load_flight_toml
 
 FILTERS = ("kf12", "kf18", "ins")
@@ -330,6 +331,16 @@ def default_path(flight, filter: str) -> Path:
     return Path(flight) / "products" / f"trajectory_{filter}.parquet"
 
 
+EPOCH_FIELDS = {
+    "quality": {"values": {str(k): v for k, v in {0: "none", **rtklib_pos.Q_NAMES}.items()},
+                "description": "solution quality (RTKLIB Q)"},
+    **{f"innov_{k}": {"unit": "m", "frame": "NED", "description": "innovation, measured - predicted"} for k in "ned"},
+    "nis": {"unit": "1", "description": "normalized innovation squared"},
+    "flag": {"values": {str(k): v for k, v in ins.FLAG_NAMES.items()}, "description": "what the filter did"},
+    "accepted": {"description": "used by the filter"},
+}
+
+
 def write(product: TrajectoryProduct, out) -> Path:
     out = Path(out)
     kind = table_kind(out)
@@ -337,8 +348,13 @@ def write(product: TrajectoryProduct, out) -> Path:
         raise ConfigError(f"{out}: a trajectory is written as .parquet or .csv")
     out.parent.mkdir(parents=True, exist_ok=True)
     epochs_path, json_path = sidecars(out)
-    write_table(out, product.columns, kind)
-    write_table(epochs_path, product.epochs, kind)
+    m = product.meta
+    about = {"flight": m.get("flight"), "filter": m.get("filter"), "smoothed": m.get("smoothed"),
+             "origin": origin_metadata(m["origin_lat_lon_rad_h_m"]),
+             "source": {"imu": m.get("imu"), "gnss": m.get("gnss")}, "configuration": m.get("options")}
+    write_table(out, product.columns, kind, metadata={"product": "trajectory of the body origin", **about})
+    write_table(epochs_path, product.epochs, kind, metadata={"product": "trajectory GNSS epochs", **about},
+                fields=EPOCH_FIELDS)
     with atomic_path(json_path) as tmp:
         tmp.write_text(json.dumps({**product.meta, "trajectory": str(out), "epochs": str(epochs_path)}, indent=1))
     return out
