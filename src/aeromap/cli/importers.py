@@ -39,3 +39,31 @@ def imu_csv_cmd(imu_csv: Path = typer.Argument(..., help="IMU CSV file."),
               highlight=False)
     if s["warning"]:
         con.print(f"[yellow]warning:[/yellow] {s['warning']}")
+
+
+@app.command("novatel-ins")
+def novatel_ins_cmd(source: Path = typer.Argument(..., help="NovAtel log stream, or a pcap/pcapng of the receiver's "
+                                                            "TCP/UDP port, with INSPVAX (CORRIMUDATA, INSCOV)."),
+                    out: Path = typer.Option(..., "--out", help="Reference trajectory .parquet or .csv "
+                                                                "(+ .imu and .cov tables beside it)."),
+                    lever_arm: str = typer.Option("0,0,0", help="Where SPAN's output point sits in the body frame: "
+                                                                "X,Y,Z (m, FRD), removed with the attitude."),
+                    all_states: bool = typer.Option(False, "--all-states",
+                                                    help="Keep epochs whatever the INS status (default: good, "
+                                                         "free or aligned only).")):
+    """A SPAN receiver's own INS solution (INSPVAX) as a reference trajectory table (for
+    ``evaluate trajectory --truth``), with its corrected IMU data and covariances."""
+    from aeromap.errors import ConfigError
+    from aeromap.pipeline.span import write_reference
+
+    with reported_errors():
+        try:
+            lever = tuple(float(v) for v in lever_arm.split(","))
+        except ValueError:
+            lever = ()
+        if len(lever) != 3:
+            raise ConfigError(f"--lever-arm {lever_arm!r}: expected X,Y,Z in metres (FRD body)")
+        s = write_reference(source, out, lever_arm_body=lever, usable_only=not all_states)
+    Console().print(f"{s['epochs']} INS epochs {format_gps(s['t_start_gps'])} .. {format_gps(s['t_end_gps'])} "
+                    f"({s['ins_status']}), {s['imu_records']} IMU records, {s['covariances']} covariances -> "
+                    + ", ".join(s["written"]), highlight=False)

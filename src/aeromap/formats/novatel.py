@@ -7,9 +7,16 @@ between ``#`` and ``*``.
 
 :func:`parse` frames a mixed byte stream (resync after garbage, bad CRC,
 truncation), keeps every frame in the ``frames`` table (nothing is lost: unknown
-messages stay there as raw frames), and decodes BESTPOS, BESTXYZ, BESTVEL and
-TIME from both encodings into column tables. Heights: ``h`` is ellipsoidal
-(height above MSL + undulation), as aeromap uses everywhere.
+messages stay there as raw frames), and decodes BESTPOS, BESTXYZ, BESTVEL, TIME and
+the SPAN INS logs INSPVAX, CORRIMUDATA and INSCOV from both encodings into column
+tables. Heights: ``h`` is ellipsoidal (height above MSL + undulation), as aeromap uses
+everywhere. SPAN values stay as NovAtel defines them (no frame conversion here):
+INSPVAX attitude in degrees (roll about the vehicle's forward y axis, pitch about its
+right x axis, azimuth clockwise from north; velocity north/east/up), CORRIMUDATA
+increments per IMU sample in the vehicle frame (x right, y forward, z up; rad and
+m/s, corrected for biases, gravity and Earth rate), INSCOV 3x3 covariances (row-major)
+in the local level frame (x east, y north, z up): position m², attitude deg², velocity
+(m/s)². CORRIMUDATA and INSCOV are dated by their own week/seconds fields.
 """
 
 from __future__ import annotations
@@ -26,6 +33,7 @@ from aeromap.formats.skips import SkipCounts
 SYNC = b"\xaa\x44\x12"
 HEADER_LEN = 28
 ID_BESTPOS, ID_RANGE, ID_BESTVEL, ID_TIME, ID_RANGECMP, ID_BESTXYZ = 42, 43, 99, 101, 140, 241
+ID_INSCOV, ID_CORRIMUDATA, ID_INSPVAX = 264, 812, 1465
 MESSAGE_NAMES = {8: "IONUTC", 41: "RAWEPHEM", 42: "BESTPOS", 43: "RANGE", 48: "SATVIS", 83: "TRACKSTAT",
                  99: "BESTVEL", 101: "TIME", 140: "RANGECMP", 241: "BESTXYZ", 287: "RAWWAASFRAME",
                  723: "GLOEPHEMERIS", 812: "CORRIMUDATA", 1163: "PSRDOP2", 1465: "INSPVAX", 264: "INSCOV"}
@@ -50,6 +58,13 @@ TIME_STATUS = {20: "UNKNOWN", 60: "APPROXIMATE", 80: "COARSEADJUSTING", 100: "CO
 DATUM = {61: "WGS84", 63: "USER"}
 CLOCK_STATUS = {0: "VALID", 1: "CONVERGING", 2: "ITERATING", 3: "INVALID"}
 UTC_STATUS = {0: "INVALID", 1: "VALID", 2: "WARNING"}
+INS_STATUS = {0: "INS_INACTIVE", 1: "INS_ALIGNING", 2: "INS_HIGH_VARIANCE", 3: "INS_SOLUTION_GOOD",
+              4: "INS_TEST_ALIGNING", 5: "INS_TEST_SOLUTION_GOOD", 6: "INS_SOLUTION_FREE",
+              7: "INS_ALIGNMENT_COMPLETE", 8: "DETERMINING_ORIENTATION", 9: "WAITING_INITIALPOS",
+              10: "WAITING_AZIMUTH", 11: "INITIALIZING_BIASES", 12: "MOTION_DETECT", 13: "TIMEOUT",
+              14: "WAITING_ALIGNMENTORIENTATION"}
+#: INS states whose solution is usable as a reference (good, or aligned and converging)
+INS_USABLE = {3, 6, 7}
 
 #: Quality classes for mapping (RTK fixed, float, DGNSS, single)
 QUALITY_FIXED = {48, 49, 50, 56, 1}
@@ -85,13 +100,27 @@ BODIES = {
     ID_TIME: np.dtype([("clock_status", "<u4"), ("clock_offset", "<f8"), ("clock_offset_sd", "<f8"),
                        ("utc_offset", "<f8"), ("utc_year", "<u4"), ("utc_month", "u1"), ("utc_day", "u1"),
                        ("utc_hour", "u1"), ("utc_minute", "u1"), ("utc_ms", "<u4"), ("utc_status", "<u4")]),
+    ID_INSPVAX: np.dtype([("ins_status", "<u4"), ("pos_type", "<u4"), ("lat_deg", "<f8"), ("lon_deg", "<f8"),
+                          ("h_msl", "<f8"), ("undulation", "<f4"), ("north_vel", "<f8"), ("east_vel", "<f8"),
+                          ("up_vel", "<f8"), ("roll_deg", "<f8"), ("pitch_deg", "<f8"), ("azimuth_deg", "<f8"),
+                          ("sd_lat", "<f4"), ("sd_lon", "<f4"), ("sd_h", "<f4"), ("sd_north_vel", "<f4"),
+                          ("sd_east_vel", "<f4"), ("sd_up_vel", "<f4"), ("sd_roll_deg", "<f4"),
+                          ("sd_pitch_deg", "<f4"), ("sd_azimuth_deg", "<f4"), ("ext_sol_status", "<u4"),
+                          ("time_since_update", "<u2")]),
+    ID_CORRIMUDATA: np.dtype([("week", "<u4"), ("seconds", "<f8"), ("pitch_rate", "<f8"), ("roll_rate", "<f8"),
+                              ("yaw_rate", "<f8"), ("lateral_acc", "<f8"), ("longitudinal_acc", "<f8"),
+                              ("vertical_acc", "<f8")]),
+    ID_INSCOV: np.dtype([("week", "<u4"), ("seconds", "<f8"), ("pos_cov", "<f8", (9,)), ("att_cov", "<f8", (9,)),
+                         ("vel_cov", "<f8", (9,))]),
 }
 # which ASCII tokens are enums (name tables), hex, or quoted strings, per field
 _ENUM_FIELDS = {"sol_status": SOLUTION_STATUS, "pos_type": POSITION_TYPE, "vel_type": POSITION_TYPE,
                 "vel_status": SOLUTION_STATUS, "datum": DATUM, "clock_status": CLOCK_STATUS,
-                "utc_status": UTC_STATUS}
+                "utc_status": UTC_STATUS, "ins_status": INS_STATUS}
 _HEX_FIELDS = {"reserved", "ext_sol_status", "gal_bds_mask", "gps_glo_mask"}
-_LOG_NAMES = {ID_BESTPOS: "bestpos", ID_BESTVEL: "bestvel", ID_BESTXYZ: "bestxyz", ID_TIME: "time"}
+_LOG_NAMES = {ID_BESTPOS: "bestpos", ID_BESTVEL: "bestvel", ID_BESTXYZ: "bestxyz", ID_TIME: "time",
+              ID_INSPVAX: "inspvax", ID_CORRIMUDATA: "corrimudata", ID_INSCOV: "inscov"}
+_BODY_TIMED = (ID_CORRIMUDATA, ID_INSCOV)  # dated by their own week/seconds fields
 
 
 # ------------------------------------------------------------------ CRC and framing
@@ -226,7 +255,8 @@ class NovatelData:
     ``frames``: one row per good frame: ``offset``, ``length``, ``ascii`` (bool),
     ``msg_id``, ``t_gps`` (header time; NaN when the week is 0/unknown),
     ``time_status``. ``logs[name]`` for ``bestpos``, ``bestxyz``, ``bestvel``,
-    ``time``: column tables with ``t_gps`` and the body fields (enums as numbers).
+    ``time``, ``inspvax``, ``corrimudata``, ``inscov``: column tables with ``t_gps`` and
+    the body fields (enums as numbers; INSCOV matrices as (n, 9) columns).
     """
 
     frames: dict
@@ -311,19 +341,28 @@ def parse(data) -> NovatelData:
             if name == "reserved":
                 continue
             cols[name] = rows[name].astype(np.float64) if rows[name].dtype.kind == "f" else rows[name]
-        if mid == ID_BESTPOS:
+        if mid in (ID_BESTPOS, ID_INSPVAX):
             cols["h"] = cols["h_msl"] + cols["undulation"]
+        if mid in _BODY_TIMED:
+            cols["t_gps"] = np.where(cols["week"] > 0, cols["week"] * 604800.0 + cols["seconds"], np.nan)
         logs[_LOG_NAMES[mid]] = cols
     return NovatelData(frames, logs, skipped)
 
 
 def _ascii_record(tokens: list, dtype: np.dtype):
-    if len(tokens) < len(dtype.names):
+    widths = [int(np.prod(dtype[name].shape)) for name in dtype.names]
+    if len(tokens) < sum(widths):
         raise ValueError("too few fields")
     values = []
-    for name, tok in zip(dtype.names, tokens):
-        tok = tok.strip()
+    at = 0
+    for name, width in zip(dtype.names, widths):
         kind = dtype[name]
+        if kind.shape:
+            values.append(tuple(float(t) for t in tokens[at:at + width]))
+            at += width
+            continue
+        tok = tokens[at].strip()
+        at += 1
         if name in _ENUM_FIELDS:
             table = _inv(_ENUM_FIELDS[name])
             values.append(table[tok] if tok in table else int(tok))
@@ -386,7 +425,7 @@ def body_records(msg_id: int, columns: dict) -> np.ndarray:
     for name in dtype.names:
         if name in columns:
             rec[name] = columns[name]
-    if msg_id == ID_BESTPOS and "h" in columns and "h_msl" not in columns:
+    if msg_id in (ID_BESTPOS, ID_INSPVAX) and "h" in columns and "h_msl" not in columns:
         rec["h_msl"] = np.asarray(columns["h"]) - rec["undulation"]
     if msg_id == ID_BESTPOS and "datum" not in columns:
         rec["datum"] = 61
@@ -402,10 +441,12 @@ def serialize_ascii(msg_id: int, t_gps: float, record, *, port: str = "COM1", ti
     tokens = []
     for name in dtype.names:
         v = record[name]
-        if name in _ENUM_FIELDS:
+        if dtype[name].shape:
+            tokens.extend(repr(float(x)) for x in np.ravel(v))
+        elif name in _ENUM_FIELDS:
             tokens.append(_ENUM_FIELDS[name].get(int(v), str(int(v))))
         elif name in _HEX_FIELDS:
-            tokens.append(f"{int(v):02x}")
+            tokens.append(f"{int(v):0{2 * dtype[name].itemsize}x}")
         elif dtype[name].kind == "S":
             tokens.append('"' + bytes(v).decode() + '"')
         elif dtype[name].kind == "f":

@@ -485,6 +485,25 @@ def payloads(buf, packets: Packets) -> list[bytes]:
     return [b[o:o + n].tobytes() for o, n in zip(packets.payload_offset, packets.payload_len)]
 
 
+def flow_streams(buf, packets: Packets) -> list[tuple[tuple[int, int, int], bytes]]:
+    """The payload bytes of each flow ((proto, src port, dst port)), in capture order within a
+    flow, flows by first appearance: a serial-over-network stream (e.g. a receiver's TCP port)
+    read back as the byte stream its device sent (retransmitted segments are not removed)."""
+    b = as_u8(buf)
+    has = packets.payload_len > 0
+    keys = np.stack([packets.proto, packets.src_port, packets.dst_port], 1)[has]
+    offsets, lengths = packets.payload_offset[has], packets.payload_len[has]
+    if not len(keys):
+        return []
+    uniq, first, inverse = np.unique(keys, axis=0, return_index=True, return_inverse=True)
+    out = []
+    for k in np.argsort(first):
+        idx = np.flatnonzero(inverse.reshape(-1) == k)
+        data = b"".join(b[o:o + n].tobytes() for o, n in zip(offsets[idx], lengths[idx]))
+        out.append((tuple(int(v) for v in uniq[k]), data))
+    return out
+
+
 # ---------------------------------------------------------------- writing
 
 @nb.njit(cache=True)

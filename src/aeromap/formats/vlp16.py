@@ -119,20 +119,48 @@ MODELS: dict[str, LaserTable] = {
 }
 
 
-def model_for(product_id: int, packet_period_us: float | None = None) -> LaserTable:
+ROTATION_HZ = (5.0, 20.0)  # the spin rates VLP-16 and HDL-32E can be set to
+
+
+def model_for(product_id: int, packet_period_us: float | None = None,
+              block_step_deg: float | None = None) -> LaserTable:
     """Choose the laser table from a product id; 0x21 is decided by the packet period.
 
     Early VLP-16 firmware writes 0x21 (the HDL-32E's id). A VLP-16 packet spans
     24 sequences of 55.296 µs (1327 µs), an HDL-32E packet 12 of 46.08 µs (553 µs).
+    A single packet has no period: its azimuth step per block decides when only one model
+    can make it at a spin rate of 5-20 Hz (VLP-16 0.20-0.80°, HDL-32E 0.08-0.33°).
     """
     if product_id == 0x21:
-        if packet_period_us is not None and packet_period_us > 900:
-            return MODELS["VLP-16"]
-        return MODELS["HDL-32E"]
+        if packet_period_us is not None:
+            return MODELS["VLP-16"] if packet_period_us > 900 else MODELS["HDL-32E"]
+        fits = [name for name in ("VLP-16", "HDL-32E") if block_step_deg is not None and
+                _step_range(MODELS[name])[0] * 0.98 <= block_step_deg <= _step_range(MODELS[name])[1] * 1.02]
+        if len(fits) == 1:
+            return MODELS[fits[0]]
+        raise Vlp16Error("several data packets, or --model, to tell a VLP-16 from an HDL-32E (both write product "
+                         "id 0x21)", found=f"one packet with an azimuth step of {block_step_deg} deg per block")
     for table in (MODELS["VLP-16"], MODELS["VLP-16-HiRes"]):
         if product_id == table.product_ids[0]:
             return table
     raise Vlp16Error("a product id of a supported sensor (0x21, 0x22, 0x24)", found=f"0x{product_id:02X}")
+
+
+def _step_range(table: LaserTable) -> tuple[float, float]:
+    return tuple(360.0 * f * table.block_us * 1e-6 for f in ROTATION_HZ)
+
+
+def block_step_deg(buf, offset: int) -> float | None:
+    """Median azimuth step (deg) between the firing blocks of one data packet (dual mode:
+    between block pairs); None when the blocks do not advance."""
+    b = as_u8(buf)
+    az = gather_rows(b, offset + 2 + 100 * np.arange(BLOCKS), 2).astype(np.int64)
+    az = az[:, 0] | (az[:, 1] << 8)
+    if b[offset + 1204] == MODE_DUAL:
+        az = az[::2]
+    step = np.diff(az) % 36000
+    step = step[step > 0]
+    return float(np.median(step)) / 100.0 if len(step) else None
 
 
 # ------------------------------------------------------------------ decoding

@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 
 from aeromap import timebase
+from aeromap.errors import Vlp16Error
 from aeromap.formats import mip, nmea, novatel, rtklib_pos, vlp16
 from aeromap.pipeline.detect import detect
 from aeromap.pipeline.files import map_file
@@ -46,7 +47,6 @@ def _pcap(path) -> dict:
     host_first = host_last = None
     toh_steps = []
     backwards = 0
-    nov_payload = []
     for chunk in cap.chunks():
         n_data += len(chunk.data)
         n_pos += len(chunk.position)
@@ -72,8 +72,10 @@ def _pcap(path) -> dict:
     if n_data:
         steps = np.concatenate(toh_steps) if toh_steps else np.zeros(0)
         period = float(np.median(steps)) if len(steps) else None
-        pid = int(products.argmax())
-        table = vlp16.model_for(pid, period) if pid in (0x21, 0x22, 0x24) else None
+        try:
+            table = cap.detect_model()
+        except Vlp16Error as e:
+            table, result["model_note"] = None, e.expected
         result.update({
             "return_mode": {vlp16.RETURN_MODE_NAMES.get(m, f"0x{m:02X}"): int(c) for m, c in enumerate(modes) if c},
             "product_id": {f"0x{p:02X}": int(c) for p, c in enumerate(products) if c},
@@ -109,12 +111,15 @@ def _pcap(path) -> dict:
         result["duration_s"] = result["t_end_gps"] - result["t_start_gps"]
         if n_data > 1 and result["duration_s"] > 0:
             result["data_packet_rate_hz"] = (n_data - 1) / result["duration_s"]
-    if n_data == 0:
-        # not a lidar capture: look for NovAtel frames carried in the payloads
-        nov_payload = _payload_stream(cap)
-        nov = novatel.parse(nov_payload)
-        if len(nov.frames["offset"]):
-            result["carried"] = {"format": "novatel", **_novatel_summary(nov)}
+    if n_data == 0 and n_pos == 0:
+        carried = _carried_novatel(cap)
+        if carried is not None:  # a receiver's port captured: report the NovAtel stream first
+            return carried
+    if n_data == 0 and ref.dated:  # position packets only: their GPRMC dates them
+        dated = np.isfinite(pos["rmc_unix"]) & pos["rmc"].astype(bool)
+        t = timebase.toh_to_gps(pos["t_toh"][dated], pos["rmc_unix"][dated])
+        result.update({"time_source": "gprmc", "t_start_gps": float(t.min()), "t_end_gps": float(t.max()),
+                       "duration_s": float(t.max() - t.min())})
     skipped = cap.skipped.merge(ref.skipped)
     result["skipped"] = skipped.as_dict()
     result["records"] = n_data + n_pos + n_other
@@ -122,16 +127,26 @@ def _pcap(path) -> dict:
     return result
 
 
-def _payload_stream(cap: LidarCapture) -> bytes:
+def _carried_novatel(cap: LidarCapture) -> dict | None:
+    """A capture of a NovAtel receiver's TCP/UDP port: the NovAtel summary of its busiest flow,
+    then the container (capture flavour, packets, flows). None when no flow carries NovAtel."""
     from aeromap.formats import pcap
 
-    parts = []
-    state, pos = pcap.open_capture(cap.buf)
-    packets, _ = pcap.scan(cap.buf, state, pos)
-    for o, n in zip(packets.payload_offset, packets.payload_len):
-        if o >= 0 and n > 0:
-            parts.append(cap.buf[o:o + n].tobytes())
-    return b"".join(parts)
+    packets, state = pcap.read_all(cap.buf)
+    flows = pcap.flow_streams(cap.buf, packets)
+    parsed = [(key, novatel.parse(stream)) for key, stream in flows]
+    parsed = [(key, data) for key, data in parsed if len(data.frames["offset"])]
+    if not parsed:
+        return None
+    key, data = max(parsed, key=lambda kv: len(kv[1].frames["offset"]))
+    proto = {pcap.PROTO_TCP: "tcp", pcap.PROTO_UDP: "udp"}
+    out = {"format": "novatel", **_novatel_summary(data)}
+    out["container"] = {"format": state.flavour, "packets": int(len(packets)),
+                        "novatel_flow": {"transport": proto.get(key[0], str(key[0])), "src_port": key[1],
+                                         "dst_port": key[2]},
+                        "flows": [{"transport": proto.get(k[0], str(k[0])), "src_port": k[1], "dst_port": k[2],
+                                   "novatel_frames": int(len(d.frames["offset"]))} for k, d in parsed]}
+    return out
 
 
 def _mip(path) -> dict:
@@ -179,6 +194,19 @@ def _novatel_summary(data: novatel.NovatelData) -> dict:
                                                                if k in ("rate_hz", "gaps", "max_gap_s")},
                           "position_types": {novatel.POSITION_TYPE.get(int(t), str(t)): int(n) for t, n in zip(types, c)},
                           "median_sd_h_m": float(np.median(np.hypot(bp["sd_lat"], bp["sd_lon"])))}
+    iv = data.logs.get("inspvax")
+    if iv is not None and len(iv["t_gps"]):
+        states, c = np.unique(iv["ins_status"], return_counts=True)
+        types, k = np.unique(iv["pos_type"], return_counts=True)
+        out["inspvax"] = {"epochs": int(len(iv["t_gps"])),
+                          **{key: v for key, v in time_stats(iv["t_gps"]).items() if key in ("rate_hz", "gaps")},
+                          "ins_status": {novatel.INS_STATUS.get(int(t), str(t)): int(n) for t, n in zip(states, c)},
+                          "position_types": {novatel.POSITION_TYPE.get(int(t), str(t)): int(n) for t, n in zip(types, k)},
+                          "median_sd_azimuth_deg": float(np.median(iv["sd_azimuth_deg"]))}
+    for name in ("corrimudata", "inscov"):
+        log = data.logs.get(name)
+        if log is not None and len(log["t_gps"]):
+            out[name] = {"records": int(len(log["t_gps"])), "rate_hz": time_stats(log["t_gps"])["rate_hz"]}
     return out
 
 

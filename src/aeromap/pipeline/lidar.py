@@ -111,10 +111,14 @@ class LidarCapture:
     def detect_model(self) -> vlp16.LaserTable:
         """The laser table for this capture, from its first data packets."""
         for chunk in self.chunks(4000):
-            if len(chunk.data) >= 2:
+            if len(chunk.data):
                 hdr = vlp16.packet_header(self.buf, chunk.data.payload_offset[:200])
                 period = float(np.median(np.diff(hdr["toh_us"].astype(np.int64)))) if len(hdr["toh_us"]) > 1 else None
-                return vlp16.model_for(int(np.bincount(hdr["product_id"]).argmax()), period)
+                step = vlp16.block_step_deg(self.buf, int(chunk.data.payload_offset[0]))
+                try:
+                    return vlp16.model_for(int(np.bincount(hdr["product_id"]).argmax()), period, step)
+                except Vlp16Error as e:
+                    raise e.with_path(str(self.path)) from None
         raise Vlp16Error("Velodyne data packets (1206-byte UDP payloads to port "
                          f"{self.data_port})", found="none", path=str(self.path))
 
