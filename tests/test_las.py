@@ -71,7 +71,7 @@ def test_default_cloud_header_and_crs(default_cloud):
     assert np.allclose(summary["bounds_min"], xyz.min(0), atol=1e-3)
     counts = np.bincount(np.asarray(c.return_number), minlength=16)[1:]
     assert np.array_equal(h.number_of_points_by_return, counts) and counts.sum() == len(c.points)
-    assert summary["crs"] == "EPSG:32633 + ellipsoidal height" and summary["crs_record"] == "WKT1"
+    assert summary["crs"] == "EPSG:32633" and summary["vertical"] == "ellipsoidal" and summary["crs_record"] == "WKT1"
 
 
 def test_return_numbers_are_per_pulse_in_dual_mode(default_cloud):

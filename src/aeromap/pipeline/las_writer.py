@@ -165,13 +165,15 @@ class CloudWriter:
     """LAS/LAZ written chunk by chunk (atomically, by the caller's temp path) in ``target``'s
     layout; records the bounds; the writing of one chunk overlaps the computing of the next
     (a second thread). ``time_standard``: gps_time holds adjusted standard GPS time (else GPS
-    week time). ``system_identifier`` names the sensor system (32 characters)."""
+    week time). ``system_identifier`` names the sensor system (32 characters). ``threads`` 1:
+    compress on one thread only (batch workers)."""
 
     def __init__(self, tmp: Path, compress: bool, target: LasTarget, *, time_standard: bool = True,
-                 system_identifier: str = "", extra_dims=EXTRA_DIMS):
+                 system_identifier: str = "", extra_dims=EXTRA_DIMS, threads: int | None = None):
         from concurrent.futures import ThreadPoolExecutor
 
         self.tmp, self.compress, self.target, self.time_standard = tmp, compress, target, time_standard
+        self.threads = threads
         self.system_identifier, self.extra_dims = system_identifier, extra_dims
         self.header = self._writer = None
         self._pool = ThreadPoolExecutor(max_workers=1)
@@ -193,13 +195,18 @@ class CloudWriter:
                                           system_identifier=self.system_identifier,
                                           generating_software=SOFTWARE)
             self._writer = laspy.open(self.tmp, mode="w", header=self.header, do_compress=self.compress,
-                                      laz_backend=laspy.LazBackend.LazrsParallel if self.compress else None)
+                                      laz_backend=self._backend() if self.compress else None)
         if self._pending is not None:
             self._pending.result()
         self._pending = self._pool.submit(self._build_and_write, xyz, columns)
         lo, hi = bounds(np.ascontiguousarray(xyz))
         self.lo, self.hi = np.minimum(self.lo, lo), np.maximum(self.hi, hi)
         self.points += len(xyz)
+
+    def _backend(self):
+        import laspy
+
+        return laspy.LazBackend.Lazrs if self.threads == 1 else laspy.LazBackend.LazrsParallel
 
     def _build_and_write(self, xyz, columns) -> None:
         self._writer.write_points(las.points(self.header, xyz[:, 0], xyz[:, 1], xyz[:, 2], **columns))
