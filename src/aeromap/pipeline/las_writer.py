@@ -193,7 +193,7 @@ class CloudWriter:
             self.header = las.make_header(offsets, t.scales, version=t.las_version, extra_dims=self.extra_dims,
                                           gps_time_standard=self.time_standard, wkt=t.wkt, geokeys=t.geokeys,
                                           system_identifier=self.system_identifier,
-                                          generating_software=SOFTWARE)
+                                          generating_software=SOFTWARE, guid=content_guid(xyz, columns, t))
             self._writer = laspy.open(self.tmp, mode="w", header=self.header, do_compress=self.compress,
                                       laz_backend=self._backend() if self.compress else None)
         if self._pending is not None:
@@ -219,6 +219,18 @@ class CloudWriter:
             self._pool.shutdown()
             if self._writer is not None:
                 self._writer.close()
+
+
+def content_guid(xyz, columns: dict, target: LasTarget):
+    """A file GUID from the first points and the target: the same inputs give the same file,
+    different clouds (in practice) different GUIDs."""
+    import hashlib
+    import uuid
+
+    digest = hashlib.sha256(np.ascontiguousarray(xyz[:4096], np.float64).tobytes())
+    digest.update(np.ascontiguousarray(np.asarray(columns.get("gps_time", ()))[:4096], np.float64).tobytes())
+    digest.update(f"{target.name}|{target.las_version}|{target.wkt}".encode())
+    return uuid.UUID(bytes=digest.digest()[:16], version=5)
 
 
 def return_columns(sel: dict, scan_angle_deg) -> dict:

@@ -358,6 +358,16 @@ def write(product: TrajectoryProduct, out) -> Path:
     return out
 
 
+def _in_flight(path: str | None, flight: str | None) -> str | None:
+    """``path`` relative to the flight folder when inside it (raw/imu.mip), else as given."""
+    if path is None or flight is None:
+        return path
+    try:
+        return str(Path(path).resolve().relative_to(Path(flight).resolve()))
+    except ValueError:
+        return path
+
+
 def write_files(product: TrajectoryProduct, out: Path, paths: dict) -> None:
     """Write the three files of a trajectory whose table is ``out`` into ``paths`` (final name ->
     the name to write now, e.g. a temporary one)."""
@@ -365,9 +375,10 @@ def write_files(product: TrajectoryProduct, out: Path, paths: dict) -> None:
     kind = table_kind(out)
     epochs_path, json_path = sidecars(out)
     m = product.meta
-    about = {"flight": m.get("flight"), "filter": m.get("filter"), "smoothed": m.get("smoothed"),
+    about = {"filter": m.get("filter"), "smoothed": m.get("smoothed"),  # no paths: a copied flight makes the same bytes
              "origin": origin_metadata(m["origin_lat_lon_rad_h_m"]),
-             "source": {"imu": m.get("imu"), "gnss": m.get("gnss")}, "configuration": m.get("options")}
+             "source": {k: _in_flight(m.get(k), m.get("flight")) for k in ("imu", "gnss")},
+             "configuration": m.get("options")}
     write_table(paths[out], product.columns, kind, metadata={"product": "trajectory of the body origin", **about})
     write_table(paths[epochs_path], product.epochs, kind, metadata={"product": "trajectory GNSS epochs", **about},
                 fields=EPOCH_FIELDS)
