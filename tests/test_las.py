@@ -101,8 +101,10 @@ def test_scan_angle_known_answers():
 
     def angle(rpy_deg, R=None, beam=beam_right_down):
         rpy = np.radians(np.tile(rpy_deg, (2, 1)))
-        _, a = georeference(t, np.zeros((1, 3)), traj_t, pos, rpy, np.eye(3) if R is None else R, np.zeros(3),
-                            azimuth=np.array([beam[0]]), elevation=np.array([beam[1]]))
+        az, el = beam
+        point = 10 * np.array([[np.cos(el) * np.cos(az), -np.cos(el) * np.sin(az), np.sin(el) + 0.003]])  # + offset
+        _, a = georeference(t, point, traj_t, pos, rpy, np.eye(3) if R is None else R, np.zeros(3),
+                            elevation=np.array([el], np.float32))
         return a[0]
 
     # the lidar's x forward, y left, z up is FRD rotated 180° about x: beam right & 30° down -> 60° from nadir
@@ -111,7 +113,7 @@ def test_scan_angle_known_answers():
     assert angle((10, 0, 0), R) == pytest.approx(50.0)  # right wing down: nearer nadir
     assert angle((0, 0, 90), R) == pytest.approx(60.0)  # heading does not change it
     assert angle((0, 0, 0), R, beam=(np.radians(-90.0), np.radians(-30.0))) == pytest.approx(-60.0)  # left
-    assert angle((0, 0, 0), R, beam=(0.0, np.radians(-90.0))) == pytest.approx(0.0, abs=1e-9)  # nadir
+    assert angle((0, 0, 0), R, beam=(0.0, np.radians(-90.0))) == pytest.approx(0.0, abs=1e-5)  # nadir
     static = scan_angle_deg(np.array([np.radians(90.0)]), np.array([np.radians(-30.0)]), np.eye(3),
                             (0, 0, -1), (0, -1, 0))
     assert static[0] == pytest.approx(60.0)

@@ -7,8 +7,9 @@ quaternion slerp.
 
 Scan angle as LAS defines it: the angle of the emitted pulse from the vertical of the data's
 frame (0 = nadir, down), with the aircraft's attitude, negative to the left of the direction
-of flight. The pulse direction is the beam's (azimuth, elevation) in the lidar frame (not the
-point's direction, which holds the beam's vertical offset); its magnitude is the full angle
+of flight. The pulse direction is the beam's: its elevation, and the point's azimuth (a spinning
+lidar's beam offsets are vertical, so the point's own direction would be off by the offset
+over the range near the sensor); its magnitude is the full angle
 from nadir (0..180°), its sign that of the pulse's component along the body's right axis
 projected on the horizontal.
 """
@@ -22,7 +23,7 @@ from aeromap import frames
 
 
 @nb.njit(cache=True, parallel=True)
-def _georef(t, xyz, t_traj, pos, quat, R, lever, out, az, el, scan_deg):
+def _georef(t, xyz, t_traj, pos, quat, R, lever, out, el, scan_deg):
     n_traj = len(t_traj)
     for j in nb.prange(len(t)):
         i = np.searchsorted(t_traj, t[j]) - 1
@@ -57,8 +58,9 @@ def _georef(t, xyz, t_traj, pos, quat, R, lever, out, az, el, scan_deg):
         out[j, 2] = pos[i, 2] * (1 - f) + pos[i + 1, 2] * f + 2 * (x * z - w * y) * b0 \
             + 2 * (y * z + w * x) * b1 + (1 - 2 * (x * x + y * y)) * b2
         if len(scan_deg):
-            ce = np.cos(el[j])
-            ux, uy, uz = ce * np.cos(az[j]), -ce * np.sin(az[j]), np.sin(el[j])  # beam, lidar frame
+            rho = np.sqrt(px * px + py * py)  # the beam's azimuth is the point's: its offset shifts z only
+            ce, se = np.cos(el[j]), np.sin(el[j])
+            ux, uy, uz = (ce * px / rho, ce * py / rho, se) if rho > 0 else (0.0, 0.0, se)  # beam, lidar frame
             v0 = R[0, 0] * ux + R[0, 1] * uy + R[0, 2] * uz
             v1 = R[1, 0] * ux + R[1, 1] * uy + R[1, 2] * uz
             v2 = R[2, 0] * ux + R[2, 1] * uy + R[2, 2] * uz
@@ -66,28 +68,27 @@ def _georef(t, xyz, t_traj, pos, quat, R, lever, out, az, el, scan_deg):
             de = 2 * (x * y + w * z) * v0 + (1 - 2 * (x * x + z * z)) * v1 + 2 * (y * z - w * x) * v2
             dd = 2 * (x * z - w * y) * v0 + 2 * (y * z + w * x) * v1 + (1 - 2 * (x * x + y * y)) * v2
             right_n, right_e = 2 * (x * y - w * z), 1 - 2 * (x * x + z * z)  # body y axis in NED
-            angle = np.degrees(np.arccos(min(max(dd, -1.0), 1.0)))
+            angle = np.arccos(min(max(dd, -1.0), 1.0)) * (180.0 / np.pi)
             scan_deg[j] = -angle if dn * right_n + de * right_e < 0 else angle
 
 
-def georeference(t, xyz_lidar, t_traj, pos_ned, rpy, C_lidar_to_body, lever_arm_body, *, azimuth=None,
-                 elevation=None):
+def georeference(t, xyz_lidar, t_traj, pos_ned, rpy, C_lidar_to_body, lever_arm_body, *, elevation=None):
     """Points (n, 3) in the lidar frame at times ``t`` -> NED (m), along a trajectory.
 
     ``t_traj`` (sorted), ``pos_ned`` (m, n_traj x 3) and ``rpy`` (rad, n_traj x 3) of the body origin.
-    With the beams' ``azimuth`` and ``elevation`` (rad, lidar frame: x at azimuth 0, azimuth
-    clockwise about z up) returns ``(points, scan_angle_deg)`` (LAS scan angle, see the module).
+    With the beams' ``elevation`` (rad, above the lidar's x-y plane; the beam's azimuth is the
+    point's, as for a spinning lidar whose beam offsets are vertical) returns
+    ``(points, scan_angle_deg)`` (LAS scan angle, see the module).
     """
     quat = frames.euler_to_quat(rpy[:, 0], rpy[:, 1], rpy[:, 2])
     out = np.empty((len(t), 3))
-    with_scan = azimuth is not None
+    with_scan = elevation is not None
     scan = np.empty(len(t) if with_scan else 0)
-    az = np.asarray(azimuth if with_scan else scan, np.float64)
-    el = np.asarray(elevation if with_scan else scan, np.float64)
+    el = np.ascontiguousarray(elevation) if with_scan else np.empty(0, np.float32)
     _georef(np.asarray(t, np.float64), np.ascontiguousarray(xyz_lidar, np.float64),
             np.asarray(t_traj, np.float64), np.ascontiguousarray(pos_ned, np.float64), np.ascontiguousarray(quat),
             np.ascontiguousarray(C_lidar_to_body, np.float64), np.asarray(lever_arm_body, np.float64), out,
-            az, el, scan)
+            el, scan)
     return (out, scan) if with_scan else out
 
 

@@ -114,8 +114,8 @@ def evaluate_cubic(pts, centre, half, coef, out):
             out[i, c] = acc
 
 
-_WRITTEN = ("t_gps", "x", "y", "z", "intensity", "return_type", "return_number", "number_of_returns", "azimuth",
-            "elevation", "ring", "laser_id")
+_WRITTEN = ("t_gps", "x", "y", "z", "intensity", "return_type", "return_number", "number_of_returns", "elevation",
+            "ring", "laser_id")
 
 
 def _keep_returns(cols: dict, returns: str) -> np.ndarray:
@@ -207,8 +207,7 @@ def build_cloud(source, out, *, trajectory="ins", crs: str | None = None, t_u: f
                 now = time.perf_counter()
                 timing["decode"] += now - clock
                 pts, scan = georeference(sel["t_gps"], np.stack([sel["x"], sel["y"], sel["z"]], 1), traj.t_gps,
-                                         traj.pos_ned, traj.rpy, R, lever, azimuth=sel["azimuth"],
-                                         elevation=sel["elevation"])
+                                         traj.pos_ned, traj.rpy, R, lever, elevation=sel["elevation"])
                 clock = time.perf_counter()
                 timing["georeference"] += clock - now
                 xyz = to_crs(pts) if to_crs is not None else pts
