@@ -20,12 +20,20 @@ def _public(d: dict) -> dict:
 
 @app.command("trajectory")
 def trajectory_cmd(traj: Path = typer.Argument(..., help="Trajectory table (.parquet/.csv)."),
-                   truth: Path = typer.Option(..., "--truth", help="Truth trajectory table, or with --outages the "
-                                                                   "GNSS solution (.pos) holding the held-out fixes."),
+                   truth: Path = typer.Option(None, "--truth", help="Truth trajectory table, or with --outages the "
+                                                                    "GNSS solution (.pos) holding the held-out fixes "
+                                                                    "(default there: the flight's raw/gnss.pos)."),
+                   reference: Path = typer.Option(None, "--reference", help="An estimate to compare with instead of a "
+                                                                            "truth, e.g. FLIGHT/reference/autopilot.parquet "
+                                                                            "(yaw compared after its last yaw reset)."),
                    flight: Path = typer.Option(None, "--flight", help="Flight folder of the raw data (default: the "
                                                                       "one recorded in the trajectory's JSON)."),
                    outages: str = typer.Option(None, "--outages", help="FIRST:EVERY:LENGTH[:MARGIN]: score on the "
-                                                                       "RTK-fixed epochs withheld in these windows."),
+                                                                       "GNSS epochs withheld in these windows."),
+                   held_out: str = typer.Option("best", "--held-out", help="With --outages, which held-out epochs to "
+                                                                           "score: best (the most accurate quality "
+                                                                           "among them), any, fix, float, ppp, dgps, "
+                                                                           "sbas or single."),
                    as_json: bool = typer.Option(False, "--json", help="Print JSON."),
                    plots: Path = typer.Option(None, "--plots", help="Write PNG figures into this folder.")):
     """Position, velocity and attitude errors, NEES, and the raw data's errors for comparison."""
@@ -34,7 +42,7 @@ def trajectory_cmd(traj: Path = typer.Argument(..., help="Trajectory table (.par
 
     with reported_errors():
         spec = Outages.parse(outages) if outages else None
-        r = evaluate.evaluate(traj, truth, flight=flight, outages=spec)
+        r = evaluate.evaluate(traj, truth, reference=reference, flight=flight, outages=spec, held_out=held_out)
         label = f"{r.get('filter') or traj.stem}{'_forward' if r.get('filter') == 'ins' and r.get('smoothed') is False else ''}"
         if plots is not None:
             if spec is not None:
@@ -48,11 +56,14 @@ def trajectory_cmd(traj: Path = typer.Argument(..., help="Trajectory table (.par
         return
     con = Console()
     if spec is not None:
-        con.print(f"{label}: {r['held_out_epochs']} held-out fixes in {len(r['windows'])} windows: horizontal RMS "
+        con.print(f"{label}: {r['held_out_epochs']} held-out epochs ({r['held_out_quality']} quality; held out by "
+                  f"quality: {r['held_out_by_quality']}) in {len(r['windows'])} windows: horizontal RMS "
                   f"{r['outage_h_rmse_m']:.3f} m, p95 {r['outage_h_p95_m']:.3f} m, max {r['outage_h_max_m']:.3f} m; "
-                  f"vertical RMS {r['outage_v_rmse_m']:.3f} m", highlight=False)
+                  f"vertical RMS {r['outage_v_rmse_m']:.3f} m; baseline (GNSS interpolated across the gaps) "
+                  f"horizontal RMS {_m(r['baseline_h_rmse_m'])}", highlight=False)
         return
-    t = Table(title=f"{label} against truth ({r['samples']} samples, {r['duration_s']:.0f} s)")
+    against = f"the {r['reference']} reference" if "reference" in r else "truth"
+    t = Table(title=f"{label} against {against} ({r['samples']} samples, {r['duration_s']:.0f} s)")
     for col in ("quantity", "RMS", "p95", "max", "raw RMS", "ratio"):
         t.add_column(col, justify="right")
     for name, unit, raw in [("pos_{}_3d_m", "m", "raw_gnss_pos_{}_3d_m"), ("pos_{}_h_m", "m", "raw_gnss_pos_{}_h_m"),
@@ -65,11 +76,19 @@ def trajectory_cmd(traj: Path = typer.Argument(..., help="Trajectory table (.par
                   f"{r[name.format('p95')]:.4f}", f"{r[name.format('max')]:.4f}",
                   f"{raw_v:.4f}" if raw_v else "-", f"{ratio:.3f}" if ratio else "-")
     con.print(t)
+    if "reference" in r:
+        con.print(f"{r['note']}; yaw compared "
+                  + (f"after the reference's last yaw reset ({r['yaw_resets']} resets)" if r["yaw_compared_after_gps"]
+                     else "over the whole flight (no yaw reset in the reference)"), highlight=False)
     if "nees_mean" in r:
         lo, hi = r["nees_band95"]
         con.print(f"NEES position {r['nees_mean']:.2f} (3 dof; 95 % band of the mean {lo:.2f}-{hi:.2f} for "
                   f"{r['nees_effective_samples']:.0f} independent of {r['nees_samples']} one-second samples), "
                   f"attitude {r['nees_att_mean']:.2f}", highlight=False)
+
+
+def _m(v) -> str:
+    return "-" if v is None else f"{v:.3f} m"
 
 
 @app.command("cloud")

@@ -11,7 +11,7 @@ from aeromap.cli.common import reported_errors
 from aeromap.pipeline.importers import CsvLayout, import_imu_csv
 from aeromap.timebase import format_gps
 
-app = typer.Typer(help="Import public GNSS/INS data into flight folders.", no_args_is_help=True)
+app = typer.Typer(help="Import public GNSS/INS data and autopilot logs into flight folders.", no_args_is_help=True)
 
 
 @app.command("imu-csv")
@@ -39,3 +39,48 @@ def imu_csv_cmd(imu_csv: Path = typer.Argument(..., help="IMU CSV file."),
               highlight=False)
     if s["warning"]:
         con.print(f"[yellow]warning:[/yellow] {s['warning']}")
+
+
+def _autopilot_cmd(kind: str, log: Path, out: Path, rig: Path | None, imu_instance: int | None,
+                   gnss_instance: int | None) -> None:
+    from aeromap.pipeline.autopilot.flight import import_dataflash, import_ulog
+
+    with reported_errors():
+        run = import_ulog if kind == "ulog" else import_dataflash
+        s = run(log, out, rig=rig, imu_instance=imu_instance, gnss_instance=gnss_instance)
+    con = Console()
+    con.print(f"{s['imu_rows']} IMU samples ({s['imu_source']}, {s['imu_rate_hz']:.1f} Hz), {s['gnss_epochs']} GNSS "
+              f"epochs ({s['gnss_source']}), {format_gps(s['start_gps'])} .. {format_gps(s['end_gps'])} -> {out}/; "
+              f"GNSS delay {s['gnss_delay_s'] * 1e3:.0f} ms ({s['gnss_delay_from']}) applied, clock drift "
+              f"{s['clock_fit']['drift_ppm']:.1f} ppm, residual {s['clock_fit']['residual_rms_ms']:.1f} ms RMS",
+              highlight=False)
+    if s["yaw_resets"]:
+        con.print(f"autopilot yaw resets: {len(s['yaw_resets'])}, the last at {format_gps(s['yaw_resets'][-1]['t_gps'])}",
+                  highlight=False)
+    for w in s["warnings"]:
+        con.print(f"[yellow]warning:[/yellow] {w}", highlight=False)
+
+
+_RIG_HELP = "Rig TOML overriding the one read from the log's parameters."
+_IMU_HELP = "IMU instance (default: the autopilot's selected/first IMU)."
+_GNSS_HELP = "GNSS receiver instance (default: the autopilot's selected/first receiver)."
+
+
+@app.command("ulog")
+def ulog_cmd(log: Path = typer.Argument(..., help="PX4 ULog (.ulg)."),
+             out: Path = typer.Option(..., "--out", help="Flight folder to write."),
+             rig: Path = typer.Option(None, "--rig", help=_RIG_HELP),
+             imu_instance: int = typer.Option(None, "--imu-instance", help=_IMU_HELP),
+             gnss_instance: int = typer.Option(None, "--gnss-instance", help=_GNSS_HELP)):
+    """PX4 flight log -> a flight folder (raw/imu.mip, raw/gnss.pos, reference/autopilot.parquet, flight.toml)."""
+    _autopilot_cmd("ulog", log, out, rig, imu_instance, gnss_instance)
+
+
+@app.command("dataflash")
+def dataflash_cmd(log: Path = typer.Argument(..., help="ArduPilot DataFlash log (.bin, or its text form .log)."),
+                  out: Path = typer.Option(..., "--out", help="Flight folder to write."),
+                  rig: Path = typer.Option(None, "--rig", help=_RIG_HELP),
+                  imu_instance: int = typer.Option(None, "--imu-instance", help=_IMU_HELP),
+                  gnss_instance: int = typer.Option(None, "--gnss-instance", help=_GNSS_HELP)):
+    """ArduPilot flight log -> a flight folder (raw/imu.mip, raw/gnss.pos, reference/autopilot.parquet, flight.toml)."""
+    _autopilot_cmd("dataflash", log, out, rig, imu_instance, gnss_instance)

@@ -14,7 +14,7 @@ from aeromap.pipeline.inspect import inspect_file
 from aeromap.timebase import format_gps
 
 
-def inspect_cmd(files: list[Path] = typer.Argument(..., help="Raw files (pcap, MIP, NovAtel, RTKLIB .pos, NMEA)."),
+def inspect_cmd(files: list[Path] = typer.Argument(..., help="Raw files (pcap, MIP, NovAtel, RTKLIB .pos, NMEA, PX4 ULog, ArduPilot DataFlash)."),
                 as_json: bool = typer.Option(False, "--json", help="One JSON object per file, one per line.")):
     """Autodetect the format of raw files and print what they hold."""
     failed = 0
@@ -50,6 +50,9 @@ def _print(s: dict) -> None:
             continue
         if isinstance(value, float):
             value = f"{value:.6g}"
+        elif isinstance(value, dict) and value and all(isinstance(v, dict) and "count" in v for v in value.values()):
+            value = "\n".join(f"{name}: {v['count']}" + (f" @ {v['rate_hz']:.1f} Hz" if v.get("rate_hz") else "")
+                               for name, v in value.items())
         table.add_row(key.replace("_", " "), str(value))
     from rich.console import Console
 

@@ -9,7 +9,9 @@ import numpy as np
 from aeromap.errors import UnknownFormatError
 from aeromap.formats import mip, nmea, novatel, pcap
 
-FORMATS = ("pcap", "mip", "novatel", "rtklib_pos", "nmea")
+FORMATS = ("pcap", "mip", "novatel", "rtklib_pos", "nmea", "ulog", "dataflash")
+ULOG_MAGIC = b"ULog\x01\x12\x35"
+DATAFLASH_FMT_HEAD = b"\xa3\x95\x80"
 _PROBE = 65536
 
 
@@ -21,12 +23,16 @@ def detect(path, head: np.ndarray | None = None) -> str:
             head = np.frombuffer(f.read(_PROBE), np.uint8)
     if len(head) == 0:
         raise UnknownFormatError("a non-empty file", found="0 bytes", path=str(path))
+    text = head.tobytes()
+    if text.startswith(ULOG_MAGIC):
+        return "ulog"
+    if text.startswith(DATAFLASH_FMT_HEAD) or text.lstrip().startswith(b"FMT, "):
+        return "dataflash"
     try:
         pcap.open_capture(head)
         return "pcap"
     except Exception:
         pass
-    text = head.tobytes()
     _, _, mip_len, _ = mip.frame(head)
     mip_bytes = int((mip_len + 6).sum())
     nov_bytes = int(novatel.parse(head).frames["length"].sum())
@@ -41,7 +47,7 @@ def detect(path, head: np.ndarray | None = None) -> str:
         return "nmea"
     if _looks_like_pos(lines) and path.suffix.lower() == ".pos":
         return "rtklib_pos"
-    raise UnknownFormatError("pcap, MIP, NovAtel OEM, RTKLIB .pos or NMEA", found=f"{text[:16]!r}...",
+    raise UnknownFormatError("pcap, MIP, NovAtel OEM, RTKLIB .pos, NMEA, PX4 ULog or ArduPilot DataFlash", found=f"{text[:16]!r}...",
                              offset=0, path=str(path))
 
 

@@ -8,10 +8,17 @@ independent, with the chi-square 95 % band of their mean. The raw data of the sa
 flight is scored the same way: GNSS antenna positions moved to the body origin with the
 true attitude, and the IMU filter's attitude.
 
-Against held-out fixes (real data, ``--outages``): the RTK-fixed epochs (Q = 1) of a
-solution file inside the outage windows; the estimate is interpolated to each fix time
-and moved to the antenna with the lever arm and its own attitude; errors resolved in the
-local NED frame of each fix.
+Against a reference that is not a truth (``--reference``, e.g. an autopilot's own estimate
+written by ``aeromap import ulog|dataflash``): the same scores and keys, plus
+``reference: "autopilot"``; yaw is compared only after the reference's last yaw reset
+(read from the reference's JSON sidecar), as the autopilot re-aligns its heading in flight.
+
+Against held-out fixes (real data, ``--outages``): the epochs of a solution file inside the
+outage windows, of the best quality held out (RTK fixed when there are any, else float,
+PPP, DGNSS, SBAS, single) or of any quality; the estimate is interpolated to each fix
+time and moved to the antenna with the lever arm and its own attitude; errors resolved
+in the local NED frame of each fix. Beside it the baseline of the same windows: the
+GNSS epochs left in, interpolated linearly across each gap.
 """
 
 from __future__ import annotations
@@ -77,7 +84,8 @@ def effective_samples(x) -> float:
     return float(n / (1.0 + 2.0 * total))
 
 
-def against_truth(traj: dict, meta: dict, truth: dict, flight: Path | None) -> dict:
+def against_truth(traj: dict, meta: dict, truth: dict, flight: Path | None, yaw_from_gps: float | None = None) -> dict:
+    """Scores against a truth table; ``yaw_from_gps`` limits the yaw scores to later times."""
     origin = tuple(meta.get("origin_lat_lon_rad_h_m") or (truth["lat"][0], truth["lon"][0], truth["h"][0]))
     t = traj["t_gps"]
     inside = (t >= truth["t_gps"][0]) & (t <= truth["t_gps"][-1])
@@ -99,12 +107,15 @@ def against_truth(traj: dict, meta: dict, truth: dict, flight: Path | None) -> d
     datt = {}
     for k in ("roll", "pitch", "yaw"):
         datt[k] = frames.wrap_angle(tr[k] - tru[k])
+        if k == "yaw" and yaw_from_gps is not None:
+            datt[k] = np.where(t > yaw_from_gps, datt[k], np.nan)
         for stat, v in summary(np.degrees(datt[k])).items():
             out[f"{k}_{stat}_deg"] = v
     # NEES once per second
     rate = (len(t) - 1) / max(t[-1] - t[0], 1e-9)
     pick = np.arange(0, len(t), max(1, int(round(rate))))
-    if {"sd_n", "cov_ne"} <= set(tr):
+    pick = pick[np.isfinite(d[pick]).all(1) & np.isfinite([datt[k][pick] for k in datt]).all(0)]
+    if {"sd_n", "cov_ne"} <= set(tr) and len(pick):
         P = np.zeros((len(pick), 3, 3))
         for a, b, key in [(0, 0, "sd_n"), (1, 1, "sd_e"), (2, 2, "sd_d")]:
             P[:, a, b] = tr[key][pick] ** 2
@@ -161,53 +172,137 @@ def raw_scores(flight: Path, truth: dict, origin, t0: float, t1: float) -> dict:
     return out
 
 
-def against_fixes(traj: dict, meta: dict, pos_path: Path, outages: Outages, flight: Path | None) -> dict:
-    """Score on the held-out RTK-fixed epochs inside the outage windows."""
+# Solution qualities from the most to the least accurate (RTKLIB Q codes).
+QUALITY_RANK = (rtklib_pos.Q_FIX, rtklib_pos.Q_FLOAT, rtklib_pos.Q_PPP, rtklib_pos.Q_DGPS, rtklib_pos.Q_SBAS,
+                rtklib_pos.Q_SINGLE)
+HELD_OUT_CHOICES = ("best", "any") + tuple(rtklib_pos.Q_NAMES[q] for q in QUALITY_RANK)
+
+
+def held_out_selection(q: np.ndarray, candidates: np.ndarray, choice: str) -> tuple[np.ndarray, str]:
+    """Which held-out epochs to score: ``best`` (the most accurate quality among them), ``any``
+    (every epoch with a solution) or one quality by name; returns (mask, the quality scored)."""
+    if choice not in HELD_OUT_CHOICES:
+        raise ConfigError(f"--held-out {choice!r}: one of {', '.join(HELD_OUT_CHOICES)}")
+    usable = candidates & np.isin(q, QUALITY_RANK)
+    if choice == "any":
+        return usable, "any"
+    if choice == "best":
+        present = [code for code in QUALITY_RANK if (usable & (q == code)).any()]
+        code = present[0] if present else rtklib_pos.Q_FIX
+    else:
+        code = next(c for c, name in rtklib_pos.Q_NAMES.items() if name == choice)
+    return usable & (q == code), rtklib_pos.Q_NAMES[code]
+
+
+def _antenna_errors(est: dict, lever: np.ndarray, lat: np.ndarray, lon: np.ndarray, h: np.ndarray) -> np.ndarray:
+    """Estimate (body origin moved to the antenna) minus fix, NED at the fix (n, 3)."""
+    C = frames.euler_to_dcm(est["roll"], est["pitch"], est["yaw"])
+    fix_ecef = frames.geodetic_to_ecef(lat, lon, h)
+    body_ecef = frames.geodetic_to_ecef(est["lat"], est["lon"], est["h"])
+    body_ned = np.einsum("nij,nj->ni", frames.C_ecef_to_ned(lat, lon), body_ecef - fix_ecef)
+    return body_ned + C @ lever
+
+
+def _interpolation_baseline(sol: dict, t_fix: np.ndarray, windows: np.ndarray, scored: np.ndarray) -> np.ndarray:
+    """The GNSS left in (all epochs with a solution, outside the windows) interpolated linearly
+    across the gaps to the scored epochs; minus the fix, NED at the fix (n, 3)."""
+    left = ~in_windows(t_fix, windows) & np.isin(sol["q"], QUALITY_RANK)
+    lat, lon = np.radians(sol["lat_deg"]), np.radians(sol["lon_deg"])
+    if left.sum() < 2:
+        return np.full((int(scored.sum()), 3), np.nan)
+    o = (lat[left][0], lon[left][0], sol["h"][left][0])
+    ned = frames.geodetic_to_ned(lat[left], lon[left], sol["h"][left], *o)
+    t = t_fix[scored]
+    interp = np.stack([np.interp(t, t_fix[left], ned[:, k]) for k in range(3)], 1)
+    fix = frames.geodetic_to_ned(lat[scored], lon[scored], sol["h"][scored], *o)
+    return interp - fix
+
+
+def against_fixes(traj: dict, meta: dict, pos_path: Path, outages: Outages, flight: Path | None,
+                  held_out: str = "best") -> dict:
+    """Score on the held-out epochs inside the outage windows (see :func:`held_out_selection`)."""
     sol = rtklib_pos.parse(Path(pos_path).read_bytes()).columns
     t_fix = sol["t_gps"]
     windows = outages.windows(t_fix[0], t_fix[-1])
-    held = in_windows(t_fix, windows) & (sol["q"] == rtklib_pos.Q_FIX)
-    held &= (t_fix >= traj["t_gps"][0]) & (t_fix <= traj["t_gps"][-1])
+    candidates = in_windows(t_fix, windows) & (t_fix >= traj["t_gps"][0]) & (t_fix <= traj["t_gps"][-1])
+    held, quality = held_out_selection(sol["q"], candidates, held_out)
     if not held.any():
-        raise ConfigError(f"{pos_path}: no RTK-fixed epoch inside the outage windows and the trajectory's span")
+        raise ConfigError(f"{pos_path}: no held-out epoch of quality {quality!r} inside the outage windows and the "
+                          f"trajectory's span (give --held-out any to score epochs of every quality)")
+    counts = {rtklib_pos.Q_NAMES.get(int(k), str(k)): int(n)
+              for k, n in zip(*np.unique(sol["q"][candidates], return_counts=True))}
     lever = np.zeros(3)
     if flight is not None:
         lever = np.asarray(load_flight_toml(Path(flight) / "flight.toml")[0].gnss.antenna.lever_arm_m, np.float64)
     t = t_fix[held]
     est = interpolate(traj, t, ["lat", "lon", "h", "roll", "pitch", "yaw"], wrap=False)
-    C = frames.euler_to_dcm(est["roll"], est["pitch"], est["yaw"])
-    fix_lat, fix_lon = np.radians(sol["lat_deg"][held]), np.radians(sol["lon_deg"][held])
-    fix_ecef = frames.geodetic_to_ecef(fix_lat, fix_lon, sol["h"][held])
-    body_ecef = frames.geodetic_to_ecef(est["lat"], est["lon"], est["h"])
-    R = frames.C_ecef_to_ned(fix_lat, fix_lon)
-    body_ned = np.einsum("nij,nj->ni", R, body_ecef - fix_ecef)
-    est_ant = body_ned + C @ lever
-    err = est_ant  # estimate minus fix, NED at the fix
+    err = _antenna_errors(est, lever, np.radians(sol["lat_deg"][held]), np.radians(sol["lon_deg"][held]),
+                          sol["h"][held])
+    base = _interpolation_baseline(sol, t_fix, windows, held)
     h = np.hypot(err[:, 0], err[:, 1])
-    out = {"outages": outages.text(), "held_out_epochs": int(held.sum()),
+    bh = np.hypot(base[:, 0], base[:, 1])
+    out = {"outages": outages.text(), "held_out_epochs": int(held.sum()), "held_out_quality": quality,
+           "held_out_by_quality": counts,
            "outage_h_rmse_m": summary(h)["rmse"], "outage_h_p95_m": summary(h)["p95"],
            "outage_h_max_m": summary(h)["max"], "outage_v_rmse_m": summary(err[:, 2])["rmse"],
-           "outage_v_max_m": summary(err[:, 2])["max"], "windows": []}
+           "outage_v_max_m": summary(err[:, 2])["max"],
+           "baseline": "GNSS left in, interpolated linearly across each gap",
+           "baseline_h_rmse_m": summary(bh)["rmse"], "baseline_h_max_m": summary(bh)["max"],
+           "baseline_v_rmse_m": summary(base[:, 2])["rmse"], "windows": []}
     for a, b in windows:
         w = (t >= a) & (t < b)
         if w.any():
             out["windows"].append({"start_s": float(a - t_fix[0]), "end_s": float(b - t_fix[0]), "epochs": int(w.sum()),
                                    "h_rmse_m": summary(h[w])["rmse"], "h_max_m": summary(h[w])["max"],
-                                   "v_rmse_m": summary(err[w, 2])["rmse"]})
+                                   "v_rmse_m": summary(err[w, 2])["rmse"], "baseline_h_rmse_m": summary(bh[w])["rmse"]})
     out["_series"] = {"t": t, "h": h, "v": err[:, 2]}
     return out
 
 
-def evaluate(traj_path, truth_path, *, flight=None, outages: Outages | None = None) -> dict:
+def load_reference(path) -> tuple[dict, dict]:
+    """A reference trajectory table and its JSON sidecar (``{}`` when there is none)."""
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"--reference {path}: no such file")
+    cols = read_table(path)
+    missing = {"t_gps", "lat", "lon", "h", "vn", "ve", "vd", "roll", "pitch", "yaw"} - set(cols)
+    if missing:
+        raise ConfigError(f"--reference {path}: not a trajectory table (missing {', '.join(sorted(missing))})")
+    side = sidecars(path)[1]
+    return cols, (json.loads(side.read_text()) if side.exists() else {})
+
+
+def evaluate(traj_path, truth_path=None, *, reference=None, flight=None, outages: Outages | None = None,
+             held_out: str = "best") -> dict:
+    """Score a trajectory: against a truth table, a reference estimate (``reference``), or with
+    ``outages`` against the held-out epochs of a solution file (default: the flight's raw/gnss.pos)."""
     traj, meta = load_trajectory_file(traj_path)
     flight = Path(flight) if flight else (Path(meta["flight"]) if meta.get("flight") else None)
     if flight is not None and not (flight / "flight.toml").exists():
         flight = None
-    truth_path = Path(truth_path)
-    base = {"trajectory": str(traj_path), "truth": str(truth_path), "flight": str(flight) if flight else None,
-            "filter": meta.get("filter"), "smoothed": meta.get("smoothed")}
     if outages is not None:
-        return {**base, **against_fixes(traj, meta, truth_path, outages, flight)}
+        if truth_path is None:
+            if flight is None or not (flight / "raw/gnss.pos").exists():
+                raise ConfigError("--outages needs --truth SOLUTION.pos (the trajectory's flight has no raw/gnss.pos)")
+            truth_path = flight / "raw/gnss.pos"
+    elif (truth_path is None) == (reference is None):
+        raise ConfigError("give one of --truth TRUTH (a truth trajectory) and --reference REFERENCE "
+                          "(an estimate to compare with, e.g. FLIGHT/reference/autopilot.parquet)")
+    base = {"trajectory": str(traj_path), "truth": str(truth_path) if truth_path else None,
+            "flight": str(flight) if flight else None, "filter": meta.get("filter"), "smoothed": meta.get("smoothed")}
+    if outages is not None:
+        return {**base, **against_fixes(traj, meta, Path(truth_path), outages, flight, held_out)}
+    if reference is not None:
+        ref, ref_meta = load_reference(reference)
+        yaw_from = ref_meta.get("last_yaw_reset_gps")
+        result = {**base, "reference": ref_meta.get("reference", "reference"), "reference_file": str(reference),
+                  "note": "no truth: agreement with the reference's own estimate, not accuracy",
+                  "yaw_compared_after_gps": yaw_from,
+                  "yaw_resets": len(ref_meta.get("yaw_resets", [])),
+                  **against_truth(traj, meta, ref, flight, yaw_from)}
+        result["_traj"], result["_truth"] = traj, ref
+        return result
+    truth_path = Path(truth_path)
     if not truth_path.is_file():
         raise ConfigError(f"{truth_path}: no such truth file")
     truth = read_table(truth_path)

@@ -212,4 +212,13 @@ def _nmea(path) -> dict:
             "skipped": skipped.as_dict()}
 
 
-_INSPECTORS = {"pcap": _pcap, "mip": _mip, "novatel": _novatel, "rtklib_pos": _rtklib, "nmea": _nmea}
+def _autopilot(kind: str):
+    def run(path) -> dict:
+        from aeromap.pipeline.autopilot import inspect as autopilot
+
+        return autopilot.inspect_ulog(path) if kind == "ulog" else autopilot.inspect_dataflash(path)
+    return run
+
+
+_INSPECTORS = {"pcap": _pcap, "mip": _mip, "novatel": _novatel, "rtklib_pos": _rtklib, "nmea": _nmea,
+               "ulog": _autopilot("ulog"), "dataflash": _autopilot("dataflash")}

@@ -240,7 +240,6 @@ def read_dataflash(path, *, imu_instance: int | None = None, gnss_instance: int 
                        f"{'' if nx and ny else ' (absent ones 0)'}; AHRS_ORIENTATION={int(orient)} already applied "
                        f"by ArduPilot to the logged IMU")
     info = {"firmware": [m.get("Message") for m in msgs.text.get("MSG", [])][:4]}
-    size = path.stat().st_size
     log = AutopilotLog(kind="dataflash", path=path, imu=imu, gnss=gnss, attitude=att, position=pos, params=params,
                        imu_rotation=rotation, imu_lever=lever_from(params, f"INS_POS{n_imu + 1}_"),
                        antenna_lever=lever_from(params, f"GPS_POS{n_gnss + 1}_"), gnss_delay_s=_delay(params, n_gnss),
@@ -248,7 +247,20 @@ def read_dataflash(path, *, imu_instance: int | None = None, gnss_instance: int 
     if msgs.read_error:
         log.skipped.add("read_error_at_tail", 1)
         log.info["read_error"] = msgs.read_error
-    tail = size - int(getattr(reader, "offset", size))
-    if tail > 0:
-        log.skipped.add("undecoded_tail_bytes", tail)
+    tail = truncated_tail(reader)
+    if tail:
+        log.skipped.add("truncated_last_message_bytes", tail)
     return log
+
+
+def truncated_tail(reader) -> int:
+    """Bytes of a last message cut off by the end of the file (0 for a complete binary log),
+    from DFReader's index of message offsets and the formats' lengths."""
+    offsets, formats = getattr(reader, "offsets", None), getattr(reader, "formats", {})
+    if not offsets:
+        return 0
+    last = max(((o[-1], formats[t].len) for t, o in enumerate(offsets) if o and t in formats), default=None)
+    if last is None:
+        return 0
+    start, length = last
+    return int(reader.data_len - start) if start + length > reader.data_len else 0

@@ -1,0 +1,96 @@
+"""``aeromap inspect`` of autopilot logs: topics or message types with counts and rates,
+the time span (boot clock, and GPS time when the GNSS gives it), GNSS fix statistics."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from aeromap.errors import AeromapError
+from aeromap.pipeline.autopilot.log import GnssSeries, fit_boot_to_gps, series_rate
+
+FIX_NAMES = {0: "no GPS", 1: "no fix", 2: "2D", 3: "3D", 4: "DGPS/SBAS", 5: "RTK float", 6: "RTK fixed"}
+
+
+def _gnss_stats(g: GnssSeries | None, delay_s: float, path) -> dict:
+    if g is None:
+        return {"gnss": None, "t_start_gps": None, "t_end_gps": None}
+    types, counts = np.unique(g.fix_type, return_counts=True)
+    fix = g.fix_type >= 3
+    out = {"gnss": {"source": g.source, "epochs": int(len(g.t_boot)), "rate_hz": series_rate(g.t_boot),
+                    "fix_types": {FIX_NAMES.get(int(t), str(int(t))): int(c) for t, c in zip(types, counts)},
+                    "with_gps_time": int(np.isfinite(g.t_gps).sum()),
+                    "median_satellites": float(np.median(g.satellites[fix])) if fix.any() else None,
+                    "median_sd_h_m": float(np.nanmedian(g.sd_h[fix])) if fix.any() else None,
+                    "median_sd_v_m": float(np.nanmedian(g.sd_v[fix])) if fix.any() else None,
+                    "accuracy_from": g.accuracy_source}}
+    try:
+        fit = fit_boot_to_gps(g, delay_s, path)
+        out["time_source"] = "GNSS"
+        out["clock_fit"] = fit.to_dict()
+        out["_fit"] = fit
+    except AeromapError as e:
+        out["time_source"] = f"boot clock only ({e})"
+    return out
+
+
+def _span(t_boot: np.ndarray, stats: dict) -> dict:
+    t0, t1 = float(np.min(t_boot)), float(np.max(t_boot))
+    fit = stats.pop("_fit", None)
+    return {"boot_start_s": t0, "boot_end_s": t1, "duration_s": t1 - t0,
+            "t_start_gps": float(fit.to_gps(t0)) if fit else None, "t_end_gps": float(fit.to_gps(t1)) if fit else None}
+
+
+def inspect_ulog(path) -> dict:
+    from pyulog.core import ULog  # noqa: F401  (the reader below needs pyulog)
+
+    from aeromap.pipeline.autopilot.ulog import PX4_DEFAULT_GPS_DELAY_MS, _gnss, _topics, open_ulog
+
+    ulog = open_ulog(path)
+    topics = _topics(ulog)
+    rows, all_t = {}, []
+    for d in ulog.data_list:
+        t = np.asarray(d.data["timestamp"], np.float64) * 1e-6
+        all_t.append(t[[0, -1]] if len(t) else t)
+        rows[f"{d.name}[{d.multi_id}]"] = {"count": int(len(t)), "rate_hz": series_rate(t)}
+    try:
+        gnss = _gnss(topics, None)
+    except AeromapError:
+        gnss = None
+    delay = float(ulog.initial_parameters.get("EKF2_GPS_DELAY", PX4_DEFAULT_GPS_DELAY_MS)) / 1e3
+    stats = _gnss_stats(gnss, delay, path)
+    t_boot = np.concatenate(all_t) if all_t else np.zeros(1)
+    drops = [float(x.duration) * 1e-3 for x in ulog.dropouts]
+    return {"records": int(sum(r["count"] for r in rows.values())), "errors": len(drops),
+            **_span(t_boot, stats), **stats, "topics": rows,
+            "dropouts": {"count": len(drops), "total_s": float(sum(drops))},
+            "parameters": len(ulog.initial_parameters),
+            "system": {k: ulog.msg_info_dict[k] for k in ("sys_name", "ver_hw", "ver_sw_release") if k in ulog.msg_info_dict},
+            "skipped": {}}
+
+
+def inspect_dataflash(path) -> dict:
+    from aeromap.pipeline.autopilot.dataflash import TYPES, Messages, _delay, _gnss, open_dataflash, truncated_tail
+
+    reader = open_dataflash(path)
+    msgs = Messages(reader, TYPES)
+    counts = {}
+    if hasattr(reader, "counts") and hasattr(reader, "id_to_name"):
+        counts = {reader.id_to_name[i]: int(c) for i, c in enumerate(reader.counts) if c and i in reader.id_to_name}
+    times = [np.asarray(c, np.float64) for name in ("IMU", "ATT", "GPS")
+             if (c := (msgs.columns(name) or {}).get("TimeUS", (msgs.columns(name) or {}).get("TimeMS"))) is not None]
+    scale = 1e-6 if msgs.columns("IMU") is not None and "TimeUS" in msgs.columns("IMU") else 1e-3
+    t_boot = np.concatenate(times) * scale if times else np.zeros(1)
+    try:
+        gnss = _gnss(msgs, 0)
+    except AeromapError:
+        gnss = None
+    stats = _gnss_stats(gnss, _delay(dict(reader.params), 0).value, path)
+    span = _span(t_boot, stats)
+    duration = max(span["duration_s"], 1e-9)
+    types = {name: {"count": c, "rate_hz": c / duration if c > 1 else None} for name, c in sorted(counts.items())}
+    tail = truncated_tail(reader)
+    return {"records": int(sum(counts.values())), "errors": int(tail > 0) + int(msgs.read_error is not None),
+            **span, **stats, "message_types": types, "parameters": len(reader.params),
+            "firmware": [m.get("Message") for m in msgs.text.get("MSG", [])][:3],
+            "skipped": {**({"truncated_last_message_bytes": tail} if tail else {}),
+                        **({"read_error": msgs.read_error} if msgs.read_error else {})}}
