@@ -1,0 +1,245 @@
+"""Autopilot logs (PX4 ULog, ArduPilot DataFlash) into flight folders, checked on real logs."""
+
+import json
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from aeromap import frames, timebase
+from aeromap.cli.main import app
+from aeromap.errors import ConfigError
+from aeromap.formats import mip, rtklib_pos
+from aeromap.nav import align
+from aeromap.pipeline import evaluate
+from aeromap.pipeline.autopilot import events
+from aeromap.pipeline.autopilot.dataflash import read_dataflash
+from aeromap.pipeline.autopilot.flight import import_dataflash, import_ulog
+from aeromap.pipeline.autopilot.log import GnssSeries, fit_boot_to_gps
+from aeromap.pipeline.autopilot.ulog import read_ulog
+from aeromap.pipeline.navdata import load_gnss, load_imu
+from aeromap.pipeline.tables import read_table, write_table
+from aeromap.rig import load_flight_toml
+
+PX4 = "autopilot/pyulog_sample_log_small.ulg"
+PX4_NO_GNSS = "autopilot/pyulog_sample_appended_multiple.ulg"
+COPTER = "autopilot/dronekit_la_log171.bin"
+PLANE = "autopilot/pymavlink_test.BIN"
+runner = CliRunner()
+
+
+@pytest.fixture(scope="module")
+def copter_flight(tmp_path_factory):
+    from pathlib import Path
+
+    out = tmp_path_factory.mktemp("copter") / "flight"
+    summary = import_dataflash(Path(__file__).parent / "data" / COPTER, out)
+    return out, summary
+
+
+def test_ulog_import_writes_every_sample_on_gps_time(data_dir, tmp_path):
+    from pyulog import ULog
+
+    summary = import_ulog(data_dir / PX4, tmp_path / "f")
+    u = ULog(str(data_dir / PX4), ["sensor_combined", "vehicle_gps_position"])
+    sc, gps = u.get_dataset("sensor_combined").data, u.get_dataset("vehicle_gps_position").data
+    rig, meta = load_flight_toml(tmp_path / "f/flight.toml")
+    imu = load_imu(tmp_path / "f", rig)
+    # every logged sample, at the logged rate, values as float32 in body axes
+    assert len(imu.t) == len(sc["timestamp"]) == summary["imu_rows"]
+    assert np.allclose(imu.gyro_body[:, 0], sc["gyro_rad[0]"], atol=1e-6)
+    assert 190 < summary["imu_rate_hz"] < 215
+    # GNSS: each epoch on the receiver's own time, UTC + 18 leap seconds, with eph/epv as sds
+    g = load_gnss(tmp_path / "f", rig)
+    utc = gps["time_utc_usec"] * 1e-6
+    assert np.allclose(g.t, utc - timebase.GPS_EPOCH_UNIX + 18.0, atol=1e-3)
+    assert np.allclose(g.sd_ned[:, 0], gps["eph"], atol=1e-3) and np.allclose(g.sd_ned[:, 2], gps["epv"], atol=1e-3)
+    assert np.allclose(np.degrees(g.llh[:, 0]), gps["lat"] * 1e-7, atol=1e-8)
+    assert (g.quality == rtklib_pos.Q_SINGLE).all()
+    # the IMU clock: a GNSS epoch received at boot time b was measured at b - EKF2_GPS_DELAY
+    delay = meta["import"]["gnss_delay_s"]
+    assert delay == pytest.approx(0.110) and meta["import"]["gnss_delay_from"] == "EKF2_GPS_DELAY"
+    boot_imu = sc["timestamp"] * 1e-6
+    boot_to_gps = np.interp(gps["timestamp"] * 1e-6 - delay, boot_imu, imu.t)
+    assert np.median(np.abs(boot_to_gps - g.t)) < 0.01
+    # the rig says where each value came from
+    assert rig.platform.kind == "multicopter" and "MAV_TYPE=22" in meta["rig_from"]["platform.kind"]
+    assert meta["rig_from"]["imu.lever_arm_m"] == "EKF2_IMU_POS_X/EKF2_IMU_POS_Y/EKF2_IMU_POS_Z"
+    assert np.allclose(rig.imu.mounting.C_sensor_to_body, np.eye(3))
+    assert imu.rpy is not None and np.isfinite(imu.rpy).all()
+    assert meta["import"]["dropouts"]["count"] == 1
+
+
+def test_ulog_instances_and_low_rate_imu(data_dir, tmp_path):
+    log = read_ulog(data_dir / PX4, imu_instance=1)
+    assert log.imu.source == "vehicle_imu[1]"  # 2 Hz delta angles beat 1 Hz raw samples
+    summary = import_ulog(data_dir / PX4, tmp_path / "f", imu_instance=1)
+    assert summary["imu_rate_hz"] < 5 and any("logged at" in w for w in summary["warnings"])
+    with pytest.raises(ConfigError, match=r"--imu-instance 7.*vehicle_imu\[2\]"):
+        read_ulog(data_dir / PX4, imu_instance=7)
+    with pytest.raises(ConfigError, match="--gnss-instance 3"):
+        read_ulog(data_dir / PX4, gnss_instance=3)
+
+
+def test_ulog_without_gnss_time_fails_clearly(data_dir, tmp_path):
+    with pytest.raises(ConfigError, match="no GNSS time in the log"):
+        import_ulog(data_dir / PX4_NO_GNSS, tmp_path / "f")
+    assert not (tmp_path / "f/flight.toml").exists()
+
+
+def test_ulog_truncated_mid_message(data_dir, tmp_path):
+    full = (data_dir / PX4).read_bytes()
+    cut = tmp_path / "cut.ulg"
+    cut.write_bytes(full[: int(len(full) * 0.93) + 3])
+    whole = read_ulog(data_dir / PX4)
+    part = read_ulog(cut)
+    assert 0 < len(part.imu.t_boot) <= len(whole.imu.t_boot)
+    assert np.array_equal(part.imu.gyro, whole.imu.gyro[: len(part.imu.gyro)])
+
+
+def test_dataflash_copter_crash_trim_delay_and_accuracies(copter_flight, data_dir):
+    out, summary = copter_flight
+    rig, meta = load_flight_toml(out / "flight.toml")
+    log = read_dataflash(data_dir / COPTER)
+    # the mounting is the level trim: gravity at rest then agrees with the autopilot's roll
+    t = log.imu.t_boot
+    rest = align.detect_stationary(t, log.imu.gyro, log.imu.accel) & (t < 45)
+    R = rig.imu.mounting.C_sensor_to_body
+    att = (log.attitude.t_boot > t[rest][0]) & (log.attitude.t_boot < t[rest][-1])
+    att_roll = np.degrees(log.attitude.rpy[att, 0].mean())
+    mounted = np.degrees(align.level(R @ log.imu.accel[rest].mean(0))[0])
+    raw = np.degrees(align.level(log.imu.accel[rest].mean(0))[0])
+    assert abs(mounted - att_roll) < 0.5 < 1.0 < abs(raw - att_roll)
+    assert "AHRS_TRIM_X" in meta["rig_from"]["imu.mounting"]
+    assert meta["import"]["gnss_delay_from"] == "EKF_POS_DELAY" and summary["gnss_delay_s"] == 0.2
+    assert rig.platform.kind == "multicopter" and "Copter" in meta["rig_from"]["platform.kind"]
+    # the log ends tipped over: the flight stops before the crash
+    assert summary["crash"] and summary["end_gps"] < summary["crash"][0]["t_gps"]
+    imu = load_imu(out, rig)
+    assert imu.t[-1] == pytest.approx(summary["end_gps"])
+    assert summary["imu_rate_hz"] == pytest.approx(50, abs=0.5) and summary["warnings"]
+    # in-flight vibration, far above what the IMU reads at rest
+    rest_sd = np.linalg.norm(np.diff(log.imu.accel[rest], axis=0).std(0)) / np.sqrt(6)
+    assert rig.imu.accel_noise_sd > 0.05
+    assert rest_sd < rig.imu.accel_noise_sd * 3
+    # UBX3 accuracies are the epochs' sds
+    g = load_gnss(out, rig)
+    assert np.median(g.sd_ned[:, 0]) < 2.0 and "UBX3" in meta["sources"]["gnss_accuracy"]
+    # the reference: the EKF's NED about an origin fitted to the GNSS, before the crash
+    ref = read_table(out / "reference/autopilot.parquet")
+    side = json.loads((out / "reference/autopilot.parquet.json").read_text())
+    assert side["reference"] == "autopilot" and "fitted" in side["origin"] or "not in the log" in side["origin"]
+    assert ref["t_gps"][-1] <= summary["end_gps"] + 0.2
+    ok = np.isfinite(ref["lat"])
+    ref_ned = frames.geodetic_to_ned(ref["lat"][ok], ref["lon"][ok], ref["h"][ok], *g.llh[0])
+    gnss_ned = frames.geodetic_to_ned(g.llh[:, 0], g.llh[:, 1], g.llh[:, 2], *g.llh[0])
+    at = np.stack([np.interp(g.t, ref["t_gps"][ok], ref_ned[:, k]) for k in range(3)], 1)
+    assert np.median(np.hypot(*(at - gnss_ned)[:, :2].T)) < 1.0
+
+
+def test_dataflash_instances(data_dir):
+    assert read_dataflash(data_dir / COPTER, imu_instance=2).imu.source == "IMU3"
+    with pytest.raises(ConfigError, match="IMU instance 3"):
+        read_dataflash(data_dir / COPTER, imu_instance=3)
+
+
+def test_dataflash_truncated_plane_with_origin(data_dir, tmp_path):
+    log = read_dataflash(data_dir / PLANE)
+    assert log.skipped.as_dict()["truncated_last_message_bytes"] == 24
+    assert log.platform.value == "fixed_wing" and log.gnss_delay_s.source == "EK2_GPS_DELAY"
+    assert "GPA" in log.gnss.accuracy_source
+    summary = import_dataflash(data_dir / PLANE, tmp_path / "f")
+    g = load_gnss(tmp_path / "f", load_flight_toml(tmp_path / "f/flight.toml")[0])
+    assert np.allclose(g.sd_ned[:, 0], 1.61, atol=0.2) and summary["gnss_epochs"] == 5
+    assert log.position.source.startswith("POS")
+
+
+def test_dataflash_cut_before_the_first_fix_fails_clearly(data_dir, tmp_path):
+    cut = tmp_path / "no_fix.bin"
+    cut.write_bytes((data_dir / COPTER).read_bytes()[:400_001])
+    log = read_dataflash(cut)
+    assert log.gnss is not None and (log.gnss.fix_type < 3).all()
+    with pytest.raises(ConfigError, match="none with a GPS time"):
+        import_dataflash(cut, tmp_path / "f")
+
+
+def test_clock_fit_recovers_offset_drift_and_delay():
+    rng = np.random.default_rng(3)
+    t_meas = np.arange(0, 600, 0.2) + 40.0  # boot time of each measurement
+    t_gps = 1.3e9 + 7.25 + (t_meas - 40.0) * (1 + 40e-6)
+    rx = t_meas + 0.11 + rng.exponential(0.004, len(t_meas))  # received after the delay, with jitter
+    rx[::97] += 0.3  # late deliveries
+    n = len(rx)
+    g = GnssSeries(rx, t_gps, *(np.zeros(n),) * 3, np.zeros((n, 3)), *(np.ones(n),) * 3, np.full(n, 3),
+                   np.full(n, 10), True, "test", "test")
+    fit = fit_boot_to_gps(g, 0.11, "test")
+    assert fit.drift * 1e6 == pytest.approx(40, abs=1.0)  # 1 ppm: 0.6 ms over the log
+    assert np.abs(fit.to_gps(t_meas) - t_gps).max() < 0.012
+    assert fit.rejected >= n // 97
+
+
+def test_unexplained_steps_find_resets_and_nothing_else():
+    t_imu = np.arange(0, 20, 0.004)
+    gyro = np.zeros((len(t_imu), 3))
+    gyro[:, 2] = 0.3 * np.sin(t_imu)  # turning
+    gyro[:, 0] = 0.2 * np.cos(2 * t_imu)
+    t_att = np.arange(0, 20, 0.02)
+    roll = 0.1 * np.sin(2 * t_att)
+    yaw = 0.3 * (1 - np.cos(t_att))
+    rpy = np.stack([roll, np.zeros_like(t_att), yaw], 1)
+    assert events.steps(t_att, rpy, t_imu, gyro) == []
+    jumped = rpy.copy()
+    jumped[t_att >= 8.0, 2] += np.radians(12)
+    jumped[t_att >= 15.0, 0] += np.radians(8)
+    found = events.steps(t_att, jumped, t_imu, gyro)
+    assert [round(s.t, 2) for s in found] == [8.0, 15.0]
+    assert np.degrees(found[0].yaw) == pytest.approx(12, abs=0.5) and np.degrees(found[1].tilt) == pytest.approx(8, abs=0.5)
+
+
+def test_evaluate_reference_says_it_is_no_truth_and_skips_yaw_before_the_reset(copter_flight, tmp_path):
+    out, summary = copter_flight
+    ref = read_table(out / "reference/autopilot.parquet")
+    side = json.loads((out / "reference/autopilot.parquet.json").read_text())
+    n = len(ref["t_gps"])
+    traj = {**ref, **{k: np.ones(n) for k in ("sd_n", "sd_e", "sd_d", "sd_roll", "sd_pitch", "sd_yaw")},
+            **{k: np.zeros(n) for k in ("cov_ne", "cov_nd", "cov_ed")}}
+    ok = np.isfinite(ref["lat"])
+    traj = {k: v[ok] for k, v in traj.items()}
+    last = side["last_yaw_reset_gps"]
+    traj["yaw"] = np.where(traj["t_gps"] > last, traj["yaw"], traj["yaw"] + 0.5)  # off only before the reset
+    write_table(tmp_path / "t.parquet", traj)
+    r = evaluate.evaluate(tmp_path / "t.parquet", reference=out / "reference/autopilot.parquet", flight=out)
+    assert r["reference"] == "autopilot" and "no truth" in r["note"]
+    assert r["yaw_compared_after_gps"] == last and r["yaw_rmse_deg"] < 1e-6
+    assert r["pos_rmse_h_m"] < 1e-6 and r["roll_rmse_deg"] < 1e-6
+    with pytest.raises(ConfigError, match="give one of --truth"):
+        evaluate.evaluate(tmp_path / "t.parquet", flight=out)
+
+
+def test_held_out_selection():
+    q = np.array([1, 2, 5, 5, 4, 1, 0])
+    inside = np.array([1, 1, 1, 1, 1, 0, 1], bool)
+    sel, which = evaluate.held_out_selection(q, inside, "best")
+    assert which == "fix" and sel.tolist() == [True, False, False, False, False, False, False]
+    sel, which = evaluate.held_out_selection(q, inside & (q != 1), "best")
+    assert which == "float" and sel.sum() == 1
+    sel, which = evaluate.held_out_selection(q, inside, "any")
+    assert which == "any" and sel.sum() == 5
+    assert evaluate.held_out_selection(q, inside, "single")[0].sum() == 2
+    with pytest.raises(ConfigError, match="--held-out"):
+        evaluate.held_out_selection(q, inside, "rtk")
+
+
+def test_cli_import_and_inspect(data_dir, tmp_path):
+    result = runner.invoke(app, ["import", "dataflash", str(data_dir / PLANE), "--out", str(tmp_path / "f")])
+    assert result.exit_code == 0, result.output
+    assert "EK2_GPS_DELAY" in result.stdout and (tmp_path / "f/raw/imu.mip").exists()
+    assert len(mip.parse((tmp_path / "f/raw/imu.mip").read_bytes()).tables["filter"]["roll"]) > 0
+    result = runner.invoke(app, ["inspect", "--json", str(data_dir / PX4), str(data_dir / PLANE)])
+    ulog, df = [json.loads(line) for line in result.stdout.splitlines()]
+    assert ulog["format"] == "ulog" and ulog["topics"]["sensor_accel[2]"]["count"] == 6
+    assert ulog["gnss"]["fix_types"] == {"3D": 32} and ulog["t_start_gps"] is not None
+    assert df["format"] == "dataflash" and df["message_types"]["GPS"]["count"] == 5
+    assert df["skipped"]["truncated_last_message_bytes"] == 24
+    result = runner.invoke(app, ["import", "ulog", str(data_dir / PX4_NO_GNSS), "--out", str(tmp_path / "g")])
+    assert result.exit_code == 2 and "no GNSS time in the log" in " ".join(result.output.split())
