@@ -227,8 +227,9 @@ def against_fixes(traj: dict, meta: dict, pos_path: Path, outages: Outages, flig
     candidates = in_windows(t_fix, windows) & (t_fix >= traj["t_gps"][0]) & (t_fix <= traj["t_gps"][-1])
     held, quality = held_out_selection(sol["q"], candidates, held_out)
     if not held.any():
+        hint = "" if held_out == "any" else " (--held-out any scores epochs of every quality)"
         raise ConfigError(f"{pos_path}: no held-out epoch of quality {quality!r} inside the outage windows and the "
-                          f"trajectory's span (give --held-out any to score epochs of every quality)")
+                          f"trajectory's span{hint}")
     counts = {rtklib_pos.Q_NAMES.get(int(k), str(k)): int(n)
               for k, n in zip(*np.unique(sol["q"][candidates], return_counts=True))}
     lever = np.zeros(3)
