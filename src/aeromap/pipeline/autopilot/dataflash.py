@@ -242,7 +242,7 @@ def read_dataflash(path, *, imu_instance: int | None = None, gnss_instance: int 
     info = {"firmware": [m.get("Message") for m in msgs.text.get("MSG", [])][:4]}
     log = AutopilotLog(kind="dataflash", path=path, imu=imu, gnss=gnss, attitude=att, position=pos, params=params,
                        imu_rotation=rotation, imu_lever=lever_from(params, f"INS_POS{n_imu + 1}_"),
-                       antenna_lever=lever_from(params, f"GPS_POS{n_gnss + 1}_"), gnss_delay_s=_delay(params, n_gnss),
+                       antenna_lever=lever_from(params, f"GPS_POS{n_gnss + 1}_", f"GPS{n_gnss + 1}_POS_"), gnss_delay_s=_delay(params, n_gnss),
                        platform=_platform(msgs), info=info)
     if msgs.read_error:
         log.skipped.add("read_error_at_tail", 1)

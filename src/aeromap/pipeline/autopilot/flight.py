@@ -268,7 +268,7 @@ def import_autopilot_log(log: AutopilotLog, out, rig_path=None) -> dict:
     to_gps = lambda t: float(fit.to_gps(t))  # noqa: E731
     yaw_resets = [{"t_gps": to_gps(t), "source": src, **({"size_deg": float(np.degrees(s))} if s is not None else {})}
                   for t, src, s in found["yaw_resets"]]
-    crash = [{"t_gps": to_gps(t), "source": src} for t, src in found["crash"]]
+    crash = [{"t_gps": to_gps(t), "source": src} for t, src in found["crash"][:3]]  # the first: the cut
     end_gps = float(t_imu[-1])
     ref_meta = None
     if reference is not None:

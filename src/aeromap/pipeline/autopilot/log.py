@@ -132,12 +132,13 @@ def param(params: dict, *names, default=None):
     return default, None
 
 
-def lever_from(params: dict, prefix: str) -> Sourced:
-    """A body-frame lever arm from ``<prefix>X/Y/Z`` parameters (zero when the log has none)."""
-    names = [f"{prefix}{axis}" for axis in "XYZ"]
-    if all(n in params for n in names):
-        return Sourced([float(params[n]) for n in names], "/".join(names))
-    return Sourced([0.0, 0.0, 0.0], f"not in the log ({'/'.join(names)}): zero")
+def lever_from(params: dict, *prefixes: str) -> Sourced:
+    """A body-frame lever arm from the first ``<prefix>X/Y/Z`` parameters the log has (else zero)."""
+    for prefix in prefixes:
+        names = [f"{prefix}{axis}" for axis in "XYZ"]
+        if all(n in params for n in names):
+            return Sourced([float(params[n]) for n in names], "/".join(names))
+    return Sourced([0.0, 0.0, 0.0], f"not in the log ({' or '.join(p + 'X/Y/Z' for p in prefixes)}): zero")
 
 
 @dataclass
