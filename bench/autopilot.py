@@ -79,13 +79,16 @@ def measure(log: Path, tmp: Path) -> dict:
     ref = flight / "reference/autopilot.parquet"
     try:
         smoothed = trajectory.write(trajectory.compute(flight), flight / "products/ins.parquet")
-        forward = trajectory.write(trajectory.compute(flight, smooth=False), flight / "products/ins_fwd.parquet")
     except AeromapError as e:
         out["skip"] = f"trajectory: {e}"
         return out
     r = evaluate.evaluate(smoothed, reference=ref, flight=flight)
     out.update(roll=r["roll_rmse_deg"], pitch=r["pitch_rmse_deg"], yaw=r["yaw_rmse_deg"], pos_h=r["pos_rmse_h_m"],
-               pos_v=r["pos_rmse_d_m"], raw_gnss_h=r.get("raw_gnss_pos_rmse_h_m"))
+               pos_v=r["pos_rmse_d_m"], raw_gnss_h=r.get("raw_gnss_pos_rmse_h_m"),
+               raw_gnss_v=r.get("raw_gnss_pos_rmse_d_m"))
+    kf18 = trajectory.write(trajectory.compute(flight, filter="kf18"), flight / "products/kf18.parquet")
+    k = evaluate.evaluate(kf18, reference=ref, flight=flight)
+    out.update(kf18_h=k["pos_rmse_h_m"], kf18_v=k["pos_rmse_d_m"], kf18_roll=k["roll_rmse_deg"])
     for length in (10, 5):
         spec = trajectory.Outages.parse(f"15:20:{length}:10")
         try:
@@ -100,7 +103,6 @@ def measure(log: Path, tmp: Path) -> dict:
         out[f"out{length}"] = {"windows": len(f["windows"]), "epochs": f["held_out_epochs"],
                                "forward_h": f["outage_h_rmse_m"], "smoothed_h": m["outage_h_rmse_m"],
                                "baseline_h": f["baseline_h_rmse_m"], "quality": f["held_out_by_quality"]}
-    del forward
     return out
 
 
@@ -114,12 +116,14 @@ def report(rows: list) -> None:
                   f"| {r['import_s'] / r['peer_read_s']:.2f} | "
                   f"{_fmt(r['import_s_per_10_min'], 5.0) if r['minutes'] >= 1 else '- (under a minute)'} |")
     print("\n## ins + RTS against the autopilot's EKF")
-    print("| log | roll deg | pitch deg | yaw deg (after last reset) | h m | v m | raw GNSS h m | crash cut | yaw resets |")
-    print("|---|---|---|---|---|---|---|---|---|")
+    print("| log | roll deg | pitch deg | yaw deg (after last reset) | h m | v m | raw GNSS h / v m | kf18 h / v m, "
+          "roll deg | crash cut | yaw resets |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         if "roll" in r:
             print(f"| {r['log']} | {_fmt(r['roll'], 0.5)} | {_fmt(r['pitch'], 0.5)} | {_fmt(r['yaw'], 3.0)} | "
-                  f"{_fmt(r['pos_h'], 0.3)} | {_fmt(r['pos_v'], 0.3)} | {_fmt(r['raw_gnss_h'])} | {r['crash']} | "
+                  f"{_fmt(r['pos_h'], 0.3)} | {_fmt(r['pos_v'], 0.3)} | {_fmt(r['raw_gnss_h'])} / {_fmt(r['raw_gnss_v'])} | "
+                  f"{_fmt(r['kf18_h'])} / {_fmt(r['kf18_v'])}, {_fmt(r['kf18_roll'])} | {r['crash']} | "
                   f"{r['yaw_resets']} |")
     print("\n## GNSS withheld (held-out epochs of any quality), horizontal RMS m")
     print("| log | windows | epochs | forward | ins + RTS | baseline (interpolated) | qualities |")

@@ -243,3 +243,15 @@ def test_cli_import_and_inspect(data_dir, tmp_path):
     assert df["skipped"]["truncated_last_message_bytes"] == 24
     result = runner.invoke(app, ["import", "ulog", str(data_dir / PX4_NO_GNSS), "--out", str(tmp_path / "g")])
     assert result.exit_code == 2 and "no GNSS time in the log" in " ".join(result.output.split())
+
+
+def test_board_rotations_are_proper_and_named_as_their_axes_go():
+    from aeromap.pipeline.autopilot.log import BOARD_ROTATIONS_DEG, board_rotation
+
+    for code in BOARD_ROTATIONS_DEG:
+        R = board_rotation(code, "SENS_BOARD_ROT")
+        assert np.allclose(R @ R.T, np.eye(3), atol=1e-12) and np.linalg.det(R) == pytest.approx(1.0)
+    assert np.allclose(board_rotation(8, "x") @ [0, 1, 1], [0, -1, -1])  # ROLL_180
+    assert np.allclose(board_rotation(2, "x") @ [1, 0, 0], [0, 1, 0])  # YAW_90: sensor x points right
+    with pytest.raises(ConfigError, match="AHRS_ORIENTATION = 77"):
+        board_rotation(77, "AHRS_ORIENTATION")
