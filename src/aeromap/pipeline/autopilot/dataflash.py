@@ -109,7 +109,7 @@ def _imu(msgs: Messages, n: int, path) -> ImuSeries:
     return ImuSeries(_boot_s(c), gyro, acc, name, "board (ArduPilot applied AHRS_ORIENTATION)")
 
 
-def _gnss(msgs: Messages, n: int) -> GnssSeries | None:
+def gnss_series(msgs: Messages, n: int) -> GnssSeries | None:
     c, name = msgs.instance("GPS", n, "GPS")
     if c is None:
         return None
@@ -208,7 +208,7 @@ def _platform(msgs: Messages) -> Sourced:
     return Sourced("multicopter", "no firmware message naming the vehicle: multicopter assumed")
 
 
-def _delay(params: dict, n: int) -> Sourced:
+def gnss_delay(params: dict, n: int) -> Sourced:
     lag, name = param(params, f"GPS{n + 1}_DELAY_MS", "GPS_DELAY_MS" if n == 0 else "GPS_DELAY_MS2")
     if lag:
         return Sourced(lag / 1e3, name)
@@ -228,7 +228,7 @@ def read_dataflash(path, *, imu_instance: int | None = None, gnss_instance: int 
     params = dict(reader.params)
     n_imu, n_gnss = imu_instance or 0, gnss_instance or 0
     imu = _imu(msgs, n_imu, path)
-    gnss = _gnss(msgs, n_gnss)
+    gnss = gnss_series(msgs, n_gnss)
     if gnss is None and gnss_instance is not None:
         raise ConfigError(f"--gnss-instance {gnss_instance}: no such GPS in {path}")
     att, pos = _estimate(msgs, params)
@@ -242,7 +242,8 @@ def read_dataflash(path, *, imu_instance: int | None = None, gnss_instance: int 
     info = {"firmware": [m.get("Message") for m in msgs.text.get("MSG", [])][:4]}
     log = AutopilotLog(kind="dataflash", path=path, imu=imu, gnss=gnss, attitude=att, position=pos, params=params,
                        imu_rotation=rotation, imu_lever=lever_from(params, f"INS_POS{n_imu + 1}_"),
-                       antenna_lever=lever_from(params, f"GPS_POS{n_gnss + 1}_", f"GPS{n_gnss + 1}_POS_"), gnss_delay_s=_delay(params, n_gnss),
+                       antenna_lever=lever_from(params, f"GPS_POS{n_gnss + 1}_", f"GPS{n_gnss + 1}_POS_"),
+                       gnss_delay_s=gnss_delay(params, n_gnss),
                        platform=_platform(msgs), info=info)
     if msgs.read_error:
         log.skipped.add("read_error_at_tail", 1)

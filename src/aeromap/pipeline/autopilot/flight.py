@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -206,9 +205,8 @@ def _rig_from_log(log: AutopilotLog, imu_rate: float, gnss_rate: float | None, a
     imu = ImuConfig(rate_hz=round(imu_rate, 3), filter_rate_hz=round(att_rate or imu_rate, 3),
                     mounting=Mounting(tuple(map(tuple, R.tolist())), tuple(log.imu_lever.value)),
                     accel_noise_sd=noise["accel"][0], gyro_noise_sd=noise["gyro"][0],
-                    euler_noise_sd=ASSUMED_ATTITUDE_SD_RAD, port="", baud=0, **MEMS_PRIORS)
-    gnss = GnssConfig(rate_hz=round(gnss_rate or 5.0, 3), antenna=Mounting(lever_arm_m=tuple(log.antenna_lever.value)),
-                      port="", baud=0)
+                    euler_noise_sd=ASSUMED_ATTITUDE_SD_RAD, **MEMS_PRIORS)
+    gnss = GnssConfig(rate_hz=round(gnss_rate or 5.0, 3), antenna=Mounting(lever_arm_m=tuple(log.antenna_lever.value)))
     rig = Rig(name=f"{log.kind}: {log.path.name}", platform=PlatformConfig(log.platform.value), imu=imu, gnss=gnss)
     sources = {"platform.kind": log.platform.source, "imu.mounting": log.imu_rotation.source,
                "imu.lever_arm_m": log.imu_lever.source, "gnss.antenna_lever_arm_m": log.antenna_lever.source,

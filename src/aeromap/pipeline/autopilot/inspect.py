@@ -41,19 +41,17 @@ def _span(t_boot: np.ndarray, stats: dict) -> dict:
 
 
 def inspect_ulog(path) -> dict:
-    from pyulog.core import ULog  # noqa: F401  (the reader below needs pyulog)
-
-    from aeromap.pipeline.autopilot.ulog import PX4_DEFAULT_GPS_DELAY_MS, _gnss, _topics, open_ulog
+    from aeromap.pipeline.autopilot.ulog import PX4_DEFAULT_GPS_DELAY_MS, gnss_series, topic_data, open_ulog
 
     ulog = open_ulog(path)
-    topics = _topics(ulog)
+    topics = topic_data(ulog)
     rows, all_t = {}, []
     for d in ulog.data_list:
         t = np.asarray(d.data["timestamp"], np.float64) * 1e-6
         all_t.append(t[[0, -1]] if len(t) else t)
         rows[f"{d.name}[{d.multi_id}]"] = {"count": int(len(t)), "rate_hz": series_rate(t)}
     try:
-        gnss = _gnss(topics, None)
+        gnss = gnss_series(topics, None)
     except AeromapError:
         gnss = None
     delay = float(ulog.initial_parameters.get("EKF2_GPS_DELAY", PX4_DEFAULT_GPS_DELAY_MS)) / 1e3
@@ -69,7 +67,8 @@ def inspect_ulog(path) -> dict:
 
 
 def inspect_dataflash(path) -> dict:
-    from aeromap.pipeline.autopilot.dataflash import TYPES, Messages, _delay, _gnss, open_dataflash, truncated_tail
+    from aeromap.pipeline.autopilot.dataflash import (TYPES, Messages, gnss_delay, gnss_series, open_dataflash,
+                                                  truncated_tail)
 
     reader = open_dataflash(path)
     msgs = Messages(reader, TYPES)
@@ -81,10 +80,10 @@ def inspect_dataflash(path) -> dict:
     scale = 1e-6 if msgs.columns("IMU") is not None and "TimeUS" in msgs.columns("IMU") else 1e-3
     t_boot = np.concatenate(times) * scale if times else np.zeros(1)
     try:
-        gnss = _gnss(msgs, 0)
+        gnss = gnss_series(msgs, 0)
     except AeromapError:
         gnss = None
-    stats = _gnss_stats(gnss, _delay(dict(reader.params), 0).value, path)
+    stats = _gnss_stats(gnss, gnss_delay(dict(reader.params), 0).value, path)
     span = _span(t_boot, stats)
     duration = max(span["duration_s"], 1e-9)
     types = {name: {"count": c, "rate_hz": c / duration if c > 1 else None} for name, c in sorted(counts.items())}

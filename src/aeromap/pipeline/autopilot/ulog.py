@@ -38,7 +38,7 @@ def open_ulog(path, topics=None):
         raise ConfigError(f"{path}: not readable as a PX4 ULog ({type(e).__name__}: {e})") from None
 
 
-def _topics(ulog) -> dict:
+def topic_data(ulog) -> dict:
     out: dict = {}
     for d in ulog.data_list:
         out.setdefault(d.name, {})[d.multi_id] = d.data
@@ -105,7 +105,7 @@ def board_rotation_from(params: dict):
     return R @ trim, f"SENS_BOARD_ROT={int(code)}{'' if name else ' (absent: 0)'}, SENS_BOARD_X/Y/Z_OFF={offs} deg"
 
 
-def _gnss(topics: dict, instance: int | None) -> GnssSeries | None:
+def gnss_series(topics: dict, instance: int | None) -> GnssSeries | None:
     name, n = ("vehicle_gps_position", 0) if instance is None else ("sensor_gps", instance)
     d = topics.get(name, {}).get(n)
     if d is None:
@@ -231,10 +231,10 @@ def _platform(params: dict, topics: dict) -> Sourced:
 def read_ulog(path, *, imu_instance: int | None = None, gnss_instance: int | None = None) -> AutopilotLog:
     path = Path(path)
     ulog = open_ulog(path, TOPICS)
-    topics = _topics(ulog)
+    topics = topic_data(ulog)
     params = dict(ulog.initial_parameters)
     imu, rotation = _imu(topics, params, imu_instance)
-    gnss = _gnss(topics, gnss_instance)
+    gnss = gnss_series(topics, gnss_instance)
     att, pos, resets = _estimate(topics, gnss)
     delay_ms, delay_name = param(params, "EKF2_GPS_DELAY")
     delay = Sourced(delay_ms / 1e3, "EKF2_GPS_DELAY") if delay_name else \
