@@ -9,7 +9,9 @@ import numpy as np
 from aeromap.errors import RtklibPosError, UnknownFormatError
 from aeromap.formats import mip, nmea, novatel, pcap, rtklib_pos
 
-FORMATS = ("pcap", "mip", "novatel", "rtklib_pos", "nmea", "parquet", "las")
+FORMATS = ("pcap", "mip", "novatel", "rtklib_pos", "nmea", "ulog", "dataflash", "parquet", "las")
+ULOG_MAGIC = b"ULog\x01\x12\x35"
+DATAFLASH_FMT_HEAD = b"\xa3\x95\x80"
 _PROBE = 65536
 
 
@@ -26,6 +28,10 @@ def detect(path, head: np.ndarray | None = None) -> str:
         return "parquet"
     if text.startswith(b"LASF"):
         return "las"
+    if text.startswith(ULOG_MAGIC):
+        return "ulog"
+    if text.startswith(DATAFLASH_FMT_HEAD) or text.lstrip().startswith(b"FMT, "):
+        return "dataflash"
     try:
         pcap.open_capture(head)
         return "pcap"
@@ -45,7 +51,8 @@ def detect(path, head: np.ndarray | None = None) -> str:
         return "nmea"
     if _looks_like_pos(lines) and path.suffix.lower() == ".pos":
         return "rtklib_pos"
-    raise UnknownFormatError("pcap, MIP, NovAtel OEM, RTKLIB .pos, NMEA, Parquet or LAS/LAZ", found=f"{text[:16]!r}...",
+    raise UnknownFormatError("pcap, MIP, NovAtel OEM, RTKLIB .pos, NMEA, PX4 ULog, ArduPilot DataFlash, Parquet or "
+                             "LAS/LAZ", found=f"{text[:16]!r}...",
                              offset=0, path=str(path))
 
 

@@ -291,5 +291,13 @@ def _las(path) -> dict:
             "extra_bytes": {d.name: d.description for d in h.point_format.extra_dimensions}}
 
 
+def _autopilot(kind: str):
+    def run(path) -> dict:
+        from aeromap.pipeline.autopilot import inspect as autopilot
+
+        return autopilot.inspect_ulog(path) if kind == "ulog" else autopilot.inspect_dataflash(path)
+    return run
+
+
 _INSPECTORS = {"pcap": _pcap, "mip": _mip, "novatel": _novatel, "rtklib_pos": _rtklib, "nmea": _nmea,
-               "parquet": _parquet, "las": _las}
+               "ulog": _autopilot("ulog"), "dataflash": _autopilot("dataflash"), "parquet": _parquet, "las": _las}
