@@ -276,6 +276,28 @@ def _truth_section(flight, traj_path: Path, preview: dict | None) -> tuple[str, 
     return "<section>" + "".join(parts) + "</section>", out
 
 
+def _reference_section(flight, traj_path: Path) -> tuple[str, dict]:
+    """Agreement with a reference estimate (e.g. the autopilot's EKF in ``reference/``): no truth."""
+    from aeromap.pipeline import evaluate
+
+    ref = flight.path / "reference/autopilot.parquet"
+    r = evaluate.evaluate(traj_path, reference=ref, flight=flight.path)
+    rows = [[r.get("reference", "reference"), r.get("pos_rmse_h_m"), r.get("pos_rmse_v_m"), r.get("roll_rmse_deg"),
+             r.get("pitch_rmse_deg"), r.get("yaw_rmse_deg")]]
+    note = r.get("note", "")
+    yaw = r.get("yaw_compared_after_gps")
+    if yaw is not None:
+        note += f"; yaw compared after the reference's last yaw reset ({yaw - traj_start(traj_path):.1f} s in)"
+    html_part = ("<section><h2>Against the reference</h2><p>" + html.escape(note) + "</p>"
+                 + _table(rows, ["reference", "horiz. RMS (m)", "vert. RMS (m)", "roll RMS (°)", "pitch RMS (°)",
+                                 "yaw RMS (°)"]) + "</section>")
+    return html_part, {k: r.get(k) for k in ("pos_rmse_h_m", "pos_rmse_v_m", "roll_rmse_deg", "yaw_rmse_deg")}
+
+
+def traj_start(traj_path: Path) -> float:
+    return float(read_table(traj_path)["t_gps"][0])
+
+
 def write_report(flight, config, made: dict, out: Path) -> dict:
     """Write the report of ``flight`` from the products ``made`` (stage -> :class:`products.Made`)."""
     sections, figures = [], 0
@@ -338,6 +360,9 @@ def write_report(flight, config, made: dict, out: Path) -> dict:
         html_part, evaluation = _truth_section(flight, Path(made["trajectory"].files[0]), preview)
         sections.append(html_part)
         figures += 3
+    elif traj is not None and (flight.path / "reference/autopilot.parquet").is_file():
+        html_part, evaluation = _reference_section(flight, Path(made["trajectory"].files[0]))
+        sections.append(html_part)
     page = (f"<!DOCTYPE html><html lang='en'><head><meta charset='utf-8'><title>{html.escape(title)}</title>"
             f"<style>{CSS}</style></head><body><header><h1>{html.escape(title)}</h1>"
             f"<p>{html.escape(str(flight.path.resolve()))} · aeromap {__version__}</p></header><main>"
