@@ -107,10 +107,12 @@ def test_what_reruns_after_which_change(flight):
     no_report = "[report]\nenabled = false\n"
     (flight / "aeromap.toml").write_text(no_report)
     process_flight(flight)
-    (flight / "aeromap.toml").write_text(no_report + "[cloud]\nmax_range_m = 60.0\n")
+    (flight / "aeromap.toml").write_text(no_report + "[cloud]\nmax_range_m = 60.0\nlas_version = \"1.2\"\n")
     s = process_flight(flight)
     assert _states(s) == {"tables": "reused", "trajectory": "reused", "cloud": "made"}
-    assert laspy.read(flight / "products/cloud_ins.laz").header.point_count == s["cloud"]["points_out"]
+    header = laspy.read(flight / "products/cloud_ins.laz").header
+    assert header.point_count == s["cloud"]["points_out"] and str(header.version) == "1.2"
+    assert header.point_format.id == 3
     (flight / "aeromap.toml").write_text(no_report + "[cloud]\nmax_range_m = 60.0\n[trajectory]\nheading = \"imu\"\n")
     assert _states(process_flight(flight)) == {"tables": "reused", "trajectory": "made", "cloud": "made"}
     # a GNSS file replaced by another of the same size with the old mtime is noticed

@@ -93,6 +93,20 @@ def _crs(v) -> str | None:
     return None
 
 
+def _vertical(v) -> str | None:
+    if v in ("ellipsoidal", "EGM2008", "EGM96"):
+        return None
+    from pyproj import CRS
+    from pyproj.exceptions import CRSError
+
+    try:
+        if CRS.from_user_input(v).is_vertical:
+            return None
+    except CRSError:
+        pass
+    return "ellipsoidal, EGM2008, EGM96 or a vertical CRS such as EPSG:3855"
+
+
 NUMBER = (int, float)
 
 SCHEMA: dict[str, dict[str, Key]] = {
@@ -123,6 +137,11 @@ SCHEMA: dict[str, dict[str, Key]] = {
                        one_of("all", "strongest", "last")),
         "crs": Key("utm", (str,), "utm (the flight's zone), ned, or any CRS pyproj knows", _crs),
         "format": Key("laz", (str,), "laz or las", one_of("laz", "las")),
+        "vertical": Key("ellipsoidal", (str,), "heights: ellipsoidal (WGS84), EGM2008, EGM96 or EPSG:XXXX of a "
+                                               "vertical CRS (through PROJ's geoid grids)", _vertical),
+        "las_version": Key("1.4", (str,), "1.4 (point format 6) or 1.2 (point format 3, for LAS 1.2/1.3 "
+                                          "readers such as browser loaders)", one_of("1.4", "1.2")),
+        "wkt": Key("WKT1", (str,), "LAS 1.4 CRS record: WKT1 (the spec's) or WKT2", one_of("WKT1", "WKT2")),
         "chunk_seconds": Key(4.0, NUMBER, "capture seconds per processing chunk (memory)", positive),
         "confirm_window_s": Key(0.05, NUMBER, "lidar reorder confirmation window t_u (s)", non_negative),
         "preview_points": Key(200_000, (int,), "points of the cloud's preview subsample (report image, quick looks)",

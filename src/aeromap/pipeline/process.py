@@ -59,6 +59,7 @@ def cloud(flight: Flight, config: ProcessingConfig, *, force: bool = False, prog
         summary = build_cloud(flight, staged[cloud_path], trajectory=traj, crs=section["crs"],
                               t_u=section["confirm_window_s"], min_range=section["min_range_m"],
                               max_range=section["max_range_m"], returns=section["returns"],
+                              vertical=section["vertical"], las_version=section["las_version"], wkt=section["wkt"],
                               chunk_seconds=section["chunk_seconds"], threads=threads,
                               preview=staged[preview_path], preview_points=section["preview_points"],
                               progress=(lambda pos: progress("cloud", pos / size, "georeferencing")) if progress else None)
