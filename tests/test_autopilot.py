@@ -124,6 +124,14 @@ def test_dataflash_copter_crash_trim_delay_and_accuracies(copter_flight, data_di
     assert rest_sd < rig.imu.accel_noise_sd * 3
     # UBX3 accuracies are the epochs' sds
     g = load_gnss(out, rig)
+    # heights: the log's AMSL plus EGM96 (PROJ's grid, computed here on its own), i.e. ellipsoidal
+    from pyproj import Transformer
+
+    fixes = log.gnss.fix_type >= 3
+    lat0, lon0, msl0 = log.gnss.lat_deg[fixes][0], log.gnss.lon_deg[fixes][0], log.gnss.h[fixes][0]
+    _, _, h_ell = Transformer.from_crs("EPSG:4326+5773", "EPSG:4979", always_xy=True).transform(lon0, lat0, msl0)
+    assert 15 < h_ell - msl0 < 25  # EGM96 undulation at Canberra, about 19-20 m
+    assert g.llh[0, 2] == pytest.approx(h_ell, abs=0.01) and "EGM96" in meta["sources"]["gnss_height"]
     assert np.median(g.sd_ned[:, 0]) < 2.0 and "UBX3" in meta["sources"]["gnss_accuracy"]
     # the reference: the EKF's NED about an origin fitted to the GNSS, before the crash
     ref = read_table(out / "reference/autopilot.parquet")

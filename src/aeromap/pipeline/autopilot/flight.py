@@ -28,8 +28,8 @@ from pathlib import Path
 
 import numpy as np
 
-from aeromap import frames
-from aeromap.errors import ConfigError
+from aeromap import frames, geoid
+from aeromap.errors import ConfigError, GeoidError
 from aeromap.formats import mip, rtklib_pos
 from aeromap.pipeline.autopilot import events
 from aeromap.pipeline.autopilot.log import AutopilotLog, ClockFit, fit_boot_to_gps, series_rate
@@ -146,7 +146,17 @@ def _gnss_columns(log: AutopilotLog, until_boot: float) -> tuple[dict, dict]:
     return cols, {"boot": g.t_boot[idx], **dropped}
 
 
-def _reference(log: AutopilotLog, fit: ClockFit, t_end: float, origin, gnss_cols: dict, gnss_boot) -> dict | None:
+MSL_GEOID = "EGM96"  # the geoid model GNSS receivers of this class report heights above mean sea level with
+
+
+def msl_to_ellipsoidal(lat_rad, lon_rad, h_msl):
+    """Receiver heights above mean sea level -> WGS84 ellipsoidal, through PROJ's EGM96 grid
+    (:class:`~aeromap.errors.GeoidError` when it is not installed)."""
+    return np.asarray(h_msl, np.float64) + geoid.undulation(lat_rad, lon_rad, MSL_GEOID)
+
+
+def _reference(log: AutopilotLog, fit: ClockFit, t_end: float, origin, gnss_cols: dict, gnss_boot,
+               heights_msl: bool = False) -> dict | None:
     att, pos = log.attitude, log.position
     if att is None:
         return None
@@ -162,7 +172,9 @@ def _reference(log: AutopilotLog, fit: ClockFit, t_end: float, origin, gnss_cols
         tp = pos.t_boot[pv]
         inside = (t_boot >= tp[0]) & (t_boot <= tp[-1])
         if pos.llh is not None:
-            src_llh = pos.llh[pv]
+            src_llh = pos.llh[pv].copy()
+            if heights_msl:
+                src_llh[:, 2] = msl_to_ellipsoidal(src_llh[:, 0], src_llh[:, 1], src_llh[:, 2])
             how["origin"] = pos.origin_source
         else:
             ned = pos.pos_ned[pv]
@@ -173,6 +185,9 @@ def _reference(log: AutopilotLog, fit: ClockFit, t_end: float, origin, gnss_cols
                 ned = ned + offset
                 how["origin"] = f"not in the log: the GNSS's first fix plus the median offset of the GNSS from " \
                                 f"the estimate ({offset.round(2).tolist()} m NED)"
+            if heights_msl and pos.origin is not None:  # the log's origin height is AMSL, like its GNSS
+                origin_p = (origin_p[0], origin_p[1], float(msl_to_ellipsoidal(origin_p[0], origin_p[1],
+                                                                               origin_p[2])))
             lat, lon, h = frames.ned_to_geodetic(ned, *origin_p)
             src_llh = np.stack([lat, lon, h], 1)
         for k in range(3):
@@ -241,6 +256,14 @@ def import_autopilot_log(log: AutopilotLog, out, rig_path=None) -> dict:
     if len(gnss_cols["t_gps"]) == 0:
         raise ConfigError(f"{log.path}: no GNSS epoch with a 3D fix and a GPS time in {log.gnss.source} "
                           f"before the end of the flight ({gnss_info})")
+    heights = "ellipsoidal"
+    if not log.gnss.h_ellipsoidal:
+        try:
+            gnss_cols["h"] = msl_to_ellipsoidal(np.radians(gnss_cols["lat_deg"]), np.radians(gnss_cols["lon_deg"]),
+                                                gnss_cols["h"])
+            heights = f"ellipsoidal: the log's heights above mean sea level plus the {MSL_GEOID} geoid (PROJ grid)"
+        except GeoidError as e:
+            heights = f"above mean sea level (no geoid grid to convert them: {e})"
     origin = (float(np.radians(gnss_cols["lat_deg"][0])), float(np.radians(gnss_cols["lon_deg"][0])),
               float(gnss_cols["h"][0]))
     att = log.attitude
@@ -257,7 +280,8 @@ def import_autopilot_log(log: AutopilotLog, out, rig_path=None) -> dict:
     if rig_path is not None:
         rig = load_flight_toml(rig_path)[0]
         rig_sources = {"all": f"--rig {rig_path}"}
-    reference = _reference(log, fit, t_end, origin, gnss_cols, gnss_info["boot"])
+    reference = _reference(log, fit, t_end, origin, gnss_cols, gnss_info["boot"],
+                           heights_msl=not log.gnss.h_ellipsoidal and heights.startswith("ellipsoidal:"))
     (out / "raw").mkdir(parents=True, exist_ok=True)
     with atomic_path(out / "raw/imu.mip") as tmp:
         tmp.write_bytes(_mip_stream(t_imu, gyro, accel, att_t, att_rpy))
@@ -285,8 +309,8 @@ def import_autopilot_log(log: AutopilotLog, out, rig_path=None) -> dict:
     if crash:
         warnings.append(f"flight limited to {end_gps - float(t_imu[0]):.1f} s: {crash[0]['source']} "
                         f"{crash[0]['t_gps'] - float(t_imu[0]):.1f} s into the log")
-    if log.gnss is not None and not log.gnss.h_ellipsoidal:
-        warnings.append("the log gives heights above mean sea level only (no geoid undulation): "
+    if heights.startswith("above"):
+        warnings.append("the log gives heights above mean sea level only and the EGM96 grid is not installed: "
                         "raw/gnss.pos heights are AMSL, not ellipsoidal")
     meta = {"name": out.name, "simulated": False, "imported": True, "source_format": log.kind,
             "start_gps": float(t_imu[0]), "duration_s": float(t_imu[-1] - t_imu[0]),
@@ -294,7 +318,7 @@ def import_autopilot_log(log: AutopilotLog, out, rig_path=None) -> dict:
             "origin_h_m": origin[2],
             "sources": {"log": str(log.path), "log_sha256": _sha256(log.path), "imu": imu.source,
                         "imu_axes": imu.axes, "gnss": log.gnss.source, "gnss_accuracy": log.gnss.accuracy_source,
-                        "gnss_height": "ellipsoidal" if log.gnss.h_ellipsoidal else "above mean sea level",
+                        "gnss_height": heights,
                         **({"attitude": att.source} if att is not None else {}),
                         **({"reference": "reference/autopilot.parquet"} if reference is not None else {}),
                         **{k: str(v) for k, v in log.info.items() if v}},
