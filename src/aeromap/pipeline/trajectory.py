@@ -41,6 +41,7 @@ import numpy as np
 
 from aeromap import frames
 from aeromap.errors import AeromapError, ConfigError
+from aeromap.formats import rtklib_pos
 from aeromap.nav import align, gnss_timing, health, ins, linear_kf
 from aeromap.nav import noise as imu_noise
 from aeromap.nav.config import InsConfig, build_config
@@ -49,7 +50,7 @@ from aeromap.nav.strapdown import apply_position_correction
 from aeromap.pipeline.manifest import staged_path
 from aeromap.pipeline.navdata import GnssTable, ImuTable
 from aeromap.pipeline.spill import DiskNodeStore
-from aeromap.pipeline.tables import TableWriter, table_kind, write_table
+from aeromap.pipeline.tables import TableWriter, origin_metadata, table_kind, write_table
 from aeromap.rig import Rig
 
 FILTERS = ("kf12", "kf18", "ins")
@@ -718,6 +719,16 @@ def default_path(flight, filter: str) -> Path:
     return Path(flight) / "products" / f"trajectory_{filter}.parquet"
 
 
+EPOCH_FIELDS = {
+    "quality": {"values": {str(k): v for k, v in {0: "none", **rtklib_pos.Q_NAMES}.items()},
+                "description": "solution quality (RTKLIB Q)"},
+    **{f"innov_{k}": {"unit": "m", "frame": "NED", "description": "innovation, measured - predicted"} for k in "ned"},
+    "nis": {"unit": "1", "description": "normalized innovation squared"},
+    "flag": {"values": {str(k): v for k, v in ins.FLAG_NAMES.items()}, "description": "what the filter did"},
+    "accepted": {"description": "used by the filter"},
+}
+
+
 def write(product: TrajectoryProduct, out) -> Path:
     """Write the table (streamed from the product's chunks), its epochs table and its JSON beside it.
     The JSON goes last and the old one first, so a set without its JSON is visibly incomplete
@@ -741,17 +752,33 @@ def write(product: TrajectoryProduct, out) -> Path:
     return out
 
 
+def _in_flight(path: str | None, flight: str | None) -> str | None:
+    """``path`` relative to the flight folder when inside it (raw/imu.mip), else as given."""
+    if path is None or flight is None:
+        return path
+    try:
+        return str(Path(path).resolve().relative_to(Path(flight).resolve()))
+    except ValueError:
+        return path
+
+
 def write_files(product: TrajectoryProduct, out: Path, paths: dict) -> None:
     """Write the three files of a trajectory whose table is ``out`` into ``paths`` (final name ->
     the name to write now, e.g. a temporary one); the table a chunk at a time."""
     out = Path(out)
     kind = table_kind(out)
     epochs_path, json_path = sidecars(out)
+    m = product.meta
+    about = {"filter": m.get("filter"), "smoothed": m.get("smoothed"),  # no paths: a copied flight makes the same bytes
+             "origin": origin_metadata(m["origin_lat_lon_rad_h_m"]),
+             "source": {k: _in_flight(m.get(k), m.get("flight")) for k in ("imu", "gnss")},
+             "configuration": m.get("options")}
     started = time.perf_counter()
-    with TableWriter(paths[out], kind) as w:
+    with TableWriter(paths[out], kind, metadata={"product": "trajectory of the body origin", **about}) as w:
         for cols in product.chunks():
             w.write(cols)
-    write_table(paths[epochs_path], product.epochs, kind)
+    write_table(paths[epochs_path], product.epochs, kind, metadata={"product": "trajectory GNSS epochs", **about},
+                fields=EPOCH_FIELDS)
     product.meta["write_time_s"] = round(time.perf_counter() - started, 3)
     paths[json_path].write_text(json.dumps({**product.meta, "trajectory": str(out), "epochs": str(epochs_path)},
                                            indent=1))
