@@ -10,8 +10,9 @@ gyro bias from the mean rate when the start is stationary. The heading:
   acceleration makes the heading observable, whatever the speed and whichever way the
   platform points relative to its motion); the hypotheses are weighed by the likelihood of
   their GNSS innovations (a Gaussian-sum filter, as PX4's EKF-GSF yaw estimator). When one
-  holds ≥ 99 % of the weight and its yaw sd is under 1° (or the alignment span ends), the
-  heading at the start is its starting hypothesis plus the yaw corrections its filter made.
+  holds ≥ 99 % of the weight and its yaw sd is under 1° (or the alignment span ends), its
+  filter is run over the span again and smoothed back to the start: the heading there and
+  its sd.
   Only epochs the filter may use enter (withheld ones never).
 - :func:`heading_from_course`: the GNSS course once moving (``--heading gnss``), for
   platforms that point where they go; the most common offset between course and
@@ -27,8 +28,8 @@ import numpy as np
 
 from aeromap import frames
 from aeromap.nav import ins
-from aeromap.nav.states import ATT, TIME_OFF
-from aeromap.nav.strapdown import OMEGA_IE
+from aeromap.nav.states import ATT, COV_ATT, TIME_OFF
+from aeromap.nav.strapdown import OMEGA_IE, rodrigues
 
 
 def moving_mean(x: np.ndarray, window: int) -> np.ndarray:
@@ -131,10 +132,10 @@ def align_heading(kcfg, imu: ins.ImuArrays, gnss: ins.GnssArrays, preset_flags, 
     one would soak up the along-track errors of wrong headings); ``rest`` (per IMU sample)
     bounds the span to :data:`BANK_MOTION_S` of motion; ``exclude`` lists headings (rad) near
     which no hypothesis starts (a re-initialization after a divergence). Hypotheses whose
-    estimates have met are merged (the likelier one stays). Returns ``yaw`` at the start
-    (rad: the winner's start plus the yaw corrections its filter applied), ``sd`` (rad, the
-    winner's at the end of the span), ``weight``, ``observable`` (False: nothing in the span
-    decided between the hypotheses), ``t_end`` (IMU clock), ``hypotheses`` (start yaw, weight).
+    estimates have met are merged (the likelier one stays). Returns ``yaw`` and ``sd`` (rad)
+    at the start, ``weight``, ``observable`` (False: nothing in the span
+    decided between the hypotheses), ``t_end`` (IMU clock), ``hypotheses`` (start yaw, weight);
+    the yaw and its sd are the winner's, smoothed back over the span to the start.
     """
     spacing = 2 * np.pi / size
     starts = frames.wrap_angle(np.arange(size) * spacing)
@@ -170,12 +171,21 @@ def align_heading(kcfg, imu: ins.ImuArrays, gnss: ins.GnssArrays, preset_flags, 
             break
     best = int(np.argmax(weights))
     order = np.argsort(-weights)
-    fp = bank[best]
-    return {"yaw": float(frames.wrap_angle(starts[best] + fp.yaw_corrections)),
-            "sd": float(np.sqrt(fp.state.P[ATT + 2, ATT + 2])), "weight": float(weights[best]),
+    yaw, sd = _smoothed_start_yaw(kcfg, imu, gnss, preset_flags, replace(
+        base, C_body_to_ned=frames.euler_to_dcm(roll, pitch, starts[best]), P=P), i)
+    return {"yaw": yaw, "sd": sd, "weight": float(weights[best]),
             "observable": bool(weights[best] >= 0.5 and alive.sum() < len(bank)),
             "t_end": float(imu.t[min(i, len(imu.t) - 1)]),
             "hypotheses": [(float(starts[k]), float(weights[k])) for k in order]}
+
+
+def _smoothed_start_yaw(kcfg, imu, gnss, preset_flags, start: ins.InsInit, i_end: int) -> tuple[float, float]:
+    """(yaw, sd) at the start: the winner's filter over the span again, smoothed back to its first node."""
+    fp = ins.ForwardPass(kcfg, imu, gnss, start, preset_flags, keep_nodes=True, capacity=1024)
+    fp.advance(i_end)
+    sm = ins.smooth(fp.nodes(), fp.store)
+    C0 = rodrigues(-sm.ds[0, ATT:ATT + 3]) @ start.C_body_to_ned
+    return float(np.arctan2(C0[1, 0], C0[0, 0])), float(np.sqrt(max(sm.cov[0, COV_ATT + 5], 0.0)))
 
 
 def _weights(bank, alive) -> np.ndarray:

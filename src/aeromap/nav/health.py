@@ -20,27 +20,33 @@ WINDOW_S = 20.0
 MIN_EPOCHS = 10
 
 
-def assess(t_gnss, flag, nis, vel_nis, vel_ok, gate: float) -> dict:
+def assess(t_gnss, flag, nis, vel_nis, vel_flag, gate: float) -> dict:
     """Findings over the processed epochs: counts, rejected fraction, longest run of rejections,
-    resets, NIS means, and the windows where the solution had diverged (``status``: ok | diverged)."""
+    resets (of positions and of velocities), NIS means, and the windows where the solution had
+    diverged (``status``: ok | diverged)."""
     t_gnss = np.asarray(t_gnss, np.float64)
     processed = np.isin(flag, (ACCEPTED, OUTLIER, JUMP, RESET))
     rejected = np.isin(flag, (OUTLIER, JUMP))
     accepted = np.isin(flag, (ACCEPTED, RESET))
     n = int(processed.sum())
     longest = _longest_run(t_gnss, rejected, processed)
+    vel_flag = np.asarray(vel_flag)
+    vel_processed = vel_flag >= 0
     diverged = []
     if n:
         t0 = t_gnss[processed][0]
         k = np.floor((t_gnss - t0) / WINDOW_S).astype(np.int64)
         for w in np.unique(k[processed]):
-            sel = processed & (k == w)
-            if sel.sum() >= MIN_EPOCHS and np.median(nis[sel]) > gate:
-                diverged.append([float(t_gnss[sel][0]), float(t_gnss[sel][-1])])
-    vel_used = np.isfinite(vel_nis) & np.asarray(vel_ok, bool)
+            sel, vsel = processed & (k == w), vel_processed & (k == w)
+            if (sel.sum() >= MIN_EPOCHS and np.median(nis[sel]) > gate) or \
+                    (vsel.sum() >= MIN_EPOCHS and np.median(vel_nis[vsel]) > gate):
+                diverged.append([float(t_gnss[sel | vsel][0]), float(t_gnss[sel | vsel][-1])])
+    vel_used = np.isfinite(vel_nis) & np.isin(vel_flag, (ACCEPTED, RESET))
     return {"status": "diverged" if diverged else "ok", "epochs_processed": n,
             "rejected_fraction": float(rejected.sum() / n) if n else None,
-            "resets": int((flag == RESET).sum()), "longest_rejection_run_s": longest,
+            "resets": int((flag == RESET).sum()), "velocity_resets": int((vel_flag == RESET).sum()),
+            "velocity_rejected_fraction": float(np.isin(vel_flag, (OUTLIER, JUMP)).sum() / max(int((vel_flag >= 0).sum()), 1)),
+            "longest_rejection_run_s": longest,
             "pos_nis_mean": float(np.mean(nis[accepted])) if accepted.any() else None,
             "pos_nis_median": float(np.median(nis[processed])) if n else None,
             "vel_nis_mean": float(np.mean(vel_nis[vel_used])) if vel_used.any() else None,

@@ -25,7 +25,8 @@ log-likelihood of the GNSS innovations (each NIS capped at the gate), which the
 alignment's bank of heading hypotheses compares.
 
 Memory: the forward pass runs in calls of bounded size (:class:`ForwardPass`); each
-node's three matrices (prior and posterior covariance, transition into the node; float32)
+node's three matrices (prior and posterior covariance, the smoother's gain into the node,
+computed in float64; stored float32)
 go to a :class:`NodeStore` (in memory here, on disk from the pipeline), and only the
 node's nominal state, correction and covariance blocks stay in RAM. The backward pass
 (:func:`smooth`) reads the stores from the end, giving the smoothed error at each node
@@ -96,7 +97,7 @@ class EpochResults(NamedTuple):
     flag: np.ndarray  # (m,) int64, :data:`aeromap.nav.gating.FLAG_NAMES`
     imu_index: np.ndarray  # (m,) int64: the node's IMU sample, -1 if not processed
     vel_nis: np.ndarray  # (m,)
-    vel_ok: np.ndarray  # (m,) bool
+    vel_flag: np.ndarray  # (m,) int64: the velocity's flag (accepted, outlier, reset; -1 not used)
 
 
 class FilterState(NamedTuple):
@@ -109,7 +110,9 @@ class FilterState(NamedTuple):
     ba: np.ndarray  # (3,) m/s²
     toff: np.ndarray  # (2,) τ (s) and its drift ρ (s/s)
     P: np.ndarray  # (N_ERR, N_ERR)
-    run: np.ndarray  # gating run state (:func:`aeromap.nav.gating.new_run_state`)
+    P_prev: np.ndarray  # (N_ERR, N_ERR) posterior covariance at the last node (for the smoother's gain)
+    run: np.ndarray  # gating run state of the positions (:func:`aeromap.nav.gating.new_run_state`)
+    vel_run: np.ndarray  # and of the velocities
     carry: np.ndarray  # (N_CARRY,) :data:`aeromap.nav.states.CARRY_*`
     counts: np.ndarray  # (N_COUNT,) int64 :data:`aeromap.nav.states.COUNT_*`
     sample: np.ndarray  # (1,) int64: the last IMU sample mechanized
@@ -129,14 +132,14 @@ class NodeBuffer(NamedTuple):
     cov_post: np.ndarray  # (cap, N_COV) of P⁺
     Pm: np.ndarray  # (cap, N_ERR, N_ERR) float32 prior covariance
     Pp: np.ndarray  # (cap, N_ERR, N_ERR) float32 posterior covariance
-    Phi: np.ndarray  # (cap, N_ERR, N_ERR) float32 transition from the previous node into this one
+    gain: np.ndarray  # (cap, N_ERR, N_ERR) float32 smoother gain of the previous node, G = P⁺ Φᵀ (P⁻)⁻¹ (float64 math)
 
 
 def new_node_buffer(capacity: int) -> NodeBuffer:
     return NodeBuffer(np.zeros(capacity), np.zeros(capacity, np.int64), np.zeros((capacity, N_ERR)),
                       np.zeros((capacity, N_NOM)), np.zeros((capacity, N_COV)), np.zeros((capacity, N_COV)),
                       np.zeros((capacity, N_ERR, N_ERR), np.float32), np.zeros((capacity, N_ERR, N_ERR), np.float32),
-                      np.zeros((capacity, N_ERR, N_ERR), np.float32))
+                      np.zeros((capacity, N_ERR, N_ERR), np.float32))  # Pm, Pp, gain
 
 
 # --------------------------------------------------------------------------- compiled steps
@@ -277,8 +280,9 @@ def _nis_logdet(S, nu):
 
 @njit(cache=True)
 def gnss_epoch(P, dx, pos, vel, C, omega_body, z_llh, var, var_update, dtau, lever, quality, t, gate, reset_after,
-               run):
+               run, jump):
     """Gate and apply one GNSS antenna position; returns (innovation NED, NIS, log det S, flag).
+    A reset adds the jump's variance (ν² + var per axis) to the position's, and to ``jump``.
 
     ``dtau`` (s) = node time − the epoch's instant on the IMU clock (t_epoch − τ). The gate
     uses the epoch's own variance ``var``; the update weighs it with ``var_update`` (larger for
@@ -299,21 +303,21 @@ def gnss_epoch(P, dx, pos, vel, C, omega_body, z_llh, var, var_update, dtau, lev
     S = H @ P @ H.T + np.diag(var)
     nis, logdet = _nis_logdet(S, nu)
     flag = gate_decision(nis, t, quality, gate, reset_after, run)
-    if flag == RESET:
+    if flag == RESET:  # a position jump of the size seen: process noise, which the smoother sees too
         for a in range(3):
-            for b in range(N_ERR):
-                P[POS + a, b] = 0.0
-                P[b, POS + a] = 0.0
-            P[POS + a, POS + a] = nu[a] ** 2 + var[a]
+            jump[a] += nu[a] ** 2 + var[a]
+            P[POS + a, POS + a] += nu[a] ** 2 + var[a]
     if flag == ACCEPTED or flag == RESET:
         kf_update(P, dx, nu, H, np.diag(var_update))
     return innov, nis, logdet, flag
 
 
 @njit(cache=True)
-def gnss_velocity(P, dx, vel, C, omega_body, accel_ned, z_vel, var, dtau, lever, gate):
-    """GNSS velocity of the antenna (NED, m/s) ``dtau`` s before the node, gated; returns
-    (NIS, log det S, accepted)."""
+def gnss_velocity(P, dx, vel, C, omega_body, accel_ned, z_vel, var, dtau, lever, t, gate, reset_after, run, jump):
+    """GNSS velocity of the antenna (NED, m/s) ``dtau`` s before the node, gated as the positions
+    are (``run``: its own run state): after ``reset_after`` s of rejections the velocity's variance
+    grows by the jump seen (ν² + var per axis, added to ``jump``: a shock the IMU recorded wrongly
+    is followed, not locked out). Returns (NIS, log det S, flag)."""
     lever_vel = C @ np.cross(omega_body, lever)
     H = np.zeros((3, N_ERR))
     for a in range(3):
@@ -324,10 +328,14 @@ def gnss_velocity(P, dx, vel, C, omega_body, accel_ned, z_vel, var, dtau, lever,
     R = np.diag(var)
     S = H @ P @ H.T + R
     nis, logdet = _nis_logdet(S, nu)
-    if nis <= gate:
+    flag = gate_decision(nis, t, 1.0, gate, reset_after, run)
+    if flag == RESET:
+        for a in range(3):
+            jump[a] += nu[a] ** 2 + var[a]
+            P[VEL + a, VEL + a] += nu[a] ** 2 + var[a]
+    if flag == ACCEPTED or flag == RESET:
         kf_update(P, dx, nu, H, R)
-        return nis, logdet, True
-    return nis, logdet, False
+    return nis, logdet, flag
 
 
 @njit(cache=True)
@@ -446,7 +454,8 @@ def _start_node(imu, st, nodes):
     _blocks(st.P, nodes.cov_post[0])
     nodes.Pm[0] = st.P
     nodes.Pp[0] = st.P
-    nodes.Phi[0] = np.eye(N_ERR)
+    nodes.gain[0] = 0.0
+    st.P_prev[:, :] = st.P
     st.carry[CARRY_NEXT_NHC] = imu.t[i0]
     st.carry[CARRY_NEXT_ATT] = imu.t[i0]
     st.counts[COUNT_NODE] = 1
@@ -456,10 +465,11 @@ def _start_node(imu, st, nodes):
 
 
 @njit(cache=True)
-def forward(cfg, imu, gnss, st, ep, nodes, i_end):
+def forward(cfg, imu, gnss, st, ep, nodes, i_end, gains):
     """Mechanize IMU samples after ``st.sample`` up to ``i_end`` (exclusive) and process the
     nodes on the way; returns the number of nodes written to ``nodes`` (it stops early when
-    the buffer is full: ``st.sample`` says where). ``cfg``: :class:`aeromap.nav.config.KernelConfig`."""
+    the buffer is full: ``st.sample`` says where). ``cfg``: :class:`aeromap.nav.config.KernelConfig`;
+    ``gains``: compute the smoother's gains (a pass whose nodes are kept)."""
     t, gyro, acc = imu.t, imu.gyro, imu.accel
     n = len(t)
     m = len(gnss.t)
@@ -508,16 +518,20 @@ def forward(cfg, imu, gnss, st, ep, nodes, i_end):
         nodes.t[written] = t[i]
         nodes.i[written] = i
         nodes.Pm[written] = P
-        nodes.Phi[written] = Phi
+        if gains:  # G_{k-1} = P⁺_{k-1} Φᵀ (P⁻_k)⁻¹, computed here in float64 (the stores hold float32)
+            nodes.gain[written] = _cholesky_solve(_cholesky(_fixed_states_to_one(P)), Phi @ st.P_prev).T
         _blocks(P, nodes.cov_prior[written])
         dx = np.zeros(N_ERR)
+        jump = np.zeros(6)  # position, velocity variances added by resets at this node
         accel_ned = _centred_accel(acc, i, half, C, ba, gravity(pos[0], pos[2]))
         while jv < m and gnss.t[jv] - toff[0] - cfg.vel_lag <= t[i]:
             if gnss.use[jv] and np.isfinite(gnss.vel[jv, 0]):
-                vnis, vlogdet, vok = gnss_velocity(P, dx, vel, C, w_mean, accel_ned, gnss.vel[jv], gnss.vel_var[jv],
-                                                   t[i] - (gnss.t[jv] - toff[0] - cfg.vel_lag), cfg.lever, cfg.gate)
+                vnis, vlogdet, vflag = gnss_velocity(P, dx, vel, C, w_mean, accel_ned, gnss.vel[jv],
+                                                     gnss.vel_var[jv], t[i] - (gnss.t[jv] - toff[0] - cfg.vel_lag),
+                                                     cfg.lever, gnss.t[jv], cfg.gate, cfg.reset_after, st.vel_run,
+                                                     jump[3:])
                 ep.vel_nis[jv] = vnis
-                ep.vel_ok[jv] = vok
+                ep.vel_flag[jv] = vflag
                 carry[CARRY_LOGLIK] -= 0.5 * (min(vnis, cfg.gate) + vlogdet)
             jv += 1
         st.counts[COUNT_VEL_EPOCH] = jv
@@ -526,7 +540,7 @@ def forward(cfg, imu, gnss, st, ep, nodes, i_end):
                 dtau = t[i] - (gnss.t[j] - toff[0])
                 innov, nis, logdet, flag = gnss_epoch(P, dx, pos, vel, C, w_mean, gnss.llh[j], gnss.var[j],
                                                       gnss.var_update[j], dtau, cfg.lever, gnss.quality[j],
-                                                      gnss.t[j], cfg.gate, cfg.reset_after, st.run)
+                                                      gnss.t[j], cfg.gate, cfg.reset_after, st.run, jump[:3])
                 ep.innov[j] = innov
                 ep.nis[j] = nis
                 ep.flag[j] = flag
@@ -534,7 +548,15 @@ def forward(cfg, imu, gnss, st, ep, nodes, i_end):
                 carry[CARRY_LOGLIK] -= 0.5 * (min(nis, cfg.gate) + logdet)
             j += 1
         st.counts[COUNT_EPOCH] = j
-        if imu.stationary[i]:
+        if jump.sum() > 0.0:  # the prior the smoother sees includes the jumps, and so does its gain
+            prior = nodes.Pm[written].astype(np.float64)
+            for a in range(3):
+                prior[POS + a, POS + a] += jump[a]
+                prior[VEL + a, VEL + a] += jump[3 + a]
+            nodes.Pm[written] = prior
+            _blocks(prior, nodes.cov_prior[written])
+            if gains:
+                nodes.gain[written] = _cholesky_solve(_cholesky(_fixed_states_to_one(prior)), Phi @ st.P_prev).T
             stationary_update(P, dx, pos, vel, C, bg, w_mean + bg, cfg.zupt_var, cfg.zaru_var, cfg.gyro_psd, dt_sum,
                               cfg.gate_rest)
         elif cfg.nhc and t[i] >= carry[CARRY_NEXT_NHC]:
@@ -545,6 +567,7 @@ def forward(cfg, imu, gnss, st, ep, nodes, i_end):
             carry[CARRY_NEXT_ATT] = t[i] + cfg.att_every
         P[:, :] = 0.5 * (P + P.T)
         nodes.Pp[written] = P
+        st.P_prev[:, :] = P
         nodes.dx[written] = dx
         _blocks(P, nodes.cov_post[written])
         apply_correction(pos, vel, C, bg, ba, toff, dx)
@@ -558,17 +581,17 @@ def forward(cfg, imu, gnss, st, ep, nodes, i_end):
 
 
 class NodeStore:
-    """Where the forward pass leaves each node's matrices (Pm, Pp, Φ) for the backward pass:
+    """Where the forward pass leaves each node's matrices (Pm, Pp, gain) for the backward pass:
     in memory. The pipeline passes a store on disk with the same three methods."""
 
     def __init__(self):
         self._chunks: list = []
 
-    def append(self, Pm: np.ndarray, Pp: np.ndarray, Phi: np.ndarray) -> None:
-        self._chunks.append((Pm.copy(), Pp.copy(), Phi.copy()))
+    def append(self, Pm: np.ndarray, Pp: np.ndarray, gain: np.ndarray) -> None:
+        self._chunks.append((Pm.copy(), Pp.copy(), gain.copy()))
 
     def reversed_chunks(self):
-        """(first node index, Pm, Pp, Φ) of each appended chunk, the last first."""
+        """(first node index, Pm, Pp, gain) of each appended chunk, the last first."""
         starts = np.concatenate([[0], np.cumsum([len(c[0]) for c in self._chunks])])
         for k in range(len(self._chunks) - 1, -1, -1):
             yield int(starts[k]), *self._chunks[k]
@@ -598,14 +621,14 @@ class InsInit:
                            np.asarray(self.gyro_bias, np.float64).copy(), np.asarray(self.accel_bias, np.float64).copy(),
                            np.array([self.time_offset, self.time_drift], np.float64),
                            np.ascontiguousarray(self.P, np.float64).copy(),
-                           new_run_state(), np.zeros(N_CARRY), np.zeros(N_COUNT, np.int64),
+                           np.ascontiguousarray(self.P, np.float64).copy(), new_run_state(), new_run_state(), np.zeros(N_CARRY), np.zeros(N_COUNT, np.int64),
                            np.array([self.i0], np.int64))
 
 
 def new_epoch_results(gnss: GnssArrays, preset_flags) -> EpochResults:
     m = len(gnss.t)
     return EpochResults(np.full((m, 3), np.nan), np.full(m, np.nan), np.asarray(preset_flags, np.int64).copy(),
-                        np.full(m, -1, np.int64), np.full(m, np.nan), np.zeros(m, np.bool_))
+                        np.full(m, -1, np.int64), np.full(m, np.nan), np.full(m, -1, np.int64))
 
 
 class ForwardPass:
@@ -646,14 +669,15 @@ class ForwardPass:
         """Process samples up to ``i_end`` (exclusive; default: the end)."""
         i_end = len(self.imu.t) if i_end is None else min(int(i_end), len(self.imu.t))
         while int(self.state.sample[0]) < i_end - 1:
-            written = forward(self.cfg, self.imu, self.gnss, self.state, self.epochs, self._buf, i_end)
+            written = forward(self.cfg, self.imu, self.gnss, self.state, self.epochs, self._buf, i_end,
+                              self.keep_nodes)
             self.n_nodes += written
             if self.keep_nodes and written:
                 b = self._buf
                 self._light.append((b.t[:written].copy(), b.i[:written].copy(), b.dx[:written].copy(),
                                     b.nominal[:written].copy(), b.cov_prior[:written].astype(np.float32),
                                     b.cov_post[:written].astype(np.float32)))
-                self.store.append(b.Pm[:written], b.Pp[:written], b.Phi[:written])
+                self.store.append(b.Pm[:written], b.Pp[:written], b.gain[:written])
             if written == 0:
                 break
         if self.done:
@@ -684,26 +708,30 @@ class Nodes(NamedTuple):
 
 
 @njit(cache=True)
-def _backward_chunk(k_lo, Pm, Pp, Phi, dx, ds_out, cov_out, nxt_ds, nxt_Ps, nxt_Pm, nxt_Phi, has_next):
-    """RTS over one chunk of nodes, from its last to its first. ``nxt_*`` carry the node after the
-    chunk (its smoothed error and covariance, prior covariance, transition into it); updated in place.
+def _fixed_states_to_one(P):
+    """P with 1 on the diagonal of states held fixed (zero variance: a time offset given by the
+    caller): invertible, and the smoother's gain is unchanged (their rows and columns of P⁺Φᵀ are 0)."""
+    Q = P.copy()
+    for e in range(N_ERR):
+        if Q[e, e] <= 0.0:
+            Q[e, e] = 1.0
+    return Q
 
-    ds_k = dx_k + G_k ds_{k+1} (errors relative to the prior nominal), G_k = P⁺_k Φᵀ (P⁻_{k+1})⁻¹,
-    P^s_k = P⁺_k + G_k (P^s_{k+1} − P⁻_{k+1}) G_kᵀ. A state held fixed (zero variance: a time
-    offset given by the caller) has a zero row and column; 1 on its diagonal makes P⁻ invertible
-    without changing G (its row and column of P⁺Φᵀ are zero).
+
+@njit(cache=True)
+def _backward_chunk(k_lo, Pm, Pp, gain, dx, ds_out, cov_out, nxt_ds, nxt_Ps, nxt_Pm, nxt_gain, has_next):
+    """RTS over one chunk of nodes, from its last to its first. ``nxt_*`` carry the node after the
+    chunk (its smoothed error and covariance, prior covariance, the gain into it); updated in place.
+
+    ds_k = dx_k + G_k ds_{k+1} (errors relative to the prior nominal), G_k = P⁺_k Φᵀ (P⁻_{k+1})⁻¹
+    (computed by the forward pass in float64), P^s_k = P⁺_k + G_k (P^s_{k+1} − P⁻_{k+1}) G_kᵀ.
     """
     for r in range(len(Pm) - 1, -1, -1):
         k = k_lo + r
         Pp_k = Pp[r].astype(np.float64)
         if has_next[0]:
-            Pm_inv = nxt_Pm.copy()
-            for e in range(N_ERR):
-                if Pm_inv[e, e] <= 0.0:
-                    Pm_inv[e, e] = 1.0
-            G = _cholesky_solve(_cholesky(Pm_inv), nxt_Phi @ Pp_k).T
-            ds = dx[k] + G @ nxt_ds
-            Ps = Pp_k + G @ (nxt_Ps - nxt_Pm) @ G.T
+            ds = dx[k] + nxt_gain @ nxt_ds
+            Ps = Pp_k + nxt_gain @ (nxt_Ps - nxt_Pm) @ nxt_gain.T
         else:
             ds = dx[k].copy()
             Ps = Pp_k
@@ -712,7 +740,7 @@ def _backward_chunk(k_lo, Pm, Pp, Phi, dx, ds_out, cov_out, nxt_ds, nxt_Ps, nxt_
         nxt_ds[:] = ds
         nxt_Ps[:, :] = Ps
         nxt_Pm[:, :] = Pm[r].astype(np.float64)
-        nxt_Phi[:, :] = Phi[r].astype(np.float64)
+        nxt_gain[:, :] = gain[r].astype(np.float64)
         has_next[0] = True
 
 
@@ -730,8 +758,8 @@ def smooth(nodes: Nodes, store: NodeStore) -> Smoothed:
     cov = np.zeros((n, N_COV))
     nxt = (np.zeros(N_ERR), np.zeros((N_ERR, N_ERR)), np.zeros((N_ERR, N_ERR)), np.zeros((N_ERR, N_ERR)),
            np.zeros(1, np.bool_))
-    for k_lo, Pm, Pp, Phi in store.reversed_chunks():
-        _backward_chunk(k_lo, Pm, Pp, Phi, nodes.dx, ds, cov, *nxt)
+    for k_lo, Pm, Pp, gain in store.reversed_chunks():
+        _backward_chunk(k_lo, Pm, Pp, gain, nodes.dx, ds, cov, *nxt)
     return Smoothed(ds, cov)
 
 
@@ -889,7 +917,7 @@ class StreamingIns:
         self._t_last = self.t
         innov, nis, _, flag = gnss_epoch(self.P, dx, self.pos, self.vel, self.C, omega, np.asarray(llh, np.float64),
                                          var, var, self.t - (t - self.toff[0]), self.cfg.lever, float(quality), t,
-                                         self.cfg.gate, self.cfg.reset_after, self._run)
+                                         self.cfg.gate, self.cfg.reset_after, self._run, np.zeros(3))
         apply_correction(self.pos, self.vel, self.C, self.bg, self.ba, self.toff, dx)
         return innov, float(nis), int(flag)
 

@@ -286,6 +286,18 @@ def outage_nees(err_ne, est: dict, t, windows) -> dict:
             "outage_nees_per_window": per_window}
 
 
+def on_trajectory_clock(ref: dict, meta: dict) -> dict:
+    """A reference logged on the IMU's clock (an autopilot's estimate) moved onto the time scale of a
+    trajectory given on the GNSS's (``time_scale`` gnss): t + τ(t), with the time offset the
+    trajectory found (its JSON: offset at ``time_offset_t_ref_imu`` and drift)."""
+    if meta.get("time_scale") != "gnss" or meta.get("time_offset_s") is None:
+        return ref
+    t = np.asarray(ref["t_gps"], np.float64)
+    tau = meta["time_offset_s"] + meta.get("time_offset_drift_ppm", 0.0) * 1e-6 * (
+        t - meta.get("time_offset_t_ref_imu", t[0]))
+    return {**ref, "t_gps": t + tau}
+
+
 def load_reference(path) -> tuple[dict, dict]:
     """A reference trajectory table and its JSON sidecar (``{}`` when there is none)."""
     path = Path(path)
@@ -322,6 +334,7 @@ def evaluate(traj_path, truth_path=None, *, reference=None, flight=None, outages
         return {**base, **against_fixes(traj, meta, Path(truth_path), outages, flight, held_out)}
     if reference is not None:
         ref, ref_meta = load_reference(reference)
+        ref = on_trajectory_clock(ref, meta)
         yaw_from = ref_meta.get("last_yaw_reset_gps")
         result = {**base, "reference": ref_meta.get("reference", "reference"), "reference_file": str(reference),
                   "note": "no truth: agreement with the reference's own estimate, not accuracy",

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-MATRICES = ("Pm", "Pp", "Phi")
+MATRICES = ("Pm", "Pp", "gain")
 
 
 class DiskNodeStore:
@@ -24,15 +24,15 @@ class DiskNodeStore:
         self._shape: tuple | None = None
         self._nodes = 0
 
-    def append(self, Pm: np.ndarray, Pp: np.ndarray, Phi: np.ndarray) -> None:
+    def append(self, Pm: np.ndarray, Pp: np.ndarray, gain: np.ndarray) -> None:
         self._shape = Pm.shape[1:]
-        for name, a in zip(MATRICES, (Pm, Pp, Phi)):
+        for name, a in zip(MATRICES, (Pm, Pp, gain)):
             np.ascontiguousarray(a, np.float32).tofile(self._files[name])
         self._chunks.append((self._nodes, len(Pm)))
         self._nodes += len(Pm)
 
     def reversed_chunks(self):
-        """(first node index, Pm, Pp, Φ) of each appended chunk, the last first."""
+        """(first node index, Pm, Pp, gain) of each appended chunk, the last first."""
         for f in self._files.values():
             f.flush()
         per_node = int(np.prod(self._shape)) if self._shape else 0

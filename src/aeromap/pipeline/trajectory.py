@@ -383,7 +383,7 @@ def solve_ins(imu: ImuTable, gnss: GnssTable, cfg: InsConfig, *, withheld=None, 
         store = store_factory()
         fp = ins.ForwardPass(kcfg, arrays, meas, start, flags0, keep_nodes=True, store=store)
         fp.advance()
-        verdict = health.assess(meas.t, fp.epochs.flag, fp.epochs.nis, fp.epochs.vel_nis, fp.epochs.vel_ok,
+        verdict = health.assess(meas.t, fp.epochs.flag, fp.epochs.nis, fp.epochs.vel_nis, fp.epochs.vel_flag,
                                 cfg.gate_chi2)
         attempts.append({"heading_method": heading["method"], "yaw_deg": float(np.degrees(heading["yaw"])),
                          "covariance_scale": scale, "status": verdict["status"],
@@ -405,7 +405,7 @@ def solve_ins(imu: ImuTable, gnss: GnssTable, cfg: InsConfig, *, withheld=None, 
         store = store_factory()
         fp = ins.ForwardPass(kcfg, arrays, meas, start, flags0, keep_nodes=True, store=store)
         fp.advance()
-        verdict = health.assess(meas.t, fp.epochs.flag, fp.epochs.nis, fp.epochs.vel_nis, fp.epochs.vel_ok,
+        verdict = health.assess(meas.t, fp.epochs.flag, fp.epochs.nis, fp.epochs.vel_nis, fp.epochs.vel_flag,
                                 cfg.gate_chi2)
         drift_model = (f"offset (the drift, {drift[0] * 1e6:.0f} ± {drift[1] * 1e6:.0f} ppm when estimated, is "
                        f"not significant at {DRIFT_SIGNIFICANCE:g} sd)")
@@ -628,7 +628,8 @@ def compute_from_tables(imu: ImuTable, gnss: GnssTable, rig: Rig, origin, *, fli
         toff = sol.time_offset
         gnss_time = time_scale == "gnss"
         flags, innov, nis = sol.epochs.flag, sol.epochs.innov, sol.epochs.nis
-        vel_cols = {"vel_nis": sol.epochs.vel_nis, "vel_accepted": sol.epochs.vel_ok}
+        vel_cols = {"vel_nis": sol.epochs.vel_nis, "vel_flag": sol.epochs.vel_flag,
+                    "vel_accepted": np.isin(sol.epochs.vel_flag, (ins.ACCEPTED, ins.RESET))}
         sd_used = sol.sd_used
         n_samples = int(sol.nodes.i[-1] - sol.nodes.i[0] + 1)
         t_span = tuple(float(t + (toff.at(t) if gnss_time else 0.0)) for t in sol.imu.t[sol.nodes.i[[0, -1]]])
@@ -642,7 +643,7 @@ def compute_from_tables(imu: ImuTable, gnss: GnssTable, rig: Rig, origin, *, fli
         meta_out.update({
             "smoothed": bool(smooth), "time_scale": time_scale, "time_offset_s": toff.offset,
             "time_offset_sd_s": toff.offset_sd, "time_offset_drift_ppm": toff.drift * 1e6,
-            "time_offset_drift_sd_ppm": toff.drift_sd * 1e6,
+            "time_offset_drift_sd_ppm": toff.drift_sd * 1e6, "time_offset_t_ref_imu": toff.t_ref,
             "time_offset": (f"estimated: {toff.model} as filter states; the offset at the first sample"
                             if toff.estimated else f"fixed ({cfg.time_offset})"),
             "gnss_velocity_lag": f["gnss_velocity_lag"],
@@ -726,6 +727,10 @@ EPOCH_FIELDS = {
     "nis": {"unit": "1", "description": "normalized innovation squared"},
     "flag": {"values": {str(k): v for k, v in ins.FLAG_NAMES.items()}, "description": "what the filter did"},
     "accepted": {"description": "used by the filter"},
+    "vel_nis": {"unit": "1", "description": "normalized innovation squared of the GNSS velocity (ins)"},
+    "vel_flag": {"values": {"-1": "not used", **{str(k): v for k, v in ins.FLAG_NAMES.items()}},
+                 "description": "what the filter did with the GNSS velocity (ins)"},
+    "vel_accepted": {"description": "the GNSS velocity used by the filter (ins)"},
 }
 
 
