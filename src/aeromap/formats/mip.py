@@ -19,15 +19,16 @@ import numba as nb
 import numpy as np
 
 from aeromap.errors import MipError
+from aeromap.frames import STANDARD_GRAVITY  # MicroStrain's g for accelerometer units
 from aeromap.formats.binutil import as_u8, gather_rows, rows_as
 from aeromap.formats.skips import SkipCounts
+from aeromap.timebase import week_tow_to_gps
 
 SYNC1, SYNC2 = 0x75, 0x65
 SET_BASE, SET_3DM, SET_FILTER = 0x01, 0x0C, 0x0D
 SET_IMU, SET_GNSS, SET_EF = 0x80, 0x81, 0x82
 SET_NAMES = {SET_IMU: "imu", SET_GNSS: "gnss", SET_EF: "filter"}
 ACK_FIELD = 0xF1
-STANDARD_GRAVITY = 9.80665  # MicroStrain's g for accelerometer units
 TICK_S = 16e-6  # internal timestamp tick (62 500 Hz)
 
 # GPS timestamp flags (0x80/0x12)
@@ -356,7 +357,7 @@ def _add_time(cols: dict, desc_set: int) -> None:
     if "gps_tow" in cols:
         has = next(cols[k] for k in ("has_gps_timestamp", "has_gps_time", "has_shared_gps_time") if k in cols)
         usable = has & ((cols["gps_flags"] & _GPS_TIME_VALID_BITS.get(desc_set, 0xFFFF)) != 0)
-        cols["t_gps"] = np.where(usable, cols["gps_week"] * 604800.0 + cols["gps_tow"], np.nan)
+        cols["t_gps"] = np.where(usable, week_tow_to_gps(cols["gps_week"], cols["gps_tow"]), np.nan)
     if "ref_ns" in cols:
         cols["t_ref"] = np.where(cols["has_reference_time"], cols["ref_ns"] * 1e-9, np.nan)
     if "ticks" in cols:

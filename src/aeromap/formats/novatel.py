@@ -29,6 +29,7 @@ import numpy as np
 from aeromap.errors import NovatelError
 from aeromap.formats.binutil import as_u8, gather_rows, rows_as
 from aeromap.formats.skips import SkipCounts
+from aeromap.timebase import gps_to_week_tow, week_tow_to_gps
 
 SYNC = b"\xaa\x44\x12"
 HEADER_LEN = 28
@@ -309,7 +310,7 @@ def parse(data) -> NovatelData:
             continue
         if msg_id[i] in BODIES:
             ascii_rows[i] = body.split(",")
-    t_gps = np.where(week > 0, week * 604800.0 + ms / 1000.0, np.nan)
+    t_gps = np.where(week > 0, week_tow_to_gps(week, ms / 1000.0), np.nan)
     frames = {"offset": start, "length": length, "ascii": ~is_bin, "msg_id": msg_id, "t_gps": t_gps,
               "time_status": tstat}
     logs = {}
@@ -344,7 +345,7 @@ def parse(data) -> NovatelData:
         if mid in (ID_BESTPOS, ID_INSPVAX):
             cols["h"] = cols["h_msl"] + cols["undulation"]
         if mid in _BODY_TIMED:
-            cols["t_gps"] = np.where(cols["week"] > 0, cols["week"] * 604800.0 + cols["seconds"], np.nan)
+            cols["t_gps"] = np.where(cols["week"] > 0, week_tow_to_gps(cols["week"], cols["seconds"]), np.nan)
         logs[_LOG_NAMES[mid]] = cols
     return NovatelData(frames, logs, skipped)
 
@@ -386,8 +387,8 @@ def serialize_binary(msg_id: int, t_gps, bodies: np.ndarray, *, time_status: int
     n = len(body)
     body = body.view(np.uint8).reshape(n, -1)
     t = np.asarray(t_gps, np.float64).reshape(-1)
-    week = np.floor(t / 604800.0).astype(np.int64)
-    ms = np.round((t - week * 604800.0) * 1000).astype(np.int64)
+    week, tow = gps_to_week_tow(t)
+    ms = np.round(tow * 1000).astype(np.int64)
     hdr = np.zeros(n, HEADER_DTYPE)
     hdr["sync"] = (0xAA, 0x44, 0x12)
     hdr["header_len"] = HEADER_LEN
@@ -435,8 +436,8 @@ def body_records(msg_id: int, columns: dict) -> np.ndarray:
 def serialize_ascii(msg_id: int, t_gps: float, record, *, port: str = "COM1", time_status: int = 180) -> bytes:
     """One ASCII log (``#NAMEA,...*crc``) for a structured body record."""
     dtype = BODIES[msg_id]
-    week = int(t_gps // 604800)
-    tow = t_gps - week * 604800
+    week, tow = gps_to_week_tow(t_gps)
+    week, tow = int(week), float(tow)
     head = f"{MESSAGE_NAMES[msg_id]}A,{port},0,0.0,{TIME_STATUS.get(time_status, 'UNKNOWN')},{week},{tow:.3f},02000000,0000,15761"
     tokens = []
     for name in dtype.names:

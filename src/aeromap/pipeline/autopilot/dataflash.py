@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from aeromap import frames
+from aeromap import frames, timebase
 from aeromap.errors import ConfigError
 from aeromap.pipeline.autopilot.log import (AttitudeSeries, AutopilotLog, GnssSeries, ImuSeries, PositionSeries,
                                             Sourced, lever_from, param)
@@ -121,7 +121,7 @@ def gnss_series(msgs: Messages, n: int) -> GnssSeries | None:
             raise ConfigError(f"{name}: no boot time (T) beside the GPS time of week")
         t_boot = c["T"] * 1e-3
         week, ms = c["Week"], c["TimeMS"]
-    t_gps = np.where(week > 0, week * 604800.0 + ms * 1e-3, np.nan)
+    t_gps = np.where(week > 0, timebase.week_tow_to_gps(week, ms * 1e-3), np.nan)
     speed, course = c["Spd"], np.radians(c["GCrs"])
     vel = np.stack([speed * np.cos(course), speed * np.sin(course), c["VZ"]], 1)
     hdop = np.where(c["HDop"] > 0, c["HDop"], np.nan)
