@@ -50,14 +50,14 @@ from numba import njit
 from aeromap.nav.gating import (ACCEPTED, FLAG_NAMES, JUMP, OUTLIER, OUTSIDE, RESET, UNUSABLE,  # noqa: F401
                                 WITHHELD, gate_decision, new_run_state)
 from aeromap.nav.states import (ACC_BIAS, ATT, CARRY_DT, CARRY_F_SUM, CARRY_LOGLIK, CARRY_N,
-                                CARRY_NEXT_ATT, CARRY_NEXT_NHC, CARRY_RESET_AT_NODE, CARRY_W_SUM, CARRY_YAW_CORRECTIONS,
+                                CARRY_NEXT_ATT, CARRY_NEXT_NHC, CARRY_RESET_AT_NODE, CARRY_W_SUM,
                                 COUNT_EPOCH,
                                 COUNT_NODE, COUNT_VEL_EPOCH, COV_ATT, COV_POS, GYRO_BIAS,
                                 N_CARRY, N_COUNT, N_COV, N_ERR, N_NOM, NOM_BA, NOM_BG, NOM_C, NOM_POS, NOM_TOFF,
                                 NOM_TRATE, NOM_VEL, POS, TIME_OFF, TIME_RATE, UPPER_COLS, UPPER_ROWS, VEL,
                                 nominal_row)
 from aeromap.nav.strapdown import (apply_position_correction, euler_dcm, gravity, mechanize, orthonormalize, radii,
-                                   rates, rodrigues, skew)
+                                   rates, rodrigues, rotation_terms, skew)
 
 BG, BA = GYRO_BIAS, ACC_BIAS
 ACCEL_WINDOW_S = 0.2  # the acceleration in a velocity's time-offset Jacobian: mean specific force over this, centred
@@ -571,7 +571,6 @@ def forward(cfg, imu, gnss, st, ep, nodes, i_end, gains):
         nodes.dx[written] = dx
         _blocks(P, nodes.cov_post[written])
         apply_correction(pos, vel, C, bg, ba, toff, dx)
-        carry[CARRY_YAW_CORRECTIONS] -= dx[ATT + 2]
         _store_nominal(st, nodes.nominal[written])
         for a in CARRY_RESET_AT_NODE:
             carry[a] = 0.0
@@ -659,11 +658,6 @@ class ForwardPass:
     @property
     def loglik(self) -> float:
         return float(self.state.carry[CARRY_LOGLIK])
-
-    @property
-    def yaw_corrections(self) -> float:
-        """Sum of the yaw corrections applied so far (rad): the start's yaw error, if it was the only one."""
-        return float(self.state.carry[CARRY_YAW_CORRECTIONS])
 
     def advance(self, i_end: int | None = None) -> None:
         """Process samples up to ``i_end`` (exclusive; default: the end)."""
@@ -812,17 +806,7 @@ def _samples(imu, node_t, node_i, nominal, dx, ds, cov_a, cov_b, smoothed, k0, k
 @njit(cache=True)
 def _rotate_into(out, x, y, z, C):
     """out = exp(−[(x, y, z)×]) C (the attitude correction of φ), written with scalars."""
-    angle2 = x * x + y * y + z * z
-    if angle2 < 1e-18:
-        a, b = 1.0, 0.5
-    else:
-        angle = np.sqrt(angle2)
-        a, b = np.sin(angle) / angle, (1.0 - np.cos(angle)) / angle2
-    x, y, z = -x, -y, -z
-    r00, r11, r22 = 1.0 - b * (y * y + z * z), 1.0 - b * (x * x + z * z), 1.0 - b * (x * x + y * y)
-    r01, r10 = -a * z + b * x * y, a * z + b * x * y
-    r02, r20 = a * y + b * x * z, -a * y + b * x * z
-    r12, r21 = -a * x + b * y * z, a * x + b * y * z
+    r00, r01, r02, r10, r11, r12, r20, r21, r22 = rotation_terms(-x, -y, -z)
     for j in range(3):
         c0, c1, c2 = C[0, j], C[1, j], C[2, j]
         out[0, j] = r00 * c0 + r01 * c1 + r02 * c2

@@ -22,8 +22,7 @@ Per-sample covariance output (12): the upper triangles (nn, ne, nd, ee, ed, dd) 
 position block and of the attitude-error block.
 
 Scalars the forward pass carries between calls (the accumulators of the interval since
-the last node, the schedule of the sparse updates, the log-likelihood, the sum of the yaw
-corrections applied): :data:`CARRY_*`; its integer counters (next position epoch, nodes so far,
+the last node, the schedule of the sparse updates, the log-likelihood): :data:`CARRY_*`; its integer counters (next position epoch, nodes so far,
 next velocity epoch): :data:`COUNT_*`.
 """
 
@@ -45,9 +44,8 @@ UPPER_COLS = np.array([0, 1, 2, 1, 2, 2])
 COV_POS, COV_ATT = 0, 6
 N_COV = 12
 
-CARRY_F_SUM, CARRY_W_SUM, CARRY_DT, CARRY_N, CARRY_NEXT_NHC, CARRY_NEXT_ATT, CARRY_LOGLIK, \
-    CARRY_YAW_CORRECTIONS = 0, 3, 6, 7, 8, 9, 10, 11
-N_CARRY = 12
+CARRY_F_SUM, CARRY_W_SUM, CARRY_DT, CARRY_N, CARRY_NEXT_NHC, CARRY_NEXT_ATT, CARRY_LOGLIK = 0, 3, 6, 7, 8, 9, 10
+N_CARRY = 11
 CARRY_RESET_AT_NODE = (CARRY_F_SUM, CARRY_F_SUM + 1, CARRY_F_SUM + 2, CARRY_W_SUM, CARRY_W_SUM + 1, CARRY_W_SUM + 2,
                        CARRY_DT, CARRY_N)  # the interval's sums, restarted at every node
 COUNT_EPOCH, COUNT_NODE, COUNT_VEL_EPOCH = 0, 1, 2

@@ -49,25 +49,27 @@ def skew(v):
 
 
 @njit(cache=True)
-def rodrigues(rv):
-    """Rotation matrix exp([rv×]) of a rotation vector (rad)."""
-    x, y, z = rv[0], rv[1], rv[2]
+def rotation_terms(x, y, z):
+    """The nine entries (row-major) of exp([(x, y, z)×]), a rotation vector in rad, as scalars."""
     angle2 = x * x + y * y + z * z
     if angle2 < 1e-18:
         a, b = 1.0, 0.5
     else:
         angle = np.sqrt(angle2)
         a, b = np.sin(angle) / angle, (1.0 - np.cos(angle)) / angle2
+    return (1.0 - b * (y * y + z * z), -a * z + b * x * y, a * y + b * x * z,
+            a * z + b * x * y, 1.0 - b * (x * x + z * z), -a * x + b * y * z,
+            -a * y + b * x * z, a * x + b * y * z, 1.0 - b * (x * x + y * y))
+
+
+@njit(cache=True)
+def rodrigues(rv):
+    """Rotation matrix exp([rv×]) of a rotation vector (rad)."""
+    r = rotation_terms(rv[0], rv[1], rv[2])
     R = np.empty((3, 3))
-    R[0, 0] = 1.0 - b * (y * y + z * z)
-    R[1, 1] = 1.0 - b * (x * x + z * z)
-    R[2, 2] = 1.0 - b * (x * x + y * y)
-    R[0, 1] = -a * z + b * x * y
-    R[1, 0] = a * z + b * x * y
-    R[0, 2] = a * y + b * x * z
-    R[2, 0] = -a * y + b * x * z
-    R[1, 2] = -a * x + b * y * z
-    R[2, 1] = a * x + b * y * z
+    R[0, 0], R[0, 1], R[0, 2] = r[0], r[1], r[2]
+    R[1, 0], R[1, 1], R[1, 2] = r[3], r[4], r[5]
+    R[2, 0], R[2, 1], R[2, 2] = r[6], r[7], r[8]
     return R
 
 
