@@ -559,16 +559,22 @@ def resample_chunks(chunks: Iterable[dict], rate_hz: float) -> Iterable[dict]:
 # --------------------------------------------------------------------------- the product
 
 
-@dataclass
 class TrajectoryProduct:
     """A computed trajectory: ``chunks()`` yields the table a chunk at a time (fresh each call),
-    ``columns`` the whole table in memory, ``epochs`` the per-epoch table, ``meta`` the JSON."""
+    ``columns`` the whole table in memory, ``epochs`` the per-epoch table, ``meta`` the JSON.
+    Made from the columns themselves, or from a function giving the chunks (``chunks``) and the
+    ``resources`` (node stores) that function reads, released by :meth:`close`."""
 
-    chunks: Callable[[], Iterable[dict]]
-    epochs: dict
-    meta: dict
-    resources: list = field(default_factory=list)
-    _columns: dict | None = None
+    def __init__(self, columns: dict | None = None, epochs: dict | None = None, meta: dict | None = None, *,
+                 chunks: Callable[[], Iterable[dict]] | None = None, resources=()):
+        self._columns = columns
+        self._chunks = chunks
+        self.epochs = epochs if epochs is not None else {}
+        self.meta = meta if meta is not None else {}
+        self.resources = list(resources)
+
+    def chunks(self) -> Iterable[dict]:
+        return self._chunks() if self._chunks is not None else iter([self._columns])
 
     @property
     def columns(self) -> dict:
@@ -638,7 +644,7 @@ def compute_from_tables(imu: ImuTable, gnss: GnssTable, rig: Rig, origin, *, fli
             source = ins_column_chunks(sol, origin, gnss_time)
             return resample_chunks(source, rate_hz) if rate_hz else source
 
-        resources = [sol.store]
+        resources, cols = [sol.store], None
         f = sol.findings
         meta_out.update({
             "smoothed": bool(smooth), "time_scale": time_scale, "time_offset_s": toff.offset,
@@ -680,11 +686,7 @@ def compute_from_tables(imu: ImuTable, gnss: GnssTable, rig: Rig, origin, *, fli
         vel_cols = {}
         n_samples = len(cols["t_gps"])
         t_span = (float(cols["t_gps"][0]), float(cols["t_gps"][-1]))
-        resources = []
-
-        def chunks():
-            return iter([cols])
-
+        resources, chunks = [], None
         meta_out.update({"smoothed": False, "init": {"state": "first measurement (thesis 6.1)"},
                          "options": _jsonable(kf_opt.__dict__)})
     if rate_hz and filter == "ins":
@@ -696,7 +698,7 @@ def compute_from_tables(imu: ImuTable, gnss: GnssTable, rig: Rig, origin, *, fli
     meta_out["epoch_counts"] = {name: int((flags == code).sum()) for code, name in ins.FLAG_NAMES.items()}
     meta_out["samples"] = n_samples
     meta_out["wall_time_s"] = round(time.perf_counter() - started, 3)
-    return TrajectoryProduct(chunks, epochs, meta_out, resources)
+    return TrajectoryProduct(cols, epochs, meta_out, chunks=chunks, resources=resources)
 
 
 def _jsonable(d):
