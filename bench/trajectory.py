@@ -92,17 +92,19 @@ def speed_one_hour(hours: float = 1.0) -> None:
 
 
 def _run_cli(args, pythonpath: str) -> dict:
-    """Run ``aeromap ARGS`` in a process of its own: wall, CPU (user + system) and peak RSS."""
+    """Run ``aeromap ARGS`` in a process of its own under GNU time: wall, CPU (user + system) and
+    peak RSS (a child's own: measured after its exec, not the forked image of this process)."""
     env = {**os.environ, "PYTHONPATH": pythonpath, "NUMBA_NUM_THREADS": "1"}
-    t0 = time.perf_counter()
-    proc = subprocess.Popen([sys.executable, "-c", "from aeromap.cli.main import app; app()", *args], env=env,
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
-    out = proc.stdout.read().decode(errors="replace")
-    _, status, usage = os.wait4(proc.pid, 0)
-    proc.returncode = os.waitstatus_to_exitcode(status)
-    if proc.returncode != 0:
-        raise RuntimeError(f"aeromap {' '.join(args)} failed: {out[-800:]}")
-    return {"wall": time.perf_counter() - t0, "cpu": usage.ru_utime + usage.ru_stime, "rss_mb": usage.ru_maxrss / 1024}
+    with tempfile.NamedTemporaryFile("r", suffix=".time") as report:
+        t0 = time.perf_counter()
+        out = subprocess.run(["/usr/bin/time", "-o", report.name, "-f", "%M %U %S", sys.executable, "-c",
+                              "from aeromap.cli.main import app; app()", *args], env=env, capture_output=True,
+                             text=True)
+        wall = time.perf_counter() - t0
+        if out.returncode != 0:
+            raise RuntimeError(f"aeromap {' '.join(args)} failed: {(out.stdout + out.stderr)[-800:]}")
+        rss_kb, user, system = report.read().split()[-3:]
+    return {"wall": wall, "cpu": float(user) + float(system), "rss_mb": float(rss_kb) / 1024}
 
 
 def end_to_end(tmp: Path, baseline: str | None) -> None:
@@ -115,9 +117,10 @@ def end_to_end(tmp: Path, baseline: str | None) -> None:
         subprocess.run(["tar", "-x", "-C", str(old)], input=archive.stdout, check=True)
         trees[baseline] = str(old / "src")
     flights = {}
+    writer = trees[baseline] if baseline else trees["this"]  # the older code's flight.toml both can read
     for minutes in (6, 60):
         f = tmp / f"sim_{minutes}min"
-        _run_cli(["simulate", str(f), "--duration", str(minutes * 60), "--no-lidar", "--seed", "1"], trees["this"])
+        _run_cli(["simulate", str(f), "--duration", str(minutes * 60), "--no-lidar", "--seed", "1"], writer)
         flights[minutes] = f
     for name, tree in trees.items():
         _run_cli(["trajectory", str(flights[6]), "--out", str(tmp / "warm.parquet")], tree)  # numba caches

@@ -19,10 +19,14 @@ or all three angles) from the IMU's own filter.
 Robustness (thesis 7.3): each GNSS epoch is tested with the chi-square gate on its
 normalized innovation squared (NIS); a rejected epoch is flagged ``outlier``, or ``jump``
 when its run of rejections began where the solution quality changed; after
-``reset_after`` s of consecutive rejections the position covariance is reset from the
-innovation and the epoch accepted (flag ``reset``). The forward pass also sums a robust
+``reset_after`` s of consecutive rejections the epoch is accepted with the jump seen added to
+the position's variance (flag ``reset``), so a persistent jump is followed; GNSS velocities
+have the same gate and reset. A reset is a modelled jump: the variance added is part of the
+prior the smoother sees, which therefore does not drag the trajectory before it along. The
+forward pass also sums a robust
 log-likelihood of the GNSS innovations (each NIS capped at the gate), which the
-alignment's bank of heading hypotheses compares.
+alignment's bank of heading hypotheses compares. Zero-velocity/zero-rate and non-holonomic
+pseudo-measurements are gated too (at the GNSS gate's probability).
 
 Memory: the forward pass runs in calls of bounded size (:class:`ForwardPass`); each
 node's three matrices (prior and posterior covariance, the smoother's gain into the node,

@@ -14,14 +14,17 @@ The ``ins`` run, with nothing but the rig and the data (:func:`solve_ins`):
    the platform kind sets the constraints.
 2. GNSS variances from the reported sds (floored by the rig's), inflated by quality; the
    withheld epochs (``--outages``) are marked and never read again, by anything.
-3. Rest from the IMU (and the usable GNSS speeds); the IMU noise of the flight in motion
-   (:func:`aeromap.nav.noise.in_motion`) where it exceeds the rig's.
+3. Rest from the IMU (and the usable GNSS speeds); the GNSS velocity's lag behind its position
+   (:func:`aeromap.nav.gnss_timing.velocity_lag`); the IMU noise of the flight in motion
+   (:func:`aeromap.nav.noise.in_motion`, at least the rig's).
 4. Level and gyro bias at the start; the heading from a bank of filters over heading
    hypotheses (:func:`aeromap.nav.align.align_heading`), or the IMU's own attitude when it has
-   one that agrees with that, or as asked.
-5. The forward pass with the IMU-GNSS time offset as a state (``--time-offset auto``),
-   watched by :mod:`aeromap.nav.health`: a diverged pass is re-initialized (the next heading
-   hypothesis, wider initial uncertainty) and, if that fails too, the run stops with an error.
+   one that agrees with that, or as asked; then the noise scaled by variance matching over
+   GNSS gaps of the filter's own (:func:`match_noise`).
+5. The forward pass with the IMU-GNSS time offset (and its drift, kept when significant) as
+   states (``--time-offset auto``), watched by :mod:`aeromap.nav.health`: a diverged pass is
+   re-initialized (the next heading hypothesis, wider initial uncertainty) and, if that fails
+   too, the run stops with an error.
 6. The RTS smoother; the table is produced a chunk at a time while it is written.
 
 The trajectory is given on the GNSS time scale (``t_gps`` = IMU time + the time offset);
