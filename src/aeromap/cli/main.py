@@ -5,7 +5,7 @@ from __future__ import annotations
 import typer
 
 from aeromap import __version__
-from aeromap.cli import cloud, demo, evaluate, field, importers, inspect, lidar, noise, simulate, stats, trajectory
+from aeromap.cli import cloud, demo, evaluate, field, importers, inspect, lidar, noise, serve, simulate, stats, trajectory
 
 app = typer.Typer(name="aeromap", no_args_is_help=True, add_completion=False,
                   help="Lidar mapping from a multicopter: record raw sensor data, reconstruct the "
@@ -32,6 +32,7 @@ app.command("cloud")(cloud.cloud_cmd)
 app.command("trajectory")(trajectory.trajectory_cmd)
 app.add_typer(evaluate.app, name="evaluate")
 app.command("record")(field.record_cmd)
+app.command("serve")(serve.serve_cmd)
 app.add_typer(field.imu_app, name="imu")
 app.add_typer(field.emulate_app, name="emulate")
 app.add_typer(lidar.app, name="lidar")

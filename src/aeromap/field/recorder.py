@@ -309,9 +309,14 @@ def _imu_state(tail: bytes) -> dict:
     if not tail:
         return {"filter_state": None}
     ef = mip.parse(tail).tables.get("filter", {})
-    if "filter_state" not in ef or not len(ef["filter_state"]):
-        return {"filter_state": None}
-    return {"filter_state": mip.FILTER_STATES.get(int(ef["filter_state"][-1]), "unknown")}
+    out = {"filter_state": None}
+    if "filter_state" in ef and len(ef["filter_state"]):
+        out["filter_state"] = mip.FILTER_STATES.get(int(ef["filter_state"][-1]), "unknown")
+    has = ef.get("has_euler")
+    if has is not None and has.any():
+        i = np.flatnonzero(has)[-1]
+        out["attitude_deg"] = {k: float(np.degrees(ef[k][i])) for k in ("roll", "pitch", "yaw")}
+    return out
 
 
 def _gnss_state(tail: bytes) -> dict:
@@ -320,4 +325,6 @@ def _gnss_state(tail: bytes) -> dict:
     bp = novatel.parse(tail).logs.get("bestpos")
     if bp is None or not len(bp["pos_type"]):
         return {"solution": None}
-    return {"solution": novatel.POSITION_TYPE.get(int(bp["pos_type"][-1]), "unknown")}
+    return {"solution": novatel.POSITION_TYPE.get(int(bp["pos_type"][-1]), "unknown"),
+            "position": {"lat_deg": float(bp["lat_deg"][-1]), "lon_deg": float(bp["lon_deg"][-1]),
+                         "h_m": float(bp["h"][-1])}}

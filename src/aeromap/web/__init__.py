@@ -1,0 +1,1 @@
+"""The web app of ``aeromap serve`` (FastAPI) and its bundled page."""
