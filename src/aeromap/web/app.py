@@ -263,8 +263,9 @@ def create_app(root, *, token: str | None = None, status_url: str | None = None,
         if trajectory not in TRAJECTORIES:
             raise ConfigError(f"trajectory {trajectory!r}: one of {', '.join(TRAJECTORIES)}")
         out = path / "products" / f"cloud_{trajectory}.laz"
+        size = pipeline_adapter.capture_bytes(path)
         job, started = jobs.start(f"{f}::cloud_{trajectory}", "cloud", lambda progress: _summary(build_cloud(
-            path, out, trajectory=trajectory, progress=lambda n: progress("cloud", 0.0, f"{n} packets"))))
+            path, out, trajectory=trajectory, progress=lambda at: progress("cloud", at / size, "georeferencing"))))
         return JSONResponse({"job": job.view(), "started": started, "cloud": out.name},
                             status_code=202 if started else 200)
 

@@ -68,19 +68,19 @@ def _process_with_verbs(flight: Path, from_stage, on_progress) -> dict:
     summary["products"]["trajectory"] = str(traj_path)
     cloud_path = flight / "products" / "cloud_ins.laz"
     if force or from_stage == "cloud" or not cloud_path.exists():
-        packets = _packet_count(flight)
+        size = capture_bytes(flight)
         report("cloud", 0.0, "georeferencing the lidar returns")
-        build_cloud(flight, cloud_path, trajectory="ins",
-                    progress=lambda done: report("cloud", min(1.0, done / packets), f"{done} packets"))
+        build_cloud(flight, cloud_path, trajectory="ins", progress=lambda at: report(
+            "cloud", min(1.0, at / size), f"{at / 1e6:.0f} of {size / 1e6:.0f} MB of lidar capture"))
     report("cloud", 1.0, f"cloud: {cloud_path.name}")
     summary["products"]["cloud"] = str(cloud_path)
     return summary
 
 
-def _packet_count(flight: Path) -> int:
-    """About how many packets the lidar capture holds (for progress fractions)."""
+def capture_bytes(flight: Path) -> int:
+    """Size of the flight's lidar capture (``build_cloud`` reports progress as a byte position in it)."""
     pcap_path = flight / "raw" / "lidar.pcap"
-    return max(1, pcap_path.stat().st_size // 1290) if pcap_path.exists() else 1
+    return max(1, pcap_path.stat().st_size) if pcap_path.exists() else 1
 
 
 # ---------------------------------------------------------------------------- products

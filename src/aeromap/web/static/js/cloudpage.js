@@ -5,8 +5,8 @@ import { CloudView, RAMP_CSS, THREE } from './viewer.js';
 import { OrbitControls } from '../vendor/three.min.js';
 
 const BUDGETS = [250_000, 500_000, 1_000_000, 2_000_000, 4_000_000, 8_000_000];
-const MOTION_FRAME_MS = 1000 / 36;  // aim for 36 frames/s while the camera moves
-const MIN_MOTION_BUDGET = 20_000;
+const MOTION_FRAME_MS = 1000 / 40;  // aim for 40 frames/s while the camera moves
+const MIN_MOTION_BUDGET = 5_000;  // (the root node is always drawn)
 
 async function tileIndex(fid, cloud, onWait) {
   for (;;) {
@@ -122,7 +122,8 @@ export async function cloudPage(main, fid, params) {
     async settled(timeoutMs = 20000) {
       const end = performance.now() + timeoutMs;
       while (performance.now() < end) {
-        if (views.every((v) => !v.loading && !v.pending && v.visiblePoints > 0)) return true;
+        const resting = !orbit && performance.now() - lastMove > 400 && !views.some((v) => v.needsUpdate);
+        if (resting && views.every((v) => !v.loading && !v.pending && v.visiblePoints > 0)) return true;
         await sleep(100);
       }
       return false;

@@ -69,15 +69,18 @@ export async function flightPage(main, fid) {
     if (job.state === 'failed') log.prepend(el('div', { class: 'banner bad' }, job.error));
   }
 
+  const reload = () => window.dispatchEvent(new HashChangeEvent('hashchange'));  // the router draws the page again
+
   async function follow(job) {
     showJob(job);
+    const wasRunning = job.state === 'running' || job.state === 'queued';
     while (alive && (job.state === 'running' || job.state === 'queued')) {
       await sleep(600);
       if (!alive) return;
       job = await getJSON(`/api/job?${q({ id: job.id })}`);
       showJob(job);
     }
-    if (alive && job.state === 'done') { main.replaceChildren(); cleanups.forEach((c) => c()); alive = false; flightPage(main, fid); }
+    if (alive && wasRunning && job.state === 'done') reload();  // new products, charts and clouds
   }
 
   button.addEventListener('click', async () => {
@@ -107,7 +110,7 @@ export async function flightPage(main, fid) {
       const r = await sendJSON(`/api/flight/cloud?${q({ f: fid, trajectory: 'raw' })}`, 'POST');
       let job = r.body.job;
       while (alive && job && (job.state === 'running' || job.state === 'queued')) { await sleep(800); job = await getJSON(`/api/job?${q({ id: job.id })}`); }
-      if (alive) { if (job?.state === 'failed') { compare.textContent = job.error; } else { main.replaceChildren(); alive = false; flightPage(main, fid); } }
+      if (alive) { if (job?.state === 'failed') { compare.textContent = job.error; } else reload(); }
     });
   }
   downloads.append(el('div', {}, el('h2', {}, 'Point clouds'), cloudRows.length ? cloudRows : el('div', { class: 'muted' }, 'No cloud yet: process the flight.'),

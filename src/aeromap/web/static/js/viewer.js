@@ -139,7 +139,7 @@ export class CloudView {
       for (let i = 1; i < queue.length; i++) if (queue[i][0] > queue[best][0]) best = i;
       const [prio, node] = queue.splice(best, 1)[0];
       if (!this.frustum.intersectsBox(node.box)) continue;
-      if (points + node.count > this.budget) continue;
+      if (node !== this.root && points + node.count > this.budget) continue;
       points += node.count;
       if (node.state === 'loaded') { node.points.visible = true; node.lastDrawn = this.frame; } else wanted.push([prio, node]);
       if (node.state !== 'loaded') continue;  // refine only below what is on screen
