@@ -92,9 +92,13 @@ def test_octree_nodes_and_grid_sampling(built):
             assert len(np.unique(cell, axis=0)) == len(cell)
         else:
             assert count <= 4000 or level == tiles.BITS - tiles.GRID_BITS
-    # coarse levels are spread over the whole patch (a sample, not a corner)
+    # coarse levels are spread over the whole patch (a sample, not a corner), and so is any
+    # first part of a node (nodes are shuffled: a viewer short of budget draws a prefix)
     root = xyz[node == 0]
     assert np.ptp(root[:, 0]) > 100 and np.ptp(root[:, 1]) > 50 and len(root) < 0.5 * len(xyz)
+    head = root[: len(root) // 20]
+    assert np.ptp(head[:, 0]) > 90 and np.ptp(head[:, 1]) > 45
+    assert abs(np.mean(head[:, 0]) - np.mean(root[:, 0])) < 10
 
 
 def test_tiles_are_rebuilt_when_the_cloud_changes(built, tmp_path):
@@ -110,6 +114,15 @@ def test_tiles_are_rebuilt_when_the_cloud_changes(built, tmp_path):
     assert tiles.ensure_tiles(other)["points"] == 5000 and tiles.current_tiles(other) is not None
     with pytest.raises(AeromapError, match="no tile node"):
         tiles.read_node(other, tiles.current_tiles(other), 10**6)
+
+
+def test_shuffle_within_keeps_each_run():
+    starts, counts = np.array([0, 5, 5, 105]), np.array([5, 0, 100, 1])
+    perm = tiles.shuffle_within(starts, counts)
+    assert sorted(perm) == list(range(106))
+    for s, c in zip(starts, counts):
+        assert sorted(perm[s:s + c]) == list(range(s, s + c))
+    assert not np.array_equal(perm[5:105], np.arange(5, 105))
 
 
 def test_morton_codes_round_trip():

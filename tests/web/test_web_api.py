@@ -148,7 +148,7 @@ def test_only_files_under_the_root_are_served(web_root, tmp_path_factory):
 def test_beyond_loopback_every_request_needs_the_token(web_root):
     with TestClient(create_app(web_root, token="s3cret-token")) as c:
         assert c.get("/").status_code == 200 and c.get("/static/js/main.js").status_code == 200
-        assert c.get("/api/info").json()["token_required"] is True
+        assert c.get("/api/info").json() == {"token_required": True}  # not even the root's path
         assert c.get("/api/flights").status_code == 401
         assert c.get(f"/files/survey/{FLIGHT}/flight.toml").status_code == 401
         assert c.get("/api/flights", headers={"X-Aeromap-Token": "wrong"}).status_code == 401

@@ -91,12 +91,14 @@ def test_office_process_a_flight_and_view_its_cloud(browser, web_root):
         page.wait_for_function("window.aeromapViewer && window.aeromapViewer.views.length === 1", timeout=30_000)
         assert page.evaluate("window.aeromapViewer.settled(20000)")
         still = page.evaluate("window.aeromapViewer.pixelStats()")[0]
-        assert still["drawn_fraction"] > 0.05 and still["colours"] > 20, still
+        at_rest = page.evaluate("window.aeromapViewer.views[0].visiblePoints")
+        assert still["drawn_fraction"] > 0.05 and still["colours"] > 20 and at_rest > 100_000, (still, at_rest)
         orbit = page.evaluate("window.aeromapViewer.measureOrbit(2, 1)")
-        print(f"\nflights page {page_load_s:.2f} s; orbit {orbit}")
-        root_points = page.evaluate("window.aeromapViewer.metas[0].nodes[0][4]")
+        print(f"\nflights page {page_load_s:.2f} s; {at_rest} points at rest; orbit {orbit}")
         # the budget follows the frame time while the camera moves (software rendering here: few points)
-        assert orbit["fps"] >= 30 and orbit["min_points_drawn"] >= root_points > 1000, orbit
+        assert orbit["fps"] >= 30 and orbit["min_points_drawn"] >= 2000, orbit
+        assert page.evaluate("window.aeromapViewer.settled(10000)")  # at rest again: the whole budget
+        assert page.evaluate("window.aeromapViewer.views[0].visiblePoints") > 100_000
         page.select_option("#color-mode", "gps_time")
         assert page.evaluate("window.aeromapViewer.settled(5000)")
         by_time = page.evaluate("window.aeromapViewer.pixelStats()")[0]
@@ -171,7 +173,7 @@ def test_field_live_page_follows_the_recorder_and_reconnects(browser, web_root, 
                                timeout=15_000)
         page.wait_for_function("document.querySelector('#live-log').textContent.includes('recording')")
         first = int(page.get_attribute("#page", "data-updates"))
-        time.sleep(2.5)
+        time.sleep(2.2)
         assert int(page.get_attribute("#page", "data-updates")) - first >= 2  # at least once a second
         sensors = page.inner_text("#live-sensors")
         assert "PPS" in sensors and "connected" in sensors and "solution" in sensors
@@ -181,7 +183,6 @@ def test_field_live_page_follows_the_recorder_and_reconnects(browser, web_root, 
         field.stop_recorder()  # the recorder goes away ...
         page.wait_for_selector('#live-connection[data-connected="false"]', timeout=10_000)
         assert "Waiting for the recorder" in page.inner_text("#live-connection")
-        time.sleep(1.1)  # a new recording folder (named by the second)
         field.start_recorder()  # ... and comes back: the page follows by itself
         page.wait_for_selector('#live-connection[data-connected="true"]', timeout=15_000)
         page.wait_for_function(f"!document.querySelector('#live-connection').textContent.includes('{folder}')",

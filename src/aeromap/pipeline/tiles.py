@@ -11,6 +11,8 @@ cloud is re-cut once into nodes whose columns are plain little-endian arrays:
   with the points left, on a grid twice as fine; a node with at most ``LEAF_POINTS`` points
   left keeps them all. A viewer draws the nodes near the camera deep and far ones shallow,
   so what it draws depends on the screen, not on the size of the flight.
+- Inside a node the points are shuffled, so that any first part of a node is an even sample
+  of it: a viewer short of budget draws a prefix.
 - ``points.bin`` holds, per node, ``count`` positions as uint16 x/y/z inside the node's cube
   (``(u + 0.5) / 65536`` of its side), intensity uint16, GPS time float32 (s after
   ``t0``, the cloud's first LAS ``gps_time``) and flight line uint16 (LAS point source id),
@@ -171,6 +173,25 @@ def node_cells(prefixes):
     return out
 
 
+@nb.njit(cache=True)
+def shuffle_within(starts, counts, seed=12345):
+    """A permutation that shuffles each run ``[start, start + count)`` (Fisher-Yates, xorshift)."""
+    n = 0
+    for c in counts:
+        n += c
+    perm = np.arange(n)
+    state = np.uint64(seed) | np.uint64(1)
+    for k in range(len(starts)):
+        s, c = starts[k], counts[k]
+        for i in range(c - 1, 0, -1):
+            state ^= state << np.uint64(13)
+            state ^= state >> np.uint64(7)
+            state ^= state << np.uint64(17)
+            j = int(state % np.uint64(i + 1))
+            perm[s + i], perm[s + j] = perm[s + j], perm[s + i]
+    return perm
+
+
 @nb.njit(cache=True, parallel=True)
 def node_local_u16(q, starts, counts, levels, cells, bits):
     """Positions inside each node's cube as uint16 (``u / 65536`` of the side)."""
@@ -245,7 +266,7 @@ def build_tiles(cloud, out_dir=None, *, leaf_points: int = LEAF_POINTS, chunk_po
     q, intensity, gps_time, line, lo, hi, side, clamped, crs = _read_cloud(cloud, chunk_points, progress)
     read_s = time.perf_counter() - started
     keys = morton_codes(q)
-    order = np.argsort(keys, kind="stable")
+    order = np.argsort(keys)  # equal codes are equal quantized positions: no need for a stable sort
     keys, q = keys[order], q[order]
     level, deepest = assign_levels(keys, q, leaf_points, GRID_BITS, BITS)
     by_level = np.argsort(level, kind="stable")  # Morton order kept inside each level
@@ -261,7 +282,9 @@ def build_tiles(cloud, out_dir=None, *, leaf_points: int = LEAF_POINTS, chunk_po
     node_level = level[starts].astype(np.int64)
     node_prefix = prefix[starts]
     cells = node_cells(node_prefix)
-    local = node_local_u16(q, starts, counts, node_level, cells, BITS)
+    shuffle = shuffle_within(starts, counts)  # any prefix of a node is a uniform sample of it
+    local = node_local_u16(q, starts, counts, node_level, cells, BITS)[shuffle]
+    final = final[shuffle]
     t0 = float(gps_time.min())
     columns = (intensity[final], (gps_time[final] - t0).astype(np.float32), line[final])
     offsets = np.zeros(len(starts), np.int64)

@@ -83,11 +83,11 @@ def create_app(root, *, token: str | None = None, status_url: str | None = None,
     @app.middleware("http")
     async def guard(request: Request, call_next):
         path = request.url.path
-        if token and (path.startswith("/api/") or path.startswith("/files/")) and path != "/api/login" \
-                and path != "/api/info":
-            given = request.headers.get(TOKEN_HEADER) or request.cookies.get(TOKEN_COOKIE) or ""
-            if not hmac.compare_digest(given.encode(), token.encode()):
-                return JSONResponse({"error": "token required"}, status_code=401)
+        given = request.headers.get(TOKEN_HEADER) or request.cookies.get(TOKEN_COOKIE) or ""
+        request.state.authorized = not token or hmac.compare_digest(given.encode(), token.encode())
+        if not request.state.authorized and (path.startswith("/api/") or path.startswith("/files/")) \
+                and path not in ("/api/login", "/api/info"):
+            return JSONResponse({"error": "token required"}, status_code=401)
         if int(request.headers.get("content-length") or 0) > MAX_BODY:
             return JSONResponse({"error": f"request body over {MAX_BODY} bytes"}, status_code=413)
         response = await call_next(request)
@@ -119,7 +119,9 @@ def create_app(root, *, token: str | None = None, status_url: str | None = None,
         return FileResponse(STATIC / "index.html", media_type="text/html")
 
     @app.get("/api/info")
-    def info():
+    def info(request: Request):
+        if not request.state.authorized:
+            return {"token_required": True}
         return {"root": str(root), "token_required": bool(token), "capabilities": pipeline_adapter.capabilities(),
                 "live": bool(status_url)}
 

@@ -6,7 +6,7 @@ import { OrbitControls } from '../vendor/three.min.js';
 
 const BUDGETS = [250_000, 500_000, 1_000_000, 2_000_000, 4_000_000, 8_000_000];
 const MOTION_FRAME_MS = 1000 / 40;  // aim for 40 frames/s while the camera moves
-const MIN_MOTION_BUDGET = 5_000;  // (the root node is always drawn)
+const MIN_MOTION_BUDGET = 3_000;
 
 async function tileIndex(fid, cloud, onWait) {
   for (;;) {

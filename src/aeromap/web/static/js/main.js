@@ -1,5 +1,5 @@
 // The page's router: #/flights, #/flight/ID, #/cloud/ID?c=CLOUD[&compare=CLOUD2], #/live.
-import { getJSON } from './api.js';
+import { getJSON, request } from './api.js';
 import { flightsPage } from './flights.js';
 import { flightPage } from './flight.js';
 import { cloudPage } from './cloudpage.js';
@@ -37,9 +37,15 @@ async function route() {
   location.hash = '#/flights';
 }
 
-window.addEventListener('hashchange', route);
-getJSON('/api/info').then((info) => {
-  document.getElementById('root-label').textContent = info.root;
+async function loadInfo() {
+  let info = await getJSON('/api/info');
+  if (info.token_required && !info.root) {  // not let in yet: the first API request asks for the token
+    await request('/api/flights');
+    info = await getJSON('/api/info');
+  }
+  document.getElementById('root-label').textContent = info.root || '';
   window.aeromapInfo = info;
-}).catch(() => {});
-route();
+}
+
+window.addEventListener('hashchange', route);
+loadInfo().catch(() => {}).finally(route);

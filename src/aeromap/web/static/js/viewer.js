@@ -139,14 +139,16 @@ export class CloudView {
       for (let i = 1; i < queue.length; i++) if (queue[i][0] > queue[best][0]) best = i;
       const [prio, node] = queue.splice(best, 1)[0];
       if (!this.frustum.intersectsBox(node.box)) continue;
-      if (node !== this.root && points + node.count > this.budget) continue;
-      points += node.count;
-      if (node.state === 'loaded') { node.points.visible = true; node.lastDrawn = this.frame; } else wanted.push([prio, node]);
-      if (node.state !== 'loaded') continue;  // refine only below what is on screen
+      const left = this.budget - points;
+      if (left < Math.min(node.count, 1000)) continue;
+      const shown = Math.min(node.count, left);  // nodes are shuffled: a prefix is an even sample
+      points += shown;
+      if (node.state === 'loaded') { node.lastDrawn = this.frame; node.points.geometry.setDrawRange(0, shown); node.shown = shown; } else wanted.push([prio, node]);
+      if (node.state !== 'loaded' || shown < node.count) continue;  // refine only below what is on screen
       for (const c of node.children) { const p = this._priority(c); if (p > MIN_NODE_PX) queue.push([p, c]); }
     }
     let visible = 0;
-    for (const n of this.nodes) if (n.points) { n.points.visible = n.lastDrawn === this.frame; if (n.points.visible) visible += n.count; }
+    for (const n of this.nodes) if (n.points) { n.points.visible = n.lastDrawn === this.frame; if (n.points.visible) visible += n.shown; }
     this.visiblePoints = visible;
     wanted.sort((a, b) => b[0] - a[0]);
     for (const [, node] of wanted) { if (this.loading >= MAX_LOADING) break; if (node.state === 'idle') this._load(node); }
