@@ -88,8 +88,9 @@ def browser_fps(cloud: Path) -> dict:
             first_view_s = time.perf_counter() - started
             still = page.evaluate("window.aeromapViewer.pixelStats()")[0]
             drawn = page.evaluate("window.aeromapViewer.views[0].visiblePoints")
+            page.screenshot(path=str(cloud.parent / "bench_view_at_rest.png"))
             orbit = page.evaluate("window.aeromapViewer.measureOrbit(3, 1.5)")
-            page.screenshot(path=str(cloud.parent / "bench_view.png"))
+            page.screenshot(path=str(cloud.parent / "bench_view_orbiting.png"))
             ctx.close()
     finally:
         server.close()
@@ -120,7 +121,8 @@ def main() -> None:
         build_s = time.perf_counter() - started
         bs = meta["build_seconds"]
         print(f"aeromap tiles (read + octree):  {build_s:6.1f} s  {a.points / build_s / 1e6:5.1f} M points/s "
-              f"(of which reading {bs['read']:.1f} s); {len(meta['nodes'])} nodes, {meta['levels']} levels, "
+              f"({', '.join(f'{k} {v:.1f} s' for k, v in bs.items() if k != 'total')}); "
+              f"{len(meta['nodes'])} nodes, {meta['levels']} levels, "
               f"{meta['bytes'] / a.points:.1f} B/point")
         print(f"ratio tiles / plain read: {build_s / read_s:.2f}")
         if a.browser:

@@ -110,6 +110,27 @@ def test_office_process_a_flight_and_view_its_cloud(browser, web_root):
         server.close()
 
 
+def test_beyond_loopback_the_page_asks_for_the_token_once(browser, web_root):
+    ctx, errors = browser
+    server = LiveServer(create_app(web_root, token="field-laptop-7"))
+    page = ctx.new_page()
+    try:
+        page.goto(f"{server.url}/#/flights")
+        page.wait_for_selector("#token-dialog[open]")
+        page.fill("#token-input", "guess")
+        page.click("#token-form button[type=submit]")
+        page.wait_for_selector("#token-error:has-text('not the token')")
+        page.fill("#token-input", "field-laptop-7")
+        page.click("#token-form button[type=submit]")
+        page.wait_for_selector(f'tr[data-flight="{FID}"]')
+        page.goto(f"{server.url}/#/flight/{FID}")  # the cookie lets every later request in
+        page.wait_for_selector("#process-button")
+        assert not page.is_visible("#token-dialog") and not errors, errors
+    finally:
+        page.close()
+        server.close()
+
+
 def _rig_file(tmp_path):
     from bench.soak import _free_udp_ports
 

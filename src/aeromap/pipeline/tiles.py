@@ -264,29 +264,34 @@ def build_tiles(cloud, out_dir=None, *, leaf_points: int = LEAF_POINTS, chunk_po
     started = time.perf_counter()
     stamp = _source_stamp(cloud)
     q, intensity, gps_time, line, lo, hi, side, clamped, crs = _read_cloud(cloud, chunk_points, progress)
-    read_s = time.perf_counter() - started
+    clock = {"read": time.perf_counter() - started}
     keys = morton_codes(q)
     order = np.argsort(keys)  # equal codes are equal quantized positions: no need for a stable sort
     keys, q = keys[order], q[order]
+    clock["sort"] = time.perf_counter() - started - sum(clock.values())
     level, deepest = assign_levels(keys, q, leaf_points, GRID_BITS, BITS)
-    by_level = np.argsort(level, kind="stable")  # Morton order kept inside each level
-    final = order[by_level]
-    keys, q, level = keys[by_level], q[by_level], level[by_level]
+    clock["levels"] = time.perf_counter() - started - sum(clock.values())
     if progress:
         progress(0.8)
-    prefix = keys >> (3 * (BITS - level.astype(np.int64))).astype(np.uint64)
-    new_node = np.ones(len(keys), bool)
+    by_level = np.argsort(level, kind="stable")  # Morton order kept inside each level
+    prefix = (keys >> (3 * (BITS - level.astype(np.int64))).astype(np.uint64))[by_level]
+    level = level[by_level]
+    del keys
+    new_node = np.ones(len(level), bool)
     new_node[1:] = (level[1:] != level[:-1]) | (prefix[1:] != prefix[:-1])
     starts = np.flatnonzero(new_node)
-    counts = np.diff(np.append(starts, len(keys)))
+    counts = np.diff(np.append(starts, len(level)))
     node_level = level[starts].astype(np.int64)
     node_prefix = prefix[starts]
+    del prefix, level
     cells = node_cells(node_prefix)
-    shuffle = shuffle_within(starts, counts)  # any prefix of a node is a uniform sample of it
-    local = node_local_u16(q, starts, counts, node_level, cells, BITS)[shuffle]
-    final = final[shuffle]
+    within = by_level[shuffle_within(starts, counts)]  # any prefix of a node is a uniform sample of it
+    final = order[within]
+    q = q[within]
+    local = node_local_u16(q, starts, counts, node_level, cells, BITS)
     t0 = float(gps_time.min())
     columns = (intensity[final], (gps_time[final] - t0).astype(np.float32), line[final])
+    clock["nodes"] = time.perf_counter() - started - sum(clock.values())
     offsets = np.zeros(len(starts), np.int64)
     with atomic_path(out / "points.bin") as tmp, open(tmp, "wb") as f:
         at = 0
@@ -297,15 +302,17 @@ def build_tiles(cloud, out_dir=None, *, leaf_points: int = LEAF_POINTS, chunk_po
                 raw = np.ascontiguousarray(block).astype(block.dtype.newbyteorder("<"), copy=False).tobytes()
                 f.write(raw + bytes(size - len(raw)))
                 at += size
+    clock["write"] = time.perf_counter() - started - sum(clock.values())
     parent_of = {(int(lv), int(p)): k for k, (lv, p) in enumerate(zip(node_level, node_prefix))}
     parents = [parent_of.get((int(lv) - 1, int(p) >> 3), -1) if lv > 0 else -1
                for lv, p in zip(node_level, node_prefix)]
-    z = lo[2] + (q[:, 2].astype(np.float64) + 0.5) * side / (1 << BITS)
-    sample = slice(None, None, max(1, len(z) // 200_000))
-    meta = {"version": TILES_VERSION, "source": stamp, "crs": crs, "points": int(len(keys)),
-            "clamped_points": clamped, "origin": lo.tolist(), "bounds_max": hi.tolist(), "side": side, "centre": (lo + side / 2).tolist(),
+    sample = slice(None, None, max(1, len(q) // 200_000))
+    z = lo[2] + (q[sample, 2].astype(np.float64) + 0.5) * side / (1 << BITS)
+    meta = {"version": TILES_VERSION, "source": stamp, "crs": crs, "points": int(len(q)),
+            "clamped_points": clamped, "origin": lo.tolist(), "bounds_max": hi.tolist(), "side": side,
+            "centre": (lo + side / 2).tolist(),
             "grid": 1 << GRID_BITS, "levels": int(deepest) + 1, "t0": t0, "bytes": int(at),
-            "ranges": {"z": [float(v) for v in np.percentile(z[sample], [1, 99])],
+            "ranges": {"z": [float(v) for v in np.percentile(z, [1, 99])],
                        "intensity": [float(v) for v in np.percentile(columns[0][sample], [1, 99])],
                        "gps_time": [0.0, float(columns[1].max())], "line": [int(line.min()), int(line.max())]},
             "layout": {"position": "uint16 x3, (u + 0.5) / 65536 of the node's side from its corner",
@@ -314,7 +321,8 @@ def build_tiles(cloud, out_dir=None, *, leaf_points: int = LEAF_POINTS, chunk_po
             "node_fields": ["level", "x", "y", "z", "count", "offset", "parent"],
             "nodes": [[int(lv), *map(int, cell), int(c), int(o), int(p)]
                       for lv, cell, c, o, p in zip(node_level, cells, counts, offsets, parents)],
-            "build_seconds": {"read": round(read_s, 3), "total": round(time.perf_counter() - started, 3)}}
+            "build_seconds": {**{k: round(v, 3) for k, v in clock.items()},
+                              "total": round(time.perf_counter() - started, 3)}}
     with atomic_path(out / "tiles.json") as tmp:
         tmp.write_text(json.dumps(meta))
     if progress:

@@ -143,7 +143,11 @@ export class CloudView {
       if (left < Math.min(node.count, 1000)) continue;
       const shown = Math.min(node.count, left);  // nodes are shuffled: a prefix is an even sample
       points += shown;
-      if (node.state === 'loaded') { node.lastDrawn = this.frame; node.points.geometry.setDrawRange(0, shown); node.shown = shown; } else wanted.push([prio, node]);
+      if (node.state === 'loaded') {
+        node.lastDrawn = this.frame; node.shown = shown;
+        node.points.geometry.setDrawRange(0, shown);
+        node.points.material.uniforms.uSpacing.value = node.spacing * Math.sqrt(node.count / shown);  // a sparser sample: bigger points
+      } else wanted.push([prio, node]);
       if (node.state !== 'loaded' || shown < node.count) continue;  // refine only below what is on screen
       for (const c of node.children) { const p = this._priority(c); if (p > MIN_NODE_PX) queue.push([p, c]); }
     }
