@@ -55,10 +55,11 @@ def test_one_run_per_flight_with_progress_then_products(client, web_root):
     assert sorted(a.status_code for a in answers) == [200, 200, 200, 202]
     job = _wait_job(client, answers[0].json()["job"])
     assert job["state"] == "done", job
-    assert job["stages"]["trajectory"] == 1.0 and job["stages"]["cloud"] == 1.0
-    assert any("MB of lidar capture" in e[2] for e in job["events"])  # live progress reached the job
+    assert all(job["stages"][s] == 1.0 for s in ("tables", "trajectory", "cloud", "report")), job["stages"]
+    assert [e[1] for e in job["events"] if e[2] == "starting"] == ["tables", "trajectory", "cloud", "report"]
+    assert job["result"]["stages"]["cloud"]["product"] == "cloud_ins"  # the pipeline's summary
     flight = client.get("/api/flight", params={"f": FID}).json()
-    assert flight["stages"]["trajectory"] == "done" and flight["stages"]["cloud"] == "done"
+    assert flight["stages"] == {"tables": "done", "trajectory": "done", "cloud": "done", "report": "done"}
     assert flight["job"]["id"] == job["id"]  # a reloaded page finds the run again
     names = {p["name"]: p for p in flight["products"]}
     traj = names["trajectory_ins.parquet"]
@@ -167,13 +168,14 @@ def test_bad_requests_are_refused_with_a_message(client):
     r = client.put("/api/presets/..%2F..%2Fevil", json={})
     assert r.status_code in (404, 422)
     r = client.post("/api/flight/cloud", params={"f": FID, "trajectory": "magic"})
-    assert r.status_code == 422 and "trajectory" in r.json()["error"]
+    assert r.status_code == 422 and "[cloud] trajectory = 'magic'" in r.json()["error"]
 
 
 def test_configuration_edits_are_validated_field_by_field(client, web_root):
-    pytest.importorskip("aeromap.pipeline.config")
     view = client.get("/api/flight/config", params={"f": FID}).json()
-    assert view["available"] and "trajectory" in view["sections"]
+    fields = {f["key"]: f for f in view["sections"]["trajectory"]}
+    assert fields["filter"]["choices"] == ["ins", "kf18", "kf12"] and fields["filter"]["source"] == "default"
+    assert fields["zupt"]["choices"] == ["auto", True, False] and fields["smooth"]["value"] is True
     r = client.put("/api/flight/config", params={"f": FID},
                    json={"trajectory": {"filter": "magic"}, "cloud": {"max_range_m": -3}})
     assert r.status_code == 422

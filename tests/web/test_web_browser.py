@@ -69,10 +69,10 @@ def test_office_process_a_flight_and_view_its_cloud(browser, web_root):
 
         page.click(f'tr[data-flight="{FID}"] a.flightname')
         page.wait_for_selector("#process-button:not([disabled])")
-        page.select_option("#from-stage", "trajectory")
+        page.select_option("#from-stage", "report")  # (the API tests made the rest; the cloud stage runs below)
         page.click("#process-button")
         page.wait_for_selector('#process-status[data-state="done"]', timeout=90_000)
-        for stage in ("trajectory", "cloud"):
+        for stage in ("tables", "trajectory", "cloud", "report"):
             assert "done" in page.get_attribute(f'[data-stage="{stage}"]', "class")
         page.wait_for_selector("#charts .uplot")
         assert page.locator("#charts .uplot").count() >= 4  # altitude, attitude, residuals, NIS

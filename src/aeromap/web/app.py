@@ -193,12 +193,10 @@ def create_app(root, *, token: str | None = None, status_url: str | None = None,
     @app.get("/api/flight/config")
     def get_config(f: str, preset: str | None = None):
         path = flight_path(f)
-        if not pipeline_adapter.capabilities()["config"]:
-            return {"available": False, "reason": "the processing configuration arrives with `aeromap process`"}
         chosen = preset_path(preset) if preset else None
         if chosen is not None and not chosen.is_file():
             raise NotFound(preset)
-        return {"available": True, **pipeline_adapter.config_view(path, chosen)}
+        return pipeline_adapter.config_view(path, chosen)
 
     @app.put("/api/flight/config")
     async def put_config(f: str, request: Request):
@@ -259,16 +257,11 @@ def create_app(root, *, token: str | None = None, status_url: str | None = None,
 
     @app.post("/api/flight/cloud")
     def make_cloud(f: str, trajectory: str = "raw"):
-        from aeromap.pipeline.cloud import TRAJECTORIES, build_cloud
-
         path = flight_path(f)
-        if trajectory not in TRAJECTORIES:
-            raise ConfigError(f"trajectory {trajectory!r}: one of {', '.join(TRAJECTORIES)}")
-        out = path / "products" / f"cloud_{trajectory}.laz"
-        size = pipeline_adapter.capture_bytes(path)
-        job, started = jobs.start(f"{f}::cloud_{trajectory}", "cloud", lambda progress: _summary(build_cloud(
-            path, out, trajectory=trajectory, progress=lambda at: progress("cloud", at / size, "georeferencing"))))
-        return JSONResponse({"job": job.view(), "started": started, "cloud": out.name},
+        config = pipeline_adapter.cloud_config(path, trajectory)
+        job, started = jobs.start(f"{f}::cloud_{trajectory}", "cloud", lambda progress: pipeline_adapter.comparison_cloud(
+            path, config, on_progress=progress))
+        return JSONResponse({"job": job.view(), "started": started, "cloud": f"cloud_{trajectory}"},
                             status_code=202 if started else 200)
 
     # ------------------------------------------------------------------ live

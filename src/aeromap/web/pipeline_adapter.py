@@ -1,142 +1,96 @@
 """The one place where the web app meets the desktop pipeline (issue 11): processing, the
 processing configuration and the state of a flight's products.
 
-When ``aeromap.pipeline.process`` / ``aeromap.pipeline.config`` exist they are used as they
-are. Until then processing falls back to the verbs that exist (``aeromap trajectory`` then
-``aeromap cloud``, with their defaults) and the configuration is reported as unavailable;
-nothing here re-implements a stage.
+Processing is ``aeromap.pipeline.process.process_flight`` (its per-flight lock, manifest and
+progress callback as they are); the configuration is ``aeromap.pipeline.config`` (its schema
+gives the form's fields, help and allowed values; its validation checks every edit).
 """
 
 from __future__ import annotations
 
-import importlib
 import json
-import tomllib
 from pathlib import Path
 
-from aeromap.errors import AeromapError, ConfigError
-
-STAGES = ("tables", "trajectory", "cloud", "report")
-
-
-def _module(name: str):
-    try:
-        return importlib.import_module(f"aeromap.pipeline.{name}")
-    except ImportError:
-        return None
+from aeromap.errors import ConfigError
+from aeromap.pipeline import config as configuration
+from aeromap.pipeline.files import atomic_path
+from aeromap.pipeline import process as processing
+from aeromap.pipeline.flight import Flight
+from aeromap.pipeline.manifest import processing_lock
+from aeromap.pipeline.process import STAGES, process_flight
 
 
 def capabilities() -> dict:
-    """Which parts of the pipeline this installation has."""
-    process = _module("process")
-    return {"process": process is not None and hasattr(process, "process_flight"),
-            "config": _module("config") is not None, "stages": list(STAGES)}
+    return {"process": True, "config": True, "stages": list(STAGES)}
 
 
 # ---------------------------------------------------------------------------- processing
 
 def process(flight: Path, *, from_stage: str | None = None, on_progress=None) -> dict:
-    """Process a flight (reprocess from ``from_stage`` and the stages after it); ``on_progress
-    (stage, fraction, message)``. Returns the pipeline's summary."""
+    """Process a flight: what is out of date, or (``from_stage``) that stage and the ones after
+    it again; ``on_progress(stage, fraction, message)``. Returns the pipeline's summary."""
     if from_stage is not None and from_stage not in STAGES:
         raise ConfigError(f"from_stage {from_stage!r}: one of {', '.join(STAGES)}")
-    mod = _module("process")
-    if mod is not None and hasattr(mod, "process_flight"):
-        return _process_with_pipeline(mod, flight, from_stage, on_progress)
-    return _process_with_verbs(flight, from_stage, on_progress)
+    return process_flight(flight, force=from_stage or False, on_progress=on_progress)
 
 
-def _process_with_pipeline(mod, flight: Path, from_stage, on_progress) -> dict:
-    if from_stage is None:
-        return mod.process_flight(flight, on_progress=on_progress)
-    return mod.process_flight(flight, force=from_stage, on_progress=on_progress)
+def cloud_config(flight: Path, trajectory: str):
+    """The flight's configuration with its cloud along ``trajectory`` (``raw``: GNSS + the IMU's
+    attitude; ``truth`` for simulated flights...); ConfigError names a trajectory it does not know."""
+    return configuration.load_config(flight, overrides={"cloud": {"trajectory": trajectory}})
 
 
-def _process_with_verbs(flight: Path, from_stage, on_progress) -> dict:
-    """Interim: ``trajectory`` (ins + RTS) then ``cloud`` along it, as the CLI verbs do."""
-    from aeromap.pipeline import trajectory as trajectories
-    from aeromap.pipeline.cloud import build_cloud
-
-    report = on_progress or (lambda *a: None)
-    force = from_stage in (None, "tables", "trajectory") if from_stage else False
-    traj_path = trajectories.default_path(flight, "ins")
-    summary = {"flight": str(flight), "products": {}}
-    if force or not traj_path.exists():
-        report("trajectory", 0.0, "fusing IMU and GNSS (ins + RTS smoother)")
-        trajectories.write(trajectories.compute(flight, filter="ins"), traj_path)
-    report("trajectory", 1.0, f"trajectory: {traj_path.name}")
-    summary["products"]["trajectory"] = str(traj_path)
-    cloud_path = flight / "products" / "cloud_ins.laz"
-    if force or from_stage == "cloud" or not cloud_path.exists():
-        size = capture_bytes(flight)
-        report("cloud", 0.0, "georeferencing the lidar returns")
-        build_cloud(flight, cloud_path, trajectory="ins", progress=lambda at: report(
-            "cloud", min(1.0, at / size), f"{at / 1e6:.0f} of {size / 1e6:.0f} MB of lidar capture"))
-    report("cloud", 1.0, f"cloud: {cloud_path.name}")
-    summary["products"]["cloud"] = str(cloud_path)
-    return summary
-
-
-def capture_bytes(flight: Path) -> int:
-    """Size of the flight's lidar capture (``build_cloud`` reports progress as a byte position in it)."""
-    pcap_path = flight / "raw" / "lidar.pcap"
-    return max(1, pcap_path.stat().st_size) if pcap_path.exists() else 1
+def comparison_cloud(flight: Path, config, on_progress=None) -> dict:
+    """The pipeline's ``cloud_<trajectory>`` product of ``config`` (:func:`cloud_config`), under
+    the flight's processing lock."""
+    f = Flight(flight)
+    with processing_lock(f.products):
+        made = processing.cloud(f, config, progress=on_progress)
+    return {"product": made.product, "reused": made.reused, "seconds": made.seconds, **made.summary}
 
 
 # ---------------------------------------------------------------------------- products
 
 def stage_states(flight: Path) -> dict:
-    """``{stage: "done" | "missing"}`` from ``products/manifest.json`` when the pipeline writes
-    one, else from the files the verbs write."""
-    products = flight / "products"
-    manifest = products / "manifest.json"
-    if manifest.is_file():
-        try:
-            entries = json.loads(manifest.read_text()).get("products", {})
-        except (OSError, ValueError):
-            entries = {}
-        names = " ".join(entries)
-        return {s: "done" if any(n == s or n.startswith(s) for n in entries) or s in names else "missing"
-                for s in STAGES}
-    found = {"tables": any(products.glob("tables*")), "trajectory": any(products.glob("trajectory_*.parquet")),
-             "cloud": any(products.glob("*.laz")) or any(products.glob("*.las")),
-             "report": (products / "report.html").is_file()}
-    return {s: "done" if found[s] else "missing" for s in STAGES}
+    """``{stage: "done" | "missing"}``: a stage is done when ``products/manifest.json`` records
+    a product of it (the pipeline checks whether it is still current when it runs)."""
+    manifest = flight / "products" / "manifest.json"
+    try:
+        entries = json.loads(manifest.read_text()).get("products", {}) if manifest.is_file() else {}
+    except (OSError, ValueError):
+        entries = {}
+    made = {e.get("stage", name.split("_")[0]) for name, e in entries.items() if isinstance(e, dict)}
+    return {s: "done" if s in made else "missing" for s in STAGES}
 
 
 # ---------------------------------------------------------------------------- configuration
-
-def _config():
-    mod = _module("config")
-    if mod is None:
-        raise AeromapError("the processing configuration arrives with `aeromap process` (issue 11); "
-                           "this installation has none yet")
-    return mod
-
 
 def config_view(flight: Path, preset: Path | None = None) -> dict:
     """The effective configuration of a flight (or, with ``preset``, the defaults under that
     preset) as form fields: per section and key, the value, where it came from, its help and
     what is allowed."""
-    mod = _config()
-    cfg = mod.load_config(None, config_file=preset) if preset is not None else mod.load_config(flight)
+    cfg = configuration.load_config(None, preset) if preset is not None else configuration.load_config(flight)
     sources = {f"{s}.{k}": str(v) for (s, k), v in cfg.sources.items()}
-    schema = getattr(mod, "SCHEMA", {})
     sections = {}
     for section, values in cfg.to_dict().items():
         fields = []
         for key, value in values.items():
-            spec = schema.get(section, {}).get(key)
+            spec = configuration.SCHEMA.get(section, {}).get(key)
             fields.append({"key": key, "value": value, "source": sources.get(f"{section}.{key}", "default"),
                            "help": getattr(spec, "help", ""), "allowed": spec.allowed() if spec else "",
                            "choices": _choices(spec)})
         sections[section] = fields
-    return {"sections": sections, "file": str(flight / getattr(mod, "FLIGHT_CONFIG_NAME", "aeromap.toml"))}
+    return {"sections": sections, "file": str(flight / configuration.FLIGHT_CONFIG_NAME)}
 
 
 def _choices(spec) -> list | None:
-    """The allowed values of a key checked by ``one_of`` (read back from its check's message)."""
-    if spec is None or spec.check is None or spec.types != (str,):
+    """The values a select offers: the ``one_of`` choices of a string key (read back from its
+    check's message), or auto/true/false for a key that takes either."""
+    if spec is None or spec.check is None:
+        return None
+    if set(spec.types) == {bool, str}:
+        return [v for v in ("auto", True, False) if spec.check(v) is None]
+    if spec.types != (str,):
         return None
     try:
         message = spec.check(object()) or ""
@@ -150,7 +104,6 @@ def _choices(spec) -> list | None:
 def validate_config(values: dict) -> tuple[dict | None, dict]:
     """Check an edited ``{section: {key: value}}``: (checked values, {} ) or (None, {"section.key":
     message}) — one error per field, by checking each key alone, so every bad field is named."""
-    mod = _config()
     if not isinstance(values, dict):
         return None, {"": "expected {section: {key: value}}"}
     errors, checked = {}, {}
@@ -160,7 +113,8 @@ def validate_config(values: dict) -> tuple[dict | None, dict]:
             continue
         for key, value in keys.items():
             try:
-                checked.setdefault(section, {}).update(mod.validate({section: {key: value}}, "web form")[section])
+                checked.setdefault(section, {}).update(
+                    configuration.validate({section: {key: value}}, "web form")[section])
             except ConfigError as e:
                 errors[f"{section}.{key}"] = str(e).removeprefix("web form: ")
     return (None, errors) if errors else (checked, {})
@@ -171,24 +125,18 @@ def save_flight_config(flight: Path, values: dict) -> dict:
     the defaults); returns the errors by field (empty when saved)."""
     import tomli_w
 
-    mod = _config()
     checked, errors = validate_config(values)
     if errors:
         return errors
-    defaults = mod.defaults() if hasattr(mod, "defaults") else {}
+    defaults = configuration.defaults()
     changed = {s: {k: v for k, v in keys.items() if defaults.get(s, {}).get(k, object()) != v}
                for s, keys in checked.items()}
     changed = {s: keys for s, keys in changed.items() if keys}
-    from aeromap.pipeline.files import atomic_path
-
-    with atomic_path(flight / getattr(mod, "FLIGHT_CONFIG_NAME", "aeromap.toml")) as tmp:
+    with atomic_path(flight / configuration.FLIGHT_CONFIG_NAME) as tmp:
         tmp.write_text(tomli_w.dumps(changed))
     return {}
 
 
 def read_preset(path: Path) -> dict:
     """The values of a preset file, checked."""
-    mod = _config()
-    if hasattr(mod, "read_layer"):
-        return mod.read_layer(path)
-    return mod.validate(tomllib.loads(Path(path).read_text()), str(path))
+    return configuration.read_layer(path)

@@ -4,13 +4,16 @@ import { el } from './ui.js';
 
 function input(field, id) {
   const v = field.value;
-  if (field.choices) return el('select', { id, name: field.key }, field.choices.map((c) => el('option', { value: c, selected: c === v }, c)));
+  if (field.choices) {  // option values are JSON: strings and true/false come back as they were
+    return el('select', { id, name: field.key, 'data-json': '1' }, field.choices.map((c) => el('option', { value: JSON.stringify(c), selected: c === v }, String(c))));
+  }
   if (typeof v === 'boolean') return el('input', { type: 'checkbox', id, name: field.key, checked: v });
   if (typeof v === 'number') return el('input', { type: 'number', id, name: field.key, value: v, step: 'any' });
   return el('input', { type: 'text', id, name: field.key, value: v });
 }
 
 function readValue(node, original) {
+  if (node.dataset.json) return JSON.parse(node.value);
   if (node.type === 'checkbox') return node.checked;
   if (typeof original === 'number') { const x = node.value.trim(); return x === '' ? x : Number(x); }
   return node.value;
@@ -21,10 +24,6 @@ export async function configCard(card, fid, preset = null) {
   let view;
   try { view = await getJSON(`/api/flight/config?${q(preset ? { f: fid, preset } : { f: fid })}`); } catch (e) {
     card.replaceChildren(el('h2', {}, 'Configuration'), el('div', { class: 'banner bad' }, e.message)); return;
-  }
-  if (!view.available) {
-    card.replaceChildren(el('h2', {}, 'Configuration'), el('div', { class: 'banner info' }, `Not available in this installation: ${view.reason}. Processing uses the defaults.`));
-    return;
   }
   const fields = {};
   const form = el('form', { class: 'config', id: 'config-form', novalidate: true });

@@ -113,7 +113,9 @@ export async function flightPage(main, fid) {
       if (alive) { if (job?.state === 'failed') { compare.textContent = job.error; } else reload(); }
     });
   }
-  downloads.append(el('div', {}, el('h2', {}, 'Point clouds'), cloudRows.length ? cloudRows : el('div', { class: 'muted' }, 'No cloud yet: process the flight.'),
+  const report = info.products.find((p) => p.name === 'report.html');
+  downloads.append(el('div', {}, report ? el('div', { class: 'toolbar' }, el('a', { class: 'button small', href: report.url, target: '_blank', id: 'report-link' }, 'Open the processing report'),
+    el('span', { class: 'muted' }, 'products/report.html')) : null, el('h2', {}, 'Point clouds'), cloudRows.length ? cloudRows : el('div', { class: 'muted' }, 'No cloud yet: process the flight.'),
     compare ? el('div', { style: { marginTop: '8px' } }, compare) : null,
     el('h2', { style: { marginTop: '18px' } }, 'Downloads'), productLinks.length ? productLinks : el('div', { class: 'muted' }, 'No product yet.')));
 
