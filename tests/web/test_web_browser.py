@@ -78,6 +78,25 @@ def test_office_process_a_flight_and_view_its_cloud(browser, web_root):
         assert page.locator("#charts .uplot").count() >= 4  # altitude, attitude, residuals, NIS
         page.screenshot(path=str(ARTEFACTS / "flight.png"), full_page=True)
 
+        page.fill("#cfg-cloud-max_range_m", "-3")  # a bad edit: refused, the error next to its field
+        page.select_option("#cfg-trajectory-filter", "kf18")
+        page.click("#config-save")
+        bad = '.field[data-key="cloud.max_range_m"].invalid .err'
+        page.wait_for_selector(f"{bad}:has-text('must be')")
+        assert not page.locator('.field[data-key="trajectory.filter"].invalid').count()
+        assert not (web_root / "survey" / FLIGHT / "aeromap.toml").exists()
+        page.locator("#config").screenshot(path=str(ARTEFACTS / "flight_config_error.png"))
+        page.fill("#cfg-cloud-max_range_m", "90")
+        page.fill("#preset-name", "short range")
+        page.click("#preset-save")
+        page.wait_for_selector("#config-message:has-text('saved')")
+        page.reload()
+        page.wait_for_selector("#preset-list option[value='short range']", state="attached")
+        page.select_option("#preset-list", "short range")  # a preset loads into the form, not yet saved
+        page.wait_for_selector("#config h2 .tag:has-text('short range')")
+        assert page.input_value("#cfg-cloud-max_range_m") == "90"
+        assert page.input_value("#cfg-trajectory-filter") == '"kf18"'
+
         page.click("#compare-build")  # raw vs filtered: build the raw-trajectory cloud
         page.wait_for_selector("#compare-link", timeout=60_000)
         page.click("#compare-link")

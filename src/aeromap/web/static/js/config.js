@@ -27,8 +27,10 @@ export async function configCard(card, fid, preset = null) {
   }
   const fields = {};
   const form = el('form', { class: 'config', id: 'config-form', novalidate: true });
+  const columns = el('div', { class: 'sections' });
+  form.append(columns);
   for (const [section, list] of Object.entries(view.sections)) {
-    form.append(el('div', { class: 'section' }, el('h3', {}, `[${section}]`), list.map((f) => {
+    columns.append(el('div', { class: 'section' }, el('h3', {}, `[${section}]`), list.map((f) => {
       const id = `cfg-${section}-${f.key}`;
       const node = input(f, id);
       const err = el('div', { class: 'err' });

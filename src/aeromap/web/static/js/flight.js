@@ -65,7 +65,8 @@ export async function flightPage(main, fid) {
     }
     status.textContent = job.state === 'failed' ? '' : running ? `${job.stage || 'starting'} · ${fmtDuration(job.elapsed_s)}` : job.state === 'done' ? `finished in ${fmtDuration(job.elapsed_s)}` : '';
     status.dataset.state = job.state;
-    log.replaceChildren(...job.events.slice(-8).map((e) => el('div', {}, `${e[0].toFixed(1).padStart(6)} s  ${e[1] || ''}  ${e[2]}`)));
+    log.replaceChildren(...job.events.slice(-10).map((e) => el('div', {}, `${e[0].toFixed(1).padStart(6)} s  ${e[1] || ''}  ${e[2]}`)));
+    log.scrollTop = log.scrollHeight;
     if (job.state === 'failed') log.prepend(el('div', { class: 'banner bad' }, job.error));
   }
 
