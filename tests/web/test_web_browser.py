@@ -45,11 +45,9 @@ def browser(tmp_path_factory):
 
 
 def _has_playwright() -> bool:
-    try:
-        import playwright.sync_api  # noqa: F401
-    except ImportError:
-        return False
-    return True
+    import importlib.util
+
+    return importlib.util.find_spec("playwright") is not None
 
 
 def test_office_process_a_flight_and_view_its_cloud(browser, web_root):

@@ -288,11 +288,8 @@ def create_app(root, *, token: str | None = None, status_url: str | None = None,
 
     # ------------------------------------------------------------------ files under the root
     @app.get("/files/{rel:path}")
-    def files(rel: str, request: Request):
-        raw_path = request.scope.get("raw_path", b"").decode("latin-1")
+    def files(rel: str):
         path = resolve_under(root, rel)
-        if "%2e" in raw_path.lower() or "%2f" in raw_path.lower() or "%5c" in raw_path.lower():
-            raise NotFound(rel)
         hidden = path.relative_to(root).parts
         if not path.is_file() or any(p.startswith(".") for p in hidden):
             raise NotFound(rel)

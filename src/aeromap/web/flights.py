@@ -7,7 +7,6 @@ import json
 import os
 import threading
 from pathlib import Path
-from urllib.parse import unquote
 
 import numpy as np
 
@@ -27,8 +26,9 @@ class NotFound(AeromapError):
 
 
 def resolve_under(root: Path, rel: str) -> Path:
-    """``root / rel`` if it stays inside ``root`` after decoding and resolving symlinks, else NotFound."""
-    text = unquote(rel or "")
+    """``root / rel`` (as the server decoded it, once) if it stays inside ``root`` with symlinks
+    resolved, else NotFound."""
+    text = rel or ""
     if "\x00" in text or text.startswith(("/", "\\")) or "\\" in text:
         raise NotFound(rel)
     parts = [p for p in text.split("/") if p not in ("", ".")]

@@ -28,7 +28,9 @@ export async function flightsPage(main) {
     let rows = data.flights.filter((f) => !needle || [f.id, f.date, f.rig, f.simulated ? 'simulated' : 'recorded'].join(' ').toLowerCase().includes(needle));
     const col = COLUMNS.find((c) => c.key === sortKey);
     rows.sort((a, b) => { const x = col.value(a), y = col.value(b); return (x < y ? -1 : x > y ? 1 : 0) * (asc ? 1 : -1); });
-    count.textContent = `${rows.length} of ${data.flights.length} flights`;
+    const hours = data.flights.reduce((t, f) => t + (f.duration_s || 0), 0);
+    const processed = data.flights.filter((f) => Object.values(f.stages || {}).every((st) => st === 'done')).length;
+    count.textContent = `${rows.length} of ${data.flights.length} flights · ${fmtDuration(hours)} recorded · ${processed} fully processed`;
     const running = Object.fromEntries((data.jobs || []).filter((j) => j.kind === 'process').map((j) => [j.flight, j.stage]));
     table.replaceChildren(
       el('thead', {}, el('tr', {}, COLUMNS.map((c) => el('th', {
@@ -36,8 +38,9 @@ export async function flightsPage(main) {
         onclick: () => { asc = sortKey === c.key ? !asc : c.key === 'name'; sortKey = c.key; render(); },
       }, c.label)))),
       el('tbody', {}, rows.length ? rows.map((f) => el('tr', { 'data-flight': f.id },
-        el('td', {}, el('a', { class: 'flightname', href: `#/flight/${encodeURIComponent(f.id)}` }, f.id), f.simulated ? el('span', { class: 'tag' }, 'simulated') : null,
-          f.rig ? el('div', { class: 'muted' }, f.rig) : null),
+        el('td', {}, el('a', { class: 'flightname', href: `#/flight/${encodeURIComponent(f.id)}` },
+          f.id.includes('/') ? el('span', { class: 'muted' }, f.id.slice(0, f.id.lastIndexOf('/') + 1)) : null, f.name),
+          f.simulated ? el('span', { class: 'tag' }, 'simulated') : null, f.rig ? el('div', { class: 'muted' }, `rig ${f.rig}`) : null),
         el('td', {}, f.date ? f.date.replace('T', ' ').replace('Z', ' UTC') : '–'),
         el('td', { class: 'num' }, f.stats_pending ? el('span', { class: 'muted' }, 'reading…') : fmtDuration(f.duration_s)),
         el('td', {}, f.stats_error ? el('span', { class: 'error', title: f.stats_error }, 'unreadable') : pctBar(f.all_valid_pct)),
