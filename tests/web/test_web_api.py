@@ -252,3 +252,29 @@ def test_live_feed_polls_the_recorder_alone_and_reconnects():
         assert feed.snapshot()["connected"] is False
     finally:
         feed.stop()
+
+
+def test_serve_command_listens_on_loopback(web_root):
+    import subprocess
+    import sys
+    import urllib.request
+
+    port = free_tcp_port()
+    proc = subprocess.Popen([sys.executable, "-m", "aeromap.cli.main", "serve", "--root", str(web_root), "--port",
+                             str(port)], stderr=subprocess.PIPE, text=True)
+    try:
+        banner = proc.stderr.readline()
+        assert f"http://127.0.0.1:{port}/" in banner and str(web_root) in banner
+        end = time.monotonic() + 20
+        while True:
+            try:
+                with urllib.request.urlopen(f"http://127.0.0.1:{port}/api/info", timeout=1) as r:
+                    info = json.loads(r.read())
+                break
+            except OSError:
+                assert time.monotonic() < end and proc.poll() is None
+                time.sleep(0.1)
+        assert info["token_required"] is False and info["root"] == str(web_root)
+    finally:
+        proc.terminate()
+        proc.wait(10)

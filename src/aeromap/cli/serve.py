@@ -27,7 +27,7 @@ def serve_cmd(root: Path = typer.Option(Path("."), "--root", help="Folder of fli
         app = create_app(root, token=token,
                          status_url=f"http://127.0.0.1:{status_port}/status" if status_port else None)
     shown = f"[{host}]" if ":" in host else host
-    con.print(f"aeromap: serving {root.resolve()} on http://{shown}:{port}/", highlight=False)
+    con.print(f"aeromap: serving {root.resolve()} on http://{shown}:{port}/", highlight=False, soft_wrap=True)
     if token:
-        con.print(f"token: {token}  (the page asks for it once)", highlight=False)
+        con.print(f"token: {token}  (the page asks for it once)", highlight=False, soft_wrap=True)
     uvicorn.run(app, host=host, port=port, log_level="warning", access_log=False)
