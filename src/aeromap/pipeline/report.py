@@ -98,6 +98,33 @@ def altitude_attitude_figure(traj: dict) -> str:
     return _png(fig)
 
 
+def filtered_measured_figure(traj: dict, gnss, origin, window_s: float = 20.0) -> str:
+    """N, E, D of the filtered body origin (±3σ) and of the GNSS fixes moved to the body origin
+    with the filtered attitude, over ``window_s`` seconds in the middle of the flight."""
+    from aeromap import frames
+
+    plt = _plt()
+    t = traj["t_gps"]
+    mid = 0.5 * (t[0] + t[-1])
+    w = (t >= mid - window_s / 2) & (t <= mid + window_s / 2)
+    g = (gnss.t >= t[w][0]) & (gnss.t <= t[w][-1]) & (gnss.quality > 0)
+    ant = frames.geodetic_to_ned(gnss.llh[g, 0], gnss.llh[g, 1], gnss.llh[g, 2], *origin)
+    att = {k: np.interp(gnss.t[g], t, np.unwrap(traj[k])) for k in ("roll", "pitch", "yaw")}
+    body = ant - frames.euler_to_dcm(att["roll"], att["pitch"], att["yaw"]) @ gnss.lever_body
+    fig, axes = plt.subplots(3, 1, sharex=True, figsize=(10, 7))
+    for i, (ax, k) in enumerate(zip(axes, ("n", "e", "d"))):
+        v, s = traj[k][w], 3 * traj[f"sd_{k}"][w]
+        ax.fill_between(t[w] - t[0], v - s, v + s, color="C0", alpha=0.25, label="filtered ±3σ")
+        ax.plot(t[w] - t[0], v, color="C0", lw=1, label="filtered")
+        ax.plot(gnss.t[g] - t[0], body[:, i], ".", ms=3, color="C3", label="GNSS (at the body origin)")
+        ax.set_ylabel(f"{k.upper()} (m)")
+    axes[0].legend(loc="upper right", fontsize=8, ncol=3)
+    axes[-1].set_xlabel("time since start (s)")
+    fig.suptitle(f"filtered against measured, {window_s:g} s in the middle of the flight")
+    fig.tight_layout()
+    return _png(fig)
+
+
 def residual_figure(epochs: dict, t0: float) -> str:
     plt = _plt()
     t = epochs["t_gps"] - t0
@@ -249,6 +276,28 @@ def _truth_section(flight, traj_path: Path, preview: dict | None) -> tuple[str, 
     return "<section>" + "".join(parts) + "</section>", out
 
 
+def _reference_section(flight, traj_path: Path) -> tuple[str, dict]:
+    """Agreement with a reference estimate (e.g. the autopilot's EKF in ``reference/``): no truth."""
+    from aeromap.pipeline import evaluate
+
+    ref = flight.path / "reference/autopilot.parquet"
+    r = evaluate.evaluate(traj_path, reference=ref, flight=flight.path)
+    rows = [[r.get("reference", "reference"), r.get("pos_rmse_h_m"), r.get("pos_rmse_v_m"), r.get("roll_rmse_deg"),
+             r.get("pitch_rmse_deg"), r.get("yaw_rmse_deg")]]
+    note = r.get("note", "")
+    yaw = r.get("yaw_compared_after_gps")
+    if yaw is not None:
+        note += f"; yaw compared after the reference's last yaw reset ({yaw - traj_start(traj_path):.1f} s in)"
+    html_part = ("<section><h2>Against the reference</h2><p>" + html.escape(note) + "</p>"
+                 + _table(rows, ["reference", "horiz. RMS (m)", "vert. RMS (m)", "roll RMS (°)", "pitch RMS (°)",
+                                 "yaw RMS (°)"]) + "</section>")
+    return html_part, {k: r.get(k) for k in ("pos_rmse_h_m", "pos_rmse_v_m", "roll_rmse_deg", "yaw_rmse_deg")}
+
+
+def traj_start(traj_path: Path) -> float:
+    return float(read_table(traj_path)["t_gps"][0])
+
+
 def write_report(flight, config, made: dict, out: Path) -> dict:
     """Write the report of ``flight`` from the products ``made`` (stage -> :class:`products.Made`)."""
     sections, figures = [], 0
@@ -294,9 +343,11 @@ def write_report(flight, config, made: dict, out: Path) -> dict:
                         f"epochs: {html.escape(flags)}.</p>"
                         + _img(track_figure(traj, origin), "track")
                         + _img(altitude_attitude_figure(traj), "altitude and attitude")
+                        + _img(filtered_measured_figure(traj, flight.gnss(config.values["trajectory"]["gnss"]),
+                                                        origin), "filtered against measured")
                         + _img(residual_figure(epochs, t0), "GNSS residuals with rejected epochs")
                         + _img(nis_figure(epochs, t0), "NIS of the GNSS epochs") + "</section>")
-        figures += 4
+        figures += 5
     if preview is not None and len(preview.get("xyz", ())):
         sections.append("<section><h2>Point cloud</h2>"
                         + _table([[cloud_meta["points_out"], cloud_meta["points_in"], cloud_meta["flight_lines"],
@@ -309,6 +360,9 @@ def write_report(flight, config, made: dict, out: Path) -> dict:
         html_part, evaluation = _truth_section(flight, Path(made["trajectory"].files[0]), preview)
         sections.append(html_part)
         figures += 3
+    elif traj is not None and (flight.path / "reference/autopilot.parquet").is_file():
+        html_part, evaluation = _reference_section(flight, Path(made["trajectory"].files[0]))
+        sections.append(html_part)
     page = (f"<!DOCTYPE html><html lang='en'><head><meta charset='utf-8'><title>{html.escape(title)}</title>"
             f"<style>{CSS}</style></head><body><header><h1>{html.escape(title)}</h1>"
             f"<p>{html.escape(str(flight.path.resolve()))} · aeromap {__version__}</p></header><main>"
