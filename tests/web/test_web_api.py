@@ -57,6 +57,7 @@ def test_one_run_per_flight_with_progress_then_products(client, web_root):
     assert job["state"] == "done", job
     assert all(job["stages"][s] == 1.0 for s in ("tables", "trajectory", "cloud", "report")), job["stages"]
     assert [e[1] for e in job["events"] if e[2] == "starting"] == ["tables", "trajectory", "cloud", "report"]
+    assert job["overall"] == 1.0  # the pipeline's progress of the whole run, kept apart from the stages
     assert job["result"]["stages"]["cloud"]["product"] == "cloud_ins"  # the pipeline's summary
     flight = client.get("/api/flight", params={"f": FID}).json()
     assert flight["stages"] == {"tables": "done", "trajectory": "done", "cloud": "done", "report": "done"}

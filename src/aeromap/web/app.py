@@ -172,7 +172,7 @@ def create_app(root, *, token: str | None = None, status_url: str | None = None,
         if from_stage is not None and from_stage not in pipeline_adapter.STAGES:
             raise ConfigError(f"from_stage {from_stage!r}: one of {', '.join(pipeline_adapter.STAGES)}")
         job, started = jobs.start(f, "process", lambda progress: pipeline_adapter.process(
-            path, from_stage=from_stage, on_progress=progress))
+            path, progress, from_stage=from_stage))
         return JSONResponse({"job": job.view(), "started": started}, status_code=202 if started else 200)
 
     @app.get("/api/job")

@@ -31,6 +31,7 @@ class Job:
     fraction: float = 0.0
     message: str = ""
     stages: dict = field(default_factory=dict)  # stage -> fraction
+    overall: float | None = None  # the whole run, when the work reports it
     events: list = field(default_factory=list)  # (seconds since start, stage, message)
     started: float = field(default_factory=time.time)
     finished: float | None = None
@@ -49,9 +50,9 @@ class JobManager:
         self._jobs: dict[str, Job] = {}
         self._slots = threading.Semaphore(max_workers)
 
-    def start(self, flight: str, kind: str, work: Callable[[Callable], dict]) -> tuple[Job, bool]:
+    def start(self, flight: str, kind: str, work: Callable[["Progress"], dict]) -> tuple[Job, bool]:
         """Run ``work(progress)`` for ``flight`` unless a ``kind`` job of it is already running;
-        (job, started). ``progress(stage, fraction, message)``."""
+        (job, started). ``progress(stage, fraction, message)``; ``progress.overall(fraction)``."""
         with self._lock:
             current = self.latest(flight, kind)
             if current is not None and current.state in ("queued", "running"):
@@ -73,7 +74,7 @@ class JobManager:
         with self._slots:
             job.state = "running"
             try:
-                job.result = work(lambda *a: self._progress(job, *a))
+                job.result = work(Progress(self, job))
                 job.state = "done"
             except AeromapError as e:
                 job.error, job.state = str(e), "failed"
@@ -92,3 +93,17 @@ class JobManager:
 
     def running(self) -> list[Job]:
         return [j for j in self._jobs.values() if j.state in ("queued", "running")]
+
+
+class Progress:
+    """What a job's work reports: ``progress(stage, fraction, message)`` per stage and
+    ``progress.overall(fraction)`` for the whole run."""
+
+    def __init__(self, manager: JobManager, job: Job):
+        self._manager, self._job = manager, job
+
+    def __call__(self, stage: str, fraction: float, message: str = "") -> None:
+        self._manager._progress(self._job, stage, fraction, message)
+
+    def overall(self, fraction: float) -> None:
+        self._job.overall = max(0.0, min(1.0, float(fraction)))

@@ -17,7 +17,7 @@ from aeromap.pipeline.files import atomic_path
 from aeromap.pipeline import process as processing
 from aeromap.pipeline.flight import Flight
 from aeromap.pipeline.manifest import processing_lock
-from aeromap.pipeline.process import STAGES, process_flight
+from aeromap.pipeline.process import OVERALL, STAGES, process_flight
 
 
 def capabilities() -> dict:
@@ -26,12 +26,20 @@ def capabilities() -> dict:
 
 # ---------------------------------------------------------------------------- processing
 
-def process(flight: Path, *, from_stage: str | None = None, on_progress=None) -> dict:
+def process(flight: Path, progress, *, from_stage: str | None = None) -> dict:
     """Process a flight: what is out of date, or (``from_stage``) that stage and the ones after
-    it again; ``on_progress(stage, fraction, message)``. Returns the pipeline's summary."""
+    it again. ``progress(stage, fraction, message)`` per stage, ``progress.overall(fraction)``
+    for the run (a :class:`~aeromap.web.jobs.Progress`). Returns the pipeline's summary."""
     if from_stage is not None and from_stage not in STAGES:
         raise ConfigError(f"from_stage {from_stage!r}: one of {', '.join(STAGES)}")
-    return process_flight(flight, force=from_stage or False, on_progress=on_progress)
+
+    def relay(stage, fraction, message):
+        if stage == OVERALL:
+            progress.overall(fraction)
+        else:
+            progress(stage, fraction, message)
+
+    return process_flight(flight, force=from_stage or False, on_progress=relay)
 
 
 def cloud_config(flight: Path, trajectory: str):

@@ -63,7 +63,8 @@ export async function flightPage(main, fid) {
       s.bar.style.width = `${Math.round(100 * f)}%`;
       s.stateText.textContent = current ? `${Math.round(100 * f)} %` : f >= 1 ? 'done' : s.stateText.textContent;
     }
-    status.textContent = job.state === 'failed' ? '' : running ? `${job.stage || 'starting'} · ${fmtDuration(job.elapsed_s)}` : job.state === 'done' ? `finished in ${fmtDuration(job.elapsed_s)}` : '';
+    const overall = job.overall !== null && job.overall !== undefined ? ` · ${Math.round(100 * job.overall)} % of the run` : '';
+    status.textContent = job.state === 'failed' ? '' : running ? `${job.stage || 'starting'}${overall} · ${fmtDuration(job.elapsed_s)}` : job.state === 'done' ? `finished in ${fmtDuration(job.elapsed_s)}` : '';
     status.dataset.state = job.state;
     log.replaceChildren(...job.events.slice(-10).map((e) => el('div', {}, `${e[0].toFixed(1).padStart(6)} s  ${e[1] || ''}  ${e[2]}`)));
     log.scrollTop = log.scrollHeight;
