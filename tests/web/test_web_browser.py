@@ -13,9 +13,10 @@ import pytest
 from aeromap.field import status as live_status
 from aeromap.field.emulators import ImuEmulator, LidarEmulator, SerialEmulator, novatel_chunks
 from aeromap.field.recorder import Recorder
-from aeromap.rig import Rig, dump_flight_toml
+from aeromap.rig import load_flight_toml
 from aeromap.web.app import create_app
 
+from test_field import rig_file  # noqa: F401 (the recorder tests' rig: loopback ports, pty links in tmp_path)
 from webtools import FLIGHT, LiveServer, free_tcp_port
 
 CHROMIUM = Path("/usr/bin/chromium")
@@ -148,31 +149,19 @@ def test_beyond_loopback_the_page_asks_for_the_token_once(browser, web_root):
         server.close()
 
 
-def _rig_file(tmp_path):
-    from bench.soak import _free_udp_ports
-
-    rig = Rig()
-    rig.lidar.data_port, rig.lidar.position_port = _free_udp_ports(2)
-    rig.imu.port = str(tmp_path / "imu-link")
-    rig.gnss.port = str(tmp_path / "gnss-link")
-    path = tmp_path / "rig.toml"
-    path.write_text(dump_flight_toml(rig, {}))
-    return path, rig
-
-
 class _Field:
     """Emulated sensors streaming a simulated flight's raw files, and a recorder with its status endpoint."""
 
-    def __init__(self, flight: Path, tmp_path: Path, status_port: int):
-        self.rig_path, self.rig = _rig_file(tmp_path)
+    def __init__(self, flight: Path, rig_path: Path, tmp_path: Path, status_port: int):
+        self.rig_path, (self.rig, _) = rig_path, load_flight_toml(rig_path)
         self.out, self.status_port = tmp_path / "recordings", status_port
         self.lidar = LidarEmulator(flight / "raw/lidar.pcap", data_port=self.rig.lidar.data_port,
                                    position_port=self.rig.lidar.position_port, loop=50)
         # the 4-s flight's IMU and GNSS streams, slowed to last the whole test
-        self.imu = ImuEmulator(tmp_path / "imu-link", (flight / "raw/imu.mip").read_bytes(), speed=0.2)
+        self.imu = ImuEmulator(Path(self.rig.imu.port), (flight / "raw/imu.mip").read_bytes(), speed=0.2)
         data = (flight / "raw/gnss.novatel").read_bytes()
         chunks, times = novatel_chunks(data, 20.0)
-        self.gnss = SerialEmulator(tmp_path / "gnss-link", data, times, chunks, speed=0.2)
+        self.gnss = SerialEmulator(Path(self.rig.gnss.port), data, times, chunks, speed=0.2)
         self.threads = [threading.Thread(target=t, daemon=True) for t in (self.lidar.run, self.imu.stream, self.gnss.stream)]
         for t in self.threads:
             t.start()
@@ -196,10 +185,10 @@ class _Field:
         self.gnss.close()
 
 
-def test_field_live_page_follows_the_recorder_and_reconnects(browser, web_root, tmp_path):
+def test_field_live_page_follows_the_recorder_and_reconnects(browser, web_root, rig_file, tmp_path):
     ctx, errors = browser
     status_port = free_tcp_port()
-    field = _Field(web_root / "survey" / FLIGHT, tmp_path, status_port)
+    field = _Field(web_root / "survey" / FLIGHT, rig_file, tmp_path, status_port)
     server = LiveServer(create_app(web_root, status_url=f"http://127.0.0.1:{status_port}/status", live_poll_s=0.25))
     page = ctx.new_page()
     try:
