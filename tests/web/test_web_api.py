@@ -19,9 +19,12 @@ from webtools import FLIGHT, LiveServer, free_tcp_port
 FID = f"survey/{FLIGHT}"
 
 
+WRITES = {"X-Aeromap": "1"}  # what the page sends with every request that changes something
+
+
 @pytest.fixture(scope="module")
 def client(web_root):
-    with TestClient(create_app(web_root)) as c:
+    with TestClient(create_app(web_root), headers=WRITES) as c:
         yield c
 
 
@@ -148,7 +151,7 @@ def test_only_files_under_the_root_are_served(web_root, tmp_path_factory):
 
 
 def test_beyond_loopback_every_request_needs_the_token(web_root):
-    with TestClient(create_app(web_root, token="s3cret-token")) as c:
+    with TestClient(create_app(web_root, token="s3cret-token"), headers=WRITES) as c:
         assert c.get("/").status_code == 200 and c.get("/static/js/main.js").status_code == 200
         assert c.get("/api/info").json() == {"token_required": True}  # not even the root's path
         assert c.get("/api/flights").status_code == 401
@@ -160,6 +163,20 @@ def test_beyond_loopback_every_request_needs_the_token(web_root):
         assert c.get("/api/flights").status_code == 200  # the cookie carries it from now on
     assert is_loopback("127.0.0.1") and is_loopback("::1") and is_loopback("localhost") and is_loopback("127.4.5.6")
     assert not is_loopback("0.0.0.0") and not is_loopback("192.168.1.20") and not is_loopback("::")
+    assert not is_loopback("") and not is_loopback("example.org")
+
+
+def test_other_sites_pages_cannot_drive_the_server(web_root):
+    app = create_app(web_root, hosts={"127.0.0.1", "localhost", "::1"})
+    with TestClient(app, base_url="http://127.0.0.1:8080") as c:
+        assert c.get("/api/flights").status_code == 200
+        # a page of another site posting a form (no custom header: no preflight needed, none granted)
+        r = c.post("/api/flight/process", params={"f": FID})
+        assert r.status_code == 403 and "X-Aeromap" in r.json()["error"]
+        assert c.put("/api/presets/x", json={}).status_code == 403
+        # DNS rebinding: evil.example re-pointed at 127.0.0.1
+        assert c.get("/api/flights", headers={"Host": "evil.example:8080"}).status_code == 403
+        assert c.get("/api/flights", headers={"Host": "[::1]:8080"}).status_code == 200
 
 
 def test_bad_requests_are_refused_with_a_message(client):

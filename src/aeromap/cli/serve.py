@@ -18,13 +18,14 @@ def serve_cmd(root: Path = typer.Option(Path("."), "--root", help="Folder of fli
     """Flights, configurations, processing, plots, the point cloud and the live recorder in a browser."""
     import uvicorn
 
-    from aeromap.web.app import create_app, is_loopback, new_token
+    from aeromap.web.app import LOOPBACK_NAMES, create_app, is_loopback, new_token
 
     con = Console(stderr=True)
-    if token is None and not is_loopback(host):
+    local = is_loopback(host)
+    if token is None and not local:
         token = new_token()
     with reported_errors():
-        app = create_app(root, token=token,
+        app = create_app(root, token=token, hosts=LOOPBACK_NAMES | {host.strip("[]")} if local else None,
                          status_url=f"http://127.0.0.1:{status_port}/status" if status_port else None)
     shown = f"[{host}]" if ":" in host else host
     con.print(f"aeromap: serving {root.resolve()} on http://{shown}:{port}/", highlight=False, soft_wrap=True)

@@ -43,13 +43,16 @@ from aeromap.web.live import LiveFeed
 STATIC = Path(__file__).parent / "static"
 TOKEN_COOKIE = "aeromap_token"
 TOKEN_HEADER = "x-aeromap-token"
+WRITE_HEADER = "x-aeromap"
+LOOPBACK_NAMES = {"127.0.0.1", "localhost", "::1"}
 PRESET_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9 _.-]{0,63}$")
 MAX_BODY = 256 * 1024
 LIVE_EVENT_S = 1.0
 
 
 def is_loopback(host: str) -> bool:
-    if host in ("localhost", ""):
+    """Whether listening on ``host`` keeps the server to this machine (127.0.0.0/8, ::1, localhost)."""
+    if host == "localhost":
         return True
     try:
         return ipaddress.ip_address(host.strip("[]")).is_loopback
@@ -57,20 +60,33 @@ def is_loopback(host: str) -> bool:
         return False
 
 
+def _host_name(host_header: str) -> str:
+    """The name in a Host header, without the port (``[::1]:8080`` -> ``::1``)."""
+    if host_header.startswith("["):
+        return host_header[1:].split("]", 1)[0]
+    return host_header.rsplit(":", 1)[0] if host_header.count(":") == 1 else host_header
+
+
 def new_token() -> str:
     return secrets.token_urlsafe(18)
 
 
-def create_app(root, *, token: str | None = None, status_url: str | None = None,
+def create_app(root, *, token: str | None = None, status_url: str | None = None, hosts=None,
                live_poll_s: float | None = None) -> FastAPI:
     """The app serving the flights under ``root``; ``token``: required of every API and file
-    request when set; ``status_url``: the recorder's status endpoint for the Live page."""
+    request when set; ``status_url``: the recorder's status endpoint for the Live page;
+    ``hosts``: the only names a request may address the server by (a page elsewhere that
+    re-points its own name at 127.0.0.1 is refused).
+
+    Requests that change something (POST, PUT) must carry the ``X-Aeromap`` header, which a
+    page of another site cannot add without the server's consent (never given)."""
     root = Path(root).resolve()
     if not root.is_dir():
         raise ConfigError(f"--root {root}: no such folder")
     index = FlightIndex(root)
     jobs = JobManager()
     feed = LiveFeed(status_url, **({"poll_s": live_poll_s} if live_poll_s else {}))
+
     @contextlib.asynccontextmanager
     async def lifespan(app):
         feed.start()
@@ -83,6 +99,11 @@ def create_app(root, *, token: str | None = None, status_url: str | None = None,
     @app.middleware("http")
     async def guard(request: Request, call_next):
         path = request.url.path
+        if hosts is not None and _host_name(request.headers.get("host", "")) not in hosts:
+            return JSONResponse({"error": "unknown host name"}, status_code=403)
+        if request.method not in ("GET", "HEAD") and request.headers.get(WRITE_HEADER) != "1":
+            return JSONResponse({"error": "requests that change something need the X-Aeromap header"},
+                                status_code=403)
         given = request.headers.get(TOKEN_HEADER) or request.cookies.get(TOKEN_COOKIE) or ""
         request.state.authorized = not token or hmac.compare_digest(given.encode(), token.encode())
         if not request.state.authorized and (path.startswith("/api/") or path.startswith("/files/")) \

@@ -1,6 +1,7 @@
 // Requests to the aeromap server; asks for the access token once when the server wants one.
 
 let tokenPrompt = null;
+const WRITE_HEADERS = { 'Content-Type': 'application/json', 'X-Aeromap': '1' };  // the server refuses writes without it
 
 async function askToken() {
   if (tokenPrompt) return tokenPrompt;
@@ -11,7 +12,7 @@ async function askToken() {
     const form = document.getElementById('token-form');
     form.onsubmit = async (ev) => {
       ev.preventDefault();
-      const r = await fetch('/api/login', { method: 'POST', headers: { 'Content-Type': 'application/json' }, body: JSON.stringify({ token: input.value.trim() }) });
+      const r = await fetch('/api/login', { method: 'POST', headers: WRITE_HEADERS, body: JSON.stringify({ token: input.value.trim() }) });
       if (r.ok) { dialog.close(); tokenPrompt = null; resolve(); } else { error.textContent = 'That is not the token this server printed.'; }
     };
     dialog.addEventListener('cancel', (ev) => ev.preventDefault());
@@ -37,7 +38,7 @@ export async function getJSON(url) {
 }
 
 export async function sendJSON(url, method, data) {
-  const r = await request(url, { method, headers: { 'Content-Type': 'application/json' }, body: data === undefined ? undefined : JSON.stringify(data) });
+  const r = await request(url, { method, headers: WRITE_HEADERS, body: data === undefined ? undefined : JSON.stringify(data) });
   const body = await r.json().catch(() => ({}));
   return { ok: r.ok, status: r.status, body };
 }
