@@ -193,16 +193,33 @@ def shuffle_within(starts, counts, seed=12345):
 
 
 @nb.njit(cache=True, parallel=True)
-def node_local_u16(q, starts, counts, levels, cells, bits):
-    """Positions inside each node's cube as uint16 (``u / 65536`` of the side)."""
-    out = np.empty((len(q), 3), np.uint16)
+def node_local_u16(q, order, starts, counts, levels, cells, bits):
+    """Positions inside each node's cube as uint16 (``u / 65536`` of the side) of the points
+    ``q[order]``, node by node."""
+    out = np.empty((len(order), 3), np.uint16)
     for k in nb.prange(len(starts)):
         side_bits = bits - levels[k]
         for i in range(starts[k], starts[k] + counts[k]):
+            j = order[i]
             for c in range(3):
-                local = q[i, c] - (cells[k, c] << side_bits)
+                local = q[j, c] - (cells[k, c] << side_bits)
                 out[i, c] = (local >> (side_bits - 16)) if side_bits >= 16 else (local << (16 - side_bits))
     return out
+
+
+@nb.njit(cache=True)
+def quantize(raw, las_scale, offset_from_lo, scale, out):
+    """out = floor((raw * las_scale + offset_from_lo) * scale) clamped to [0, 2**BITS); returns
+    how many were clamped."""
+    top = (1 << BITS) - 1
+    clamped = 0
+    for i in range(len(raw)):
+        v = np.floor((raw[i] * las_scale + offset_from_lo) * scale)
+        if v < 0 or v > top:
+            clamped += 1
+            v = min(max(v, 0.0), float(top))
+        out[i] = np.uint32(v)
+    return clamped
 
 
 def _read_cloud(cloud: Path, chunk_points: int, progress):
@@ -225,13 +242,12 @@ def _read_cloud(cloud: Path, chunk_points: int, progress):
         line = np.zeros(n, np.uint16)
         clamped = 0
         done = 0
+        las_scale, las_offset = np.asarray(h.scales, np.float64), np.asarray(h.offsets, np.float64)
         for chunk in reader.chunk_iterator(chunk_points):
             m = len(chunk)
-            for c, axis in enumerate("xyz"):
-                v = np.floor((np.asarray(chunk[axis], np.float64) - lo[c]) * scale)
-                outside = (v < 0) | (v > (1 << BITS) - 1)
-                clamped += int(outside.sum())
-                q[done:done + m, c] = np.clip(v, 0, (1 << BITS) - 1)
+            for c, axis in enumerate("XYZ"):  # the stored integers, scaled in the kernel
+                clamped += quantize(np.asarray(chunk[axis]), las_scale[c], las_offset[c] - lo[c], scale,
+                                    q[done:done + m, c])
             if "intensity" in names:
                 intensity[done:done + m] = chunk["intensity"]
             if "gps_time" in names:
@@ -287,8 +303,7 @@ def build_tiles(cloud, out_dir=None, *, leaf_points: int = LEAF_POINTS, chunk_po
     cells = node_cells(node_prefix)
     within = by_level[shuffle_within(starts, counts)]  # any prefix of a node is a uniform sample of it
     final = order[within]
-    q = q[within]
-    local = node_local_u16(q, starts, counts, node_level, cells, BITS)
+    local = node_local_u16(q, within, starts, counts, node_level, cells, BITS)
     t0 = float(gps_time.min())
     columns = (intensity[final], (gps_time[final] - t0).astype(np.float32), line[final])
     clock["nodes"] = time.perf_counter() - started - sum(clock.values())
@@ -307,7 +322,7 @@ def build_tiles(cloud, out_dir=None, *, leaf_points: int = LEAF_POINTS, chunk_po
     parents = [parent_of.get((int(lv) - 1, int(p) >> 3), -1) if lv > 0 else -1
                for lv, p in zip(node_level, node_prefix)]
     sample = slice(None, None, max(1, len(q) // 200_000))
-    z = lo[2] + (q[sample, 2].astype(np.float64) + 0.5) * side / (1 << BITS)
+    z = lo[2] + (q[sample, 2].astype(np.float64) + 0.5) * side / (1 << BITS)  # (Morton order: any sample)
     meta = {"version": TILES_VERSION, "source": stamp, "crs": crs, "points": int(len(q)),
             "clamped_points": clamped, "origin": lo.tolist(), "bounds_max": hi.tolist(), "side": side,
             "centre": (lo + side / 2).tolist(),
