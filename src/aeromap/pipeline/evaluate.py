@@ -32,7 +32,7 @@ from scipy import stats as sps
 from aeromap import frames
 from aeromap.errors import ConfigError
 from aeromap.formats import rtklib_pos
-from aeromap.pipeline.navdata import load_gnss, load_imu
+from aeromap.pipeline.navdata import load_gnss, load_imu, pos_table
 from aeromap.pipeline.tables import read_table
 from aeromap.pipeline.trajectory import Outages, in_windows, interpolate, sidecars
 from aeromap.rig import load_flight_toml
@@ -218,10 +218,18 @@ def _interpolation_baseline(sol: dict, t_fix: np.ndarray, windows: np.ndarray, s
     return interp - fix
 
 
+def _solution_columns(pos_path: Path, rig) -> dict:
+    """The solution file in any RTKLIB layout as geodetic columns (ellipsoidal heights, the rig's geoid)."""
+    g = pos_table(pos_path, np.zeros(3), geoid_model=rig.gnss.pos_geoid if rig is not None else "rtklib")
+    return {"t_gps": g.t, "q": g.quality, "lat_deg": np.degrees(g.llh[:, 0]), "lon_deg": np.degrees(g.llh[:, 1]),
+            "h": g.llh[:, 2]}
+
+
 def against_fixes(traj: dict, meta: dict, pos_path: Path, outages: Outages, flight: Path | None,
                   held_out: str = "best") -> dict:
     """Score on the held-out epochs inside the outage windows (see :func:`held_out_selection`)."""
-    sol = rtklib_pos.parse(Path(pos_path).read_bytes()).columns
+    rig = load_flight_toml(Path(flight) / "flight.toml")[0] if flight is not None else None
+    sol = _solution_columns(Path(pos_path), rig)
     t_fix = sol["t_gps"]
     windows = outages.windows(t_fix[0], t_fix[-1])
     candidates = in_windows(t_fix, windows) & (t_fix >= traj["t_gps"][0]) & (t_fix <= traj["t_gps"][-1])
@@ -232,9 +240,7 @@ def against_fixes(traj: dict, meta: dict, pos_path: Path, outages: Outages, flig
                           f"trajectory's span{hint}")
     counts = {rtklib_pos.Q_NAMES.get(int(k), str(k)): int(n)
               for k, n in zip(*np.unique(sol["q"][candidates], return_counts=True))}
-    lever = np.zeros(3)
-    if flight is not None:
-        lever = np.asarray(load_flight_toml(Path(flight) / "flight.toml")[0].gnss.antenna.lever_arm_m, np.float64)
+    lever = np.asarray(rig.gnss.antenna.lever_arm_m, np.float64) if rig is not None else np.zeros(3)
     t = t_fix[held]
     est = interpolate(traj, t, ["lat", "lon", "h", "roll", "pitch", "yaw"], wrap=False)
     err = _antenna_errors(est, lever, np.radians(sol["lat_deg"][held]), np.radians(sol["lon_deg"][held]),
