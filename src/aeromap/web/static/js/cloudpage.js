@@ -95,13 +95,17 @@ export async function cloudPage(main, fid, params) {
     if (orbit) { orbit(now); lastMove = now; }
     const wasMoving = moving;
     moving = now - lastMove < 250;
+    if (moving && !wasMoving) {  // from what is drawn now, not from the budget
+      motionBudget = Math.max(MIN_MOTION_BUDGET, Math.min(motionBudget, views.reduce((n, v) => n + v.visiblePoints, 0)));
+    }
     if (moving && wasMoving && lastFrame !== null) {
       frameMs = 0.7 * frameMs + 0.3 * (now - lastFrame);
       const ratio = MOTION_FRAME_MS / frameMs;
-      if (ratio < 1) motionBudget = Math.max(MIN_MOTION_BUDGET, motionBudget * Math.max(0.5, ratio));
+      if (ratio < 1 && motionBudget <= MIN_MOTION_BUDGET) views.forEach((v) => v.setResolution(0.5));  // still slow: fewer pixels
+      if (ratio < 1) motionBudget = Math.max(MIN_MOTION_BUDGET, motionBudget * Math.max(0.25, ratio));
       else if (ratio > 1.3) motionBudget = Math.min(Number(budget.value), motionBudget * 1.05);
       setBudgets(motionBudget);
-    } else if (!moving && wasMoving) setBudgets(Number(budget.value));
+    } else if (!moving && wasMoving) { setBudgets(Number(budget.value)); views.forEach((v) => v.setResolution(1)); }
     lastFrame = now;
     const busy = moving || views.some((v) => v.needsUpdate || v.loading || v.pending);
     if (busy) for (const v of views) v.render();

@@ -63,7 +63,9 @@ export class CloudView {
     this.flight = flight; this.cloud = cloud; this.meta = meta;
     this.budget = budget;
     this.renderer = new THREE.WebGLRenderer({ antialias: false, preserveDrawingBuffer: false });
-    this.renderer.setPixelRatio(Math.min(window.devicePixelRatio || 1, 2));
+    this.pixelRatio = Math.min(window.devicePixelRatio || 1, 2);
+    this.resolution = 1;
+    this.renderer.setPixelRatio(this.pixelRatio);
     this.renderer.setClearColor(background, 1);
     this.background = background;
     container.append(this.renderer.domElement);
@@ -103,6 +105,15 @@ export class CloudView {
     this.camera.aspect = w / h;
     this.camera.updateProjectionMatrix();
     this.uniforms.uScreenScale.value = (h * this.renderer.getPixelRatio()) / (2 * Math.tan((this.camera.fov * Math.PI) / 360));
+  }
+
+  // Fewer pixels while the camera moves on a slow renderer (1: full resolution).
+  setResolution(scale) {
+    if (scale === this.resolution) return;
+    this.resolution = scale;
+    this.renderer.setPixelRatio(this.pixelRatio * scale);
+    this._resize();
+    this.needsUpdate = true;
   }
 
   setMode(mode) { this.uniforms.uMode.value = COLOR_MODES[mode] ?? 0; this.needsUpdate = true; }
