@@ -66,7 +66,7 @@ def process_day(day, *, workers: int | None = None, scheduler: str | None = None
     cluster = None
     if scheduler is None:
         n = workers or cores
-        cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None,
+        cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address="127.0.0.1:0",
                                host="127.0.0.1", silence_logs=40)
         client = Client(cluster)
     else:
