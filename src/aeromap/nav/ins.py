@@ -561,6 +561,7 @@ def forward(cfg, imu, gnss, st, ep, nodes, i_end, gains):
             _blocks(prior, nodes.cov_prior[written])
             if gains:
                 nodes.gain[written] = _cholesky_solve(_cholesky(_fixed_states_to_one(prior)), Phi @ st.P_prev).T
+        if imu.stationary[i]:
             stationary_update(P, dx, pos, vel, C, bg, w_mean + bg, cfg.zupt_var, cfg.zaru_var, cfg.gyro_psd, dt_sum,
                               cfg.gate_rest)
         elif cfg.nhc and t[i] >= carry[CARRY_NEXT_NHC]:
