@@ -9,6 +9,8 @@ skipped (see :class:`aeromap.formats.skips.SkipCounts`).
 
 from __future__ import annotations
 
+import contextlib
+
 
 class AeromapError(Exception):
     """Base class of every error aeromap raises on purpose."""
@@ -79,3 +81,14 @@ class NmeaError(FormatError):
 
 class LasError(FormatError):
     format_name = "LAS/LAZ"
+
+
+@contextlib.contextmanager
+def in_file(path):
+    """Name ``path`` in any :class:`FormatError` raised inside (parsers of bytes do not know the file)."""
+    try:
+        yield
+    except FormatError as e:
+        if e.path is not None:
+            raise
+        raise e.with_path(str(path)) from None

@@ -1,27 +1,125 @@
-"""Shared CLI helpers: error reporting and progress bars."""
+"""Shared CLI helpers: the one-line error report, option checks, warnings, progress bars.
+
+Errors are reported in one place, :class:`aeromap.cli.main.AeromapGroup`: every command
+may simply raise :class:`~aeromap.errors.AeromapError` (or let an ``OSError`` through); the
+user sees ``error: ...`` on one line and the exit code 2. Option values are checked at the
+edge with the ``parser=`` helpers below (:func:`number`, :func:`port`, :func:`choice`,
+:func:`rig_value`), whose messages name the option's value and what is allowed; every float
+option of every command is also refused when it is not finite (``nan``, ``inf``).
+"""
 
 from __future__ import annotations
 
 import contextlib
+import math
 import sys
 
 import typer
 from rich.console import Console
 from rich.progress import BarColumn, DownloadColumn, Progress, TextColumn, TimeRemainingColumn, TransferSpeedColumn
 
+from aeromap import schema
 from aeromap.errors import AeromapError
 
 console = Console(stderr=True)
 
 
+def error_line(exc: BaseException) -> str:
+    """The one line shown for an error: ``error: ...`` naming the file or option, without a traceback."""
+    if isinstance(exc, AeromapError):
+        text = str(exc)
+    elif isinstance(exc, OSError):
+        names = [str(n) for n in (exc.filename, exc.filename2) if n is not None]
+        reason = exc.strerror or exc.__class__.__name__
+        text = f"{' -> '.join(names)}: {reason}" if names else f"{reason}"
+    else:
+        text = f"{exc.__class__.__name__}: {exc}"
+    return "error: " + " ".join(text.split())
+
+
+def say(line: str) -> None:
+    """One line on stderr, unwrapped (rich would fold long paths over several lines)."""
+    sys.stderr.write(line + "\n")
+    sys.stderr.flush()
+
+
+def warn(message: str) -> None:
+    """A value that is legal but surprising: ``warning: ...`` on stderr."""
+    say("warning: " + " ".join(message.split()))
+
+
 @contextlib.contextmanager
 def reported_errors():
-    """Turn aeromap errors into a one-line message and exit code 2."""
-    try:
-        yield
-    except AeromapError as e:
-        console.print(f"[red]error:[/red] {e}", highlight=False)
-        raise typer.Exit(2) from None
+    """Kept for the commands written before the single entry point: errors raised inside are
+    reported by :class:`aeromap.cli.main.AeromapGroup` like any other."""
+    yield
+
+
+def number(*, gt=None, ge=None, lt=None, le=None, integer: bool = False, unit: str = ""):
+    """A ``parser=`` for a number option: finite, inside the bounds (``gt`` > , ``ge`` >= ...)."""
+    meta = {k: v for k, v in (("gt", gt), ("ge", ge), ("lt", lt), ("le", le)) if v is not None}
+    if unit:
+        meta["unit"] = unit
+    annotation = int if integer else float
+
+    def parse(text):
+        if isinstance(text, (int, float)) and not isinstance(text, bool):  # a default value
+            return text
+        try:
+            value = int(text) if integer else float(text)
+        except ValueError:
+            value = text
+        converted, wrong = schema.problem(annotation, meta, value)
+        if wrong:
+            raise typer.BadParameter(f"{wrong}; allowed: {schema.allowed(annotation, meta)}")
+        return converted
+
+    parse.__name__ = "INTEGER" if integer else "NUMBER"
+    return parse
+
+
+def port():
+    """A ``parser=`` for a TCP/UDP port option (1-65535)."""
+    parse = number(integer=True, ge=1, le=65535)
+    parse.__name__ = "PORT"
+    return parse
+
+
+def choice(*words: str):
+    """A ``parser=`` for an option taking one of ``words``."""
+
+    def parse(text):
+        if text not in words:
+            raise typer.BadParameter(f"not allowed; allowed: one of {', '.join(words)}")
+        return text
+
+    parse.__name__ = "|".join(words).upper() if len(words) <= 4 else "WORD"
+    return parse
+
+
+def rig_value(klass, name: str):
+    """A ``parser=`` checking an option against the rig field it sets (one range for both)."""
+    annotation, meta = schema.field_spec(klass, name)
+    inner = float if annotation in (float, float | None) else annotation
+
+    def parse(text):
+        if not isinstance(text, str):
+            return text
+        try:
+            value = float(text) if inner is float else int(text) if inner is int else text
+        except ValueError:
+            value = text
+        converted, wrong = schema.problem(inner, meta, value)
+        if wrong:
+            raise typer.BadParameter(f"{wrong}; allowed: {schema.allowed(inner, meta)}")
+        return converted
+
+    parse.__name__ = "NUMBER" if inner is float else "VALUE"
+    return parse
+
+
+def is_finite_number(value) -> bool:
+    return not isinstance(value, float) or math.isfinite(value)
 
 
 def byte_progress(total: int, description: str):

@@ -10,13 +10,14 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
+from aeromap.cli.common import number
 from aeromap.cli.inspect import _print
 from aeromap.pipeline import evaluate, plots
 from aeromap.pipeline import trajectory as trajectories
 from aeromap.pipeline.cloud import build_cloud
 from aeromap.pipeline.cloud_accuracy import evaluate_cloud, read_cloud, to_ned
 from aeromap.pipeline.inspect import inspect_file
-from aeromap.pipeline.simulate import SimulationSpec, run
+from aeromap.pipeline.simulate import MAX_DURATION_S, MAX_SEED, SimulationSpec, run
 from aeromap.pipeline.stats import flight_stats
 from aeromap.rig import load_flight_toml
 from aeromap.sim.scene import Scene, distance_to_scene
@@ -25,15 +26,16 @@ FILTERS = ("kf12", "kf18", "ins")
 
 
 def demo_cmd(out: Path = typer.Option(Path("demo-out"), "--out", help="Folder for the demo's files."),
-             duration: float = typer.Option(30.0, help="Seconds of survey flight to simulate."),
-             seed: int = typer.Option(1, help="Random seed.")):
+             duration: float = typer.Option(30.0, parser=number(gt=0, le=MAX_DURATION_S, unit="s"),
+                                            help="Seconds of survey flight to simulate."),
+             seed: int = typer.Option(1, parser=number(integer=True, ge=0, le=MAX_SEED), help="Random seed.")):
     """End to end: a simulated survey flight of the thesis's hexacopter, its raw files inspected, the
     trajectory filtered three ways and scored against the truth, clouds built from each trajectory
     and scored against the true scene, with figures."""
     con = Console()
     started = time.perf_counter()
     flight_dir = out / "flight"
-    result = run(SimulationSpec(duration_s=duration, seed=seed), flight_dir)
+    result = run(SimulationSpec(duration_s=duration, seed=seed), flight_dir, force=True)  # the demo's own folder
     c = result.counts
     con.print(f"[bold]1.[/bold] simulated {duration:g} s of a lawnmower survey at 30 m in wind (seed {seed}) "
               f"-> {flight_dir}/ ({c['imu_samples']} IMU samples, {c['gnss_epochs']} GNSS epochs, "

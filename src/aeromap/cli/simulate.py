@@ -8,10 +8,10 @@ import typer
 from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 
-from aeromap.cli.common import reported_errors
+from aeromap.cli.common import choice, number, rig_value
 from aeromap.errors import ConfigError
-from aeromap.pipeline.simulate import SimulationSpec, run, with_faults
-from aeromap.rig import Rig, load_flight_toml
+from aeromap.pipeline.simulate import MAX_DURATION_S, MAX_SEED, SimulationSpec, run, with_faults
+from aeromap.rig import GnssConfig, ImuConfig, LidarConfig, Rig, load_flight_toml
 from aeromap.sim.environment import CALM, Environment
 
 
@@ -21,44 +21,51 @@ def _windows(text: list[str], what: str) -> list[tuple[float, float]]:
         try:
             a, b = (float(v) for v in item.split(":"))
         except ValueError:
-            raise ConfigError(f"--{what} takes START:END in seconds, got {item!r}") from None
-        if b <= a:
-            raise ConfigError(f"--{what} {item}: END must be after START")
+            raise ConfigError(f"--{what} {item!r}: allowed: START:END in seconds") from None
+        if not 0 <= a < b < float("inf"):
+            raise ConfigError(f"--{what} {item}: allowed: START:END with 0 <= START < END (s)")
         out.append((a, b))
     return out
 
 
 def simulate_cmd(outdir: Path = typer.Argument(..., help="Flight folder to write."),
                  mission: str = typer.Option("survey", help="survey, hover, static or a waypoint CSV file (n,e,d)."),
-                 duration: float = typer.Option(None, help="Seconds to fly (default: one circuit of the mission)."),
-                 seed: int = typer.Option(0, help="Seed of every random process."),
+                 duration: float = typer.Option(None, parser=number(gt=0, le=MAX_DURATION_S, unit="s"),
+                                                help="Seconds to fly (default: one circuit of the mission)."),
+                 seed: int = typer.Option(0, parser=number(integer=True, ge=0, le=MAX_SEED),
+                                          help="Seed of every random process."),
                  no_lidar: bool = typer.Option(False, "--no-lidar", help="Skip the lidar (fast)."),
                  rig_file: Path = typer.Option(None, "--rig", help="Rig TOML to simulate (default: BRUS)."),
-                 return_mode: str = typer.Option(None, help="strongest, last or dual."),
+                 return_mode: str = typer.Option(None, parser=choice("strongest", "last", "dual"),
+                                                 help="strongest, last or dual."),
                  calm: bool = typer.Option(False, "--calm", help="No wind and no disturbance torque."),
-                 gnss_float_per_min: float = typer.Option(None, help="RTK fixed->float switches per minute."),
-                 gnss_outlier_rate: float = typer.Option(None, help="Fraction of GNSS epochs with a gross error."),
+                 gnss_float_per_min: float = typer.Option(None, parser=rig_value(GnssConfig, "float_rate_per_min"),
+                                                          help="RTK fixed->float switches per minute."),
+                 gnss_outlier_rate: float = typer.Option(None, parser=rig_value(GnssConfig, "outlier_rate"),
+                                                         help="Fraction of GNSS epochs with a gross error."),
                  gnss_outage: list[str] = typer.Option(None, help="GNSS outage START:END (s), repeatable."),
-                 gnss_latency: float = typer.Option(None, help="GNSS solution latency (s)."),
+                 gnss_latency: float = typer.Option(None, parser=rig_value(GnssConfig, "latency_s"),
+                                                    help="GNSS solution latency (s)."),
                  pps_lost: list[str] = typer.Option(None, help="Lidar PPS lost START:END (s), repeatable."),
-                 heading_offset: float = typer.Option(None, help="Constant yaw error of the IMU's filter (deg)."),
-                 reorder_fraction: float = typer.Option(None, help="Fraction of UDP packets delayed 1-4 ms.")):
-    """Simulate a flight of the thesis's hexacopter; raw files as a real rig records them, plus the truth."""
-    with reported_errors():
-        rig = load_flight_toml(rig_file)[0] if rig_file else Rig()
-        rig = with_faults(rig, gnss_float_per_min=gnss_float_per_min, gnss_outlier_rate=gnss_outlier_rate,
-                          gnss_outages=_windows(gnss_outage or [], "gnss-outage") or None, gnss_latency=gnss_latency,
-                          pps_lost=_windows(pps_lost or [], "pps-lost") or None, return_mode=return_mode,
-                          heading_offset_deg=heading_offset, reorder_fraction=reorder_fraction)
-        if rig.lidar.return_mode not in ("strongest", "last", "dual"):
-            raise ConfigError(f"return mode must be strongest, last or dual, got {rig.lidar.return_mode!r}")
-        spec = SimulationSpec(mission=mission, duration_s=duration, seed=seed, with_lidar=not no_lidar, rig=rig,
-                              env=CALM if calm else Environment())
-        con = Console(stderr=True)
-        with Progress(TextColumn("simulating lidar"), BarColumn(), TimeRemainingColumn(), console=con,
-                      transient=True, disable=not con.is_terminal) as bar:
-            task = bar.add_task("lidar", total=1.0)
-            result = run(spec, outdir, progress=lambda f: bar.update(task, completed=f))
+                 heading_offset: float = typer.Option(None, parser=rig_value(ImuConfig, "heading_offset_deg"),
+                                                      help="Constant yaw error of the IMU's filter (deg)."),
+                 reorder_fraction: float = typer.Option(None, parser=rig_value(LidarConfig, "reorder_fraction"),
+                                                        help="Fraction of UDP packets delayed 1-4 ms."),
+                 force: bool = typer.Option(False, "--force", help="Replace OUTDIR whole if it is not empty.")):
+    """Simulate a flight of the thesis's hexacopter; raw files as a real rig records them, plus the truth.
+    OUTDIR must be new or empty (or give --force); nothing is left of a failed run."""
+    rig = load_flight_toml(rig_file)[0] if rig_file else Rig()
+    rig = with_faults(rig, gnss_float_per_min=gnss_float_per_min, gnss_outlier_rate=gnss_outlier_rate,
+                      gnss_outages=_windows(gnss_outage or [], "gnss-outage") or None, gnss_latency=gnss_latency,
+                      pps_lost=_windows(pps_lost or [], "pps-lost") or None, return_mode=return_mode,
+                      heading_offset_deg=heading_offset, reorder_fraction=reorder_fraction)
+    spec = SimulationSpec(mission=mission, duration_s=duration, seed=seed, with_lidar=not no_lidar, rig=rig,
+                          env=CALM if calm else Environment())
+    con = Console(stderr=True)
+    with Progress(TextColumn("simulating lidar"), BarColumn(), TimeRemainingColumn(), console=con,
+                  transient=True, disable=not con.is_terminal) as bar:
+        task = bar.add_task("lidar", total=1.0)
+        result = run(spec, outdir, progress=lambda f: bar.update(task, completed=f), force=force)
     c = result.counts
     Console().print(f"simulated {result.duration_s:.1f} s of '{mission}' (seed {seed}) -> {outdir}/\n"
                     f"  raw/imu.mip {c['imu_samples']} IMU samples; raw/gnss.novatel + raw/gnss.pos "

@@ -16,11 +16,11 @@ from pathlib import Path
 
 import numpy as np
 
-from aeromap.errors import ConfigError
+from aeromap.errors import ConfigError, in_file
 from aeromap.formats import csv_numeric, mip, rtklib_pos, rtklib_tag
-from aeromap.pipeline.files import atomic_path
+from aeromap.pipeline.files import staged_folder
 from aeromap.rig import dump_flight_toml, load_flight_toml
-from aeromap.timebase import gps_to_week_tow
+from aeromap.timebase import format_gps, gps_to_week_tow
 
 STANDARD_GRAVITY = 9.80665
 ACCEL_UNITS = {"g": STANDARD_GRAVITY, "mps2": 1.0}
@@ -59,12 +59,20 @@ def imu_times(ticks: np.ndarray, tag: rtklib_tag.TimeTag) -> np.ndarray:
     return tag.t_start_gps + (ticks - t0) * ((tag.t_end_gps - tag.t_start_gps) / (t1 - t0))
 
 
-def import_imu_csv(csv_path, gnss_path, rig_path, out, layout: CsvLayout, tag_path=None) -> dict:
-    """Write the flight folder ``out``; returns a summary (rows, skipped, span, rates)."""
+def _read(path: Path, what: str) -> bytes:
+    if not path.is_file():
+        raise ConfigError(f"{path}: {'is a folder' if path.is_dir() else 'no such file'}; expected {what}")
+    return path.read_bytes()
+
+
+def import_imu_csv(csv_path, gnss_path, rig_path, out, layout: CsvLayout, tag_path=None, *, force: bool = False) -> dict:
+    """Write the flight folder ``out`` (absent or empty, unless ``force``: then replaced whole; nothing
+    is left of a failed import); returns a summary (rows, skipped, span, rates)."""
     layout.check()
     csv_path, gnss_path, out = Path(csv_path), Path(gnss_path), Path(out)
     rig, _ = load_flight_toml(rig_path)
-    values, skipped = csv_numeric.parse(csv_path.read_bytes(), columns=len(layout.columns))
+    with in_file(csv_path):
+        values, skipped = csv_numeric.parse(_read(csv_path, "an IMU CSV file"), columns=len(layout.columns))
     if layout.trim_edges and len(values) > 2:
         values = values[1:-1]
         skipped.add("edge_row", 2)
@@ -72,7 +80,8 @@ def import_imu_csv(csv_path, gnss_path, rig_path, out, layout: CsvLayout, tag_pa
     if layout.time_base == "tag":
         if tag_path is None:
             raise ConfigError("--time-base tag needs --tag FILE")
-        tag = rtklib_tag.parse(Path(tag_path).read_bytes())
+        with in_file(tag_path):
+            tag = rtklib_tag.parse(_read(Path(tag_path), "an RTKLIB .tag file"))
         t_gps = imu_times(col["t"], tag)
     else:
         t_gps = col["t"].astype(np.float64)
@@ -83,7 +92,15 @@ def import_imu_csv(csv_path, gnss_path, rig_path, out, layout: CsvLayout, tag_pa
         skipped.add("time_not_increasing", int((~keep).sum()))
         t_gps = t_gps[keep]
         col = {k: v[keep] for k, v in col.items()}
-    solution = rtklib_pos.parse(gnss_path.read_bytes())
+    with in_file(gnss_path):
+        solution = rtklib_pos.parse(_read(gnss_path, "an RTKLIB .pos solution"))
+    if len(t_gps) < 2:
+        raise ConfigError(f"{csv_path}: {len(t_gps)} usable IMU rows; at least 2 are needed")
+    gnss_t = solution.columns["t_gps"]
+    if t_gps[-1] < gnss_t[0] or t_gps[0] > gnss_t[-1]:
+        raise ConfigError(f"{csv_path}: the IMU times {format_gps(t_gps[0])} .. {format_gps(t_gps[-1])} do not overlap "
+                          f"the GNSS solution's {format_gps(gnss_t[0])} .. {format_gps(gnss_t[-1])}; check "
+                          "--time-base, --tag and --time-offset")
     week, tow = gps_to_week_tow(t_gps)
     n = len(t_gps)
     a, g = ACCEL_UNITS[layout.accel_unit], GYRO_UNITS[layout.gyro_unit]
@@ -92,11 +109,6 @@ def import_imu_csv(csv_path, gnss_path, rig_path, out, layout: CsvLayout, tag_pa
         "acc_x": col["ax"] * a, "acc_y": col["ay"] * a, "acc_z": col["az"] * a,
         "gyro_x": col["gx"] * g, "gyro_y": col["gy"] * g, "gyro_z": col["gz"] * g,
         "gps_tow": tow, "gps_week": week, "gps_flags": np.full(n, flags)})
-    (out / "raw").mkdir(parents=True, exist_ok=True)
-    with atomic_path(out / "raw/imu.mip") as tmp:
-        tmp.write_bytes(stream)
-    with atomic_path(out / "raw/gnss.pos") as tmp:
-        shutil.copyfile(gnss_path, tmp)
     rate = float(1.0 / np.median(np.diff(t_gps)))
     meta = {"name": out.name, "simulated": False, "imported": True, "start_gps": float(t_gps[0]),
             "duration_s": float(t_gps[-1] - t_gps[0]),
@@ -108,9 +120,11 @@ def import_imu_csv(csv_path, gnss_path, rig_path, out, layout: CsvLayout, tag_pa
                        "time_offset_s": layout.time_offset_s, "trim_edges": layout.trim_edges}}
     if abs(rate - rig.imu.rate_hz) > 0.05 * rig.imu.rate_hz:
         meta["warning"] = f"IMU rate in the data {rate:.2f} Hz differs from the rig's {rig.imu.rate_hz} Hz"
-    with atomic_path(out / "flight.toml") as tmp:
-        tmp.write_text(dump_flight_toml(rig, meta))
-    gnss_t = solution.columns["t_gps"]
+    with staged_folder(out, force=force) as folder:
+        (folder / "raw").mkdir()
+        (folder / "raw/imu.mip").write_bytes(stream)
+        shutil.copyfile(gnss_path, folder / "raw/gnss.pos")
+        (folder / "flight.toml").write_text(dump_flight_toml(rig, meta))
     return {"imu_rows": n, "imu_rate_hz": rate, "skipped": skipped.as_dict(), "imu_start_gps": float(t_gps[0]),
             "imu_end_gps": float(t_gps[-1]), "gnss_epochs": int(len(gnss_t)), "gnss_start_gps": float(gnss_t[0]),
             "gnss_end_gps": float(gnss_t[-1]), "warning": meta.get("warning")}

@@ -21,21 +21,25 @@ import numpy as np
 
 from aeromap import frames, timebase
 from aeromap.formats import mip, nmea, novatel, pcap, rtklib_pos, vlp16
-from aeromap.pipeline.files import atomic_path
+from aeromap import schema
+from aeromap.pipeline.files import atomic_path, staged_folder
 from aeromap.pipeline.tables import write_table
-from aeromap.rig import Rig, dump_flight_toml
+from aeromap.rig import Rig, check_rig, dump_flight_toml
 from aeromap.sim import flight, lidar, missions, sensors
 from aeromap.sim.environment import Environment
 from aeromap.sim.scene import Scene, survey_scene
 
 GEOID_UNDULATION_M = 45.0  # constant separation used to write BESTPOS heights above MSL
+MAX_DURATION_S = 7200.0  # the whole truth (1 kHz) is held in memory: about 1 GB per hour
+MAX_SEED = 2 ** 32 - 1
 
 
 @dataclass
 class SimulationSpec:
     mission: str = "survey"
-    duration_s: float | None = None  # None: one circuit of the mission
-    seed: int = 0
+    # None: one circuit of the mission
+    duration_s: float | None = field(default=None, metadata={"gt": 0, "le": MAX_DURATION_S, "unit": "s"})
+    seed: int = field(default=0, metadata={"ge": 0, "le": MAX_SEED})
     with_lidar: bool = True
     rig: Rig = field(default_factory=Rig)
     env: Environment = field(default_factory=Environment)
@@ -58,9 +62,20 @@ def _start_unix(spec: SimulationSpec) -> float:
     return float(np.datetime64(spec.start_utc, "ms").astype(np.int64)) / 1e3
 
 
-def run(spec: SimulationSpec, out, progress: Callable[[float], None] | None = None) -> SimulationResult:
-    """Simulate and write the flight folder ``out``; returns the truth and what was written."""
+def run(spec: SimulationSpec, out, progress: Callable[[float], None] | None = None, *,
+        force: bool = False) -> SimulationResult:
+    """Simulate and write the flight folder ``out`` (which must be absent or empty unless ``force``:
+    then it is replaced whole); nothing is left of a failed or interrupted run. Returns the truth
+    and what was written."""
     out = Path(out)
+    check_rig(spec.rig)
+    schema.check(spec, "simulation")
+    with staged_folder(out, force=force) as folder:
+        truth, duration, counts = _write_flight(spec, folder, out.name, progress)
+    return SimulationResult(out, truth, duration, counts)
+
+
+def _write_flight(spec: SimulationSpec, out: Path, name: str, progress) -> tuple:
     (out / "raw").mkdir(parents=True, exist_ok=True)
     (out / "truth").mkdir(parents=True, exist_ok=True)
     mission = missions.by_name(spec.mission)
@@ -87,14 +102,14 @@ def run(spec: SimulationSpec, out, progress: Callable[[float], None] | None = No
         tmp.write_text(scene.to_json())
     if spec.with_lidar:
         counts.update(_write_lidar(out / "raw/lidar.pcap", truth, spec, scene, start_unix, origin, rng, progress))
-    meta = {"name": out.name, "simulated": True, "mission": mission.name, "duration_s": float(duration),
+    meta = {"name": name, "simulated": True, "mission": mission.name, "duration_s": float(duration),
             "seed": spec.seed, "start_utc": spec.start_utc + "Z", "start_gps": start_gps,
             "origin_lat_deg": spec.origin_lat_deg, "origin_lon_deg": spec.origin_lon_deg,
             "origin_h_m": spec.origin_h_m, "wind_mean_ned": list(spec.env.wind_mean_ned),
             "truth": "truth/trajectory.parquet", "scene": "truth/scene.json"}
     with atomic_path(out / "flight.toml") as tmp:
         tmp.write_text(dump_flight_toml(spec.rig, meta))
-    return SimulationResult(out, truth, duration, counts)
+    return truth, duration, counts
 
 
 def _write_bytes(path: Path, data: bytes) -> int:

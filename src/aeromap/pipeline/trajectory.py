@@ -21,7 +21,7 @@ import numpy as np
 from aeromap import frames
 from aeromap.errors import ConfigError
 from aeromap.nav import align, ins, linear_kf
-from aeromap.pipeline.files import atomic_path
+from aeromap.pipeline.files import atomic_paths
 from aeromap.pipeline.navdata import GnssTable, ImuTable, load_gnss, load_imu
 from aeromap.pipeline.tables import table_kind, write_table
 from aeromap.rig import Rig, load_flight_toml
@@ -335,10 +335,10 @@ def write(product: TrajectoryProduct, out) -> Path:
     kind = table_kind(out)
     if kind not in ("parquet", "csv"):
         raise ConfigError(f"{out}: a trajectory is written as .parquet or .csv")
-    out.parent.mkdir(parents=True, exist_ok=True)
     epochs_path, json_path = sidecars(out)
-    write_table(out, product.columns, kind)
-    write_table(epochs_path, product.epochs, kind)
-    with atomic_path(json_path) as tmp:
-        tmp.write_text(json.dumps({**product.meta, "trajectory": str(out), "epochs": str(epochs_path)}, indent=1))
+    # replaced together, the JSON last: a reader that finds the JSON finds the table it describes
+    with atomic_paths(out, epochs_path, json_path) as (tmp_table, tmp_epochs, tmp_json):
+        write_table(tmp_table, product.columns, kind)
+        write_table(tmp_epochs, product.epochs, kind)
+        tmp_json.write_text(json.dumps({**product.meta, "trajectory": str(out), "epochs": str(epochs_path)}, indent=1))
     return out

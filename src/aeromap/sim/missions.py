@@ -51,24 +51,36 @@ def from_file(path) -> Mission:
     """Waypoints from a CSV (columns n, e, d in m; optional header; ``# yaw_deg=..``, ``# speed=..`` comments)."""
     path = Path(path)
     yaw, speed, rows = 0.0, 5.0, []
-    for line in path.read_text().splitlines():
+    try:
+        text = path.read_bytes().decode("utf-8")
+    except UnicodeDecodeError:
+        raise ConfigError(f"{path}: not a text file; expected waypoint lines 'n,e,d' (m, NED)") from None
+    for line in text.splitlines():
         line = line.strip()
         if not line:
             continue
         if line.startswith("#"):
             for key, value in (kv.split("=", 1) for kv in line[1:].replace(" ", "").split(",") if "=" in kv):
+                if key not in ("yaw_deg", "speed"):
+                    continue
+                try:
+                    number = float(value)
+                except ValueError:
+                    raise ConfigError(f"{path}: '# {key}={value}' is not a number") from None
                 if key == "yaw_deg":
-                    yaw = np.radians(float(value))
-                elif key == "speed":
-                    speed = float(value)
+                    yaw = np.radians(number)
+                else:
+                    speed = number
             continue
         try:
             rows.append([float(v) for v in line.replace(";", ",").split(",")[:3]])
         except ValueError:
             if rows:
                 raise ConfigError(f"{path}: waypoint line {line!r} is not three numbers n,e,d") from None
-    if not rows or any(len(r) != 3 for r in rows):
-        raise ConfigError(f"{path}: expected waypoint lines 'n,e,d' (m, NED)")
+    if not rows or any(len(r) != 3 for r in rows) or not np.isfinite(rows).all():
+        raise ConfigError(f"{path}: expected waypoint lines 'n,e,d' (m, NED, finite numbers)")
+    if not (np.isfinite(speed) and speed > 0 and np.isfinite(yaw)):
+        raise ConfigError(f"{path}: '# speed={speed:g}' or the yaw is not allowed; allowed: speed > 0 m/s, a finite yaw")
     return Mission(path.stem, np.asarray(rows), yaw, speed)
 
 
