@@ -10,3 +10,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # bench/ helpers u
 @pytest.fixture
 def data_dir() -> Path:
     return DATA
+
+
+def pytest_sessionfinish(session, exitstatus):
+    """Rewrite docs/reliability.md when this run recorded all of it (see tests/reliability.py)."""
+    import reliability
+
+    reliability.write_if_complete(Path(__file__).resolve().parents[1] / "docs" / "reliability.md", exitstatus)

@@ -72,7 +72,8 @@ def test_lidar_recorded_byte_for_byte(data_dir, rig_file, tmp_path):
 def _record_imu(data_dir, rig_file, tmp_path, cycles, speed, copies=3):
     data = (data_dir / "mip/mip_sdk_test_mip_data.bin").read_bytes()
     em = ImuEmulator(tmp_path / "imu-link", data * copies, speed=speed)
-    rec = Recorder(rig_file, tmp_path / "flights", serial=True, host="127.0.0.1", echo=lambda m: None)
+    rec = Recorder(rig_file, tmp_path / "flights", serial=True, host="127.0.0.1", echo=lambda m: None,
+                   allow_missing=("gnss",))
     rec.start()
     assert _wait(lambda: rec.counters["imu"]["connected"])
     streamer = threading.Thread(target=em.stream)
@@ -187,8 +188,10 @@ def test_status_over_http(rig_file, tmp_path):
     try:
         port = server.server_address[1]
         s = json.loads(urllib.request.urlopen(f"http://127.0.0.1:{port}/status", timeout=5).read())
-        assert {"recording_s", "disk_free_bytes", "sensors"} <= set(s) and "lidar" in s["sensors"]
-        assert live.render(s).row_count == 3
+        assert {"recording_s", "disk_free_bytes", "sensors", "complete"} <= set(s)
+        assert set(s["sensors"]) == {"lidar"}  # --no-serial: the serial sensors are not part of this recording
+        assert s["complete"] is False and s["incomplete"] == ["no lidar packet received"]
+        assert live.render(s).row_count == 1
     finally:
         server.shutdown()
         rec.stop()
@@ -259,31 +262,38 @@ def test_bridge_buffers_while_the_client_is_away():
         while time.monotonic() < end and not got.endswith(packets[-1]):
             got += client.recv(65536)
         client.close()
+        assert _wait(lambda: bridge.status()["sent"] == 900, 5)
         s = bridge.status()
         assert got == b"".join(packets[-500:]) and s["dropped"] == 200 and s["clients"] == 2
-        assert s["sent"] == 900
     finally:
         bridge.close()
 
 
-def test_ctrl_c_closes_the_recording(rig_file, tmp_path):
+@pytest.mark.parametrize("sig,words", [("SIGINT", "interrupted (Ctrl-C)"), ("SIGTERM", "terminated (SIGTERM)")])
+def test_a_signal_closes_the_recording(data_dir, rig_file, tmp_path, sig, words):
     import signal
     import subprocess
     import sys
 
+    rig, _ = load_flight_toml(rig_file)
     proc = subprocess.Popen([sys.executable, "-m", "aeromap.cli.main", "record", "--rig", str(rig_file), "--out",
                              str(tmp_path / "flights"), "--no-serial", "--quiet"], stdout=subprocess.PIPE,
                             stderr=subprocess.STDOUT, text=True)
     flights = tmp_path / "flights"
     assert _wait(lambda: flights.exists() and any("listening" in (f / "session.log").read_text()
                                                   for f in flights.iterdir() if (f / "session.log").exists()), 60)
+    folder = next(flights.iterdir())
+    assert (folder / "INCOMPLETE").exists()  # while recording, the folder says so
+    sent = LidarEmulator(data_dir / "vlp16/rlu_vlp16_100pkts_with_pos.pcap", data_port=rig.lidar.data_port,
+                         position_port=rig.lidar.position_port, speed=20.0).run()
     time.sleep(0.5)
-    proc.send_signal(signal.SIGINT)
+    proc.send_signal(getattr(signal, sig))
     out, _ = proc.communicate(timeout=30)
     assert proc.returncode == 0, out
-    folder = next((tmp_path / "flights").iterdir())
-    assert "interrupted (Ctrl-C)" in (folder / "session.log").read_text()
-    assert (folder / "raw/lidar.pcap").read_bytes()[:4] == bytes.fromhex("4d3cb2a1")  # a valid, closed capture
+    assert words in (folder / "session.log").read_text() and not (folder / "INCOMPLETE").exists()
+    data = np.fromfile(folder / "raw/lidar.pcap", np.uint8)
+    assert data[:4].tobytes() == bytes.fromhex("4d3cb2a1")  # a valid, closed capture
+    assert len(pcap.read_all(data)[0]) == sent
 
 
 def test_full_disk_stops_the_recording_cleanly(data_dir, rig_file, tmp_path, monkeypatch):

@@ -7,8 +7,9 @@ from pathlib import Path
 import typer
 from rich.console import Console
 
-from aeromap.cli.common import byte_progress, reported_errors
-from aeromap.pipeline.cloud import build_cloud
+from aeromap.cli.common import byte_progress, check_range_pair, choice, number, warn
+from aeromap.errors import ConfigError
+from aeromap.pipeline.cloud import RETURNS, build_cloud
 
 
 def cloud_cmd(source: Path = typer.Argument(..., help="Flight folder, or a bare capture (.pcap/.pcapng)."),
@@ -18,23 +19,31 @@ def cloud_cmd(source: Path = typer.Argument(..., help="Flight folder, or a bare 
                                                          "flights) or a trajectory file."),
               crs: str = typer.Option(None, help="utm (default: the flight's zone), ned, or any EPSG code / CRS "
                                                  "string (ellipsoidal heights unless it has a vertical CRS)."),
-              t_u: float = typer.Option(0.05, "--confirm-window", help="Reorder confirmation window t_u (s)."),
-              min_range: float = typer.Option(0.5, help="Drop returns nearer than this (m)."),
-              max_range: float = typer.Option(130.0, help="Drop returns farther than this (m)."),
-              returns: str = typer.Option("all", help="all, strongest or last (dual-return captures)."),
-              chunk_seconds: float = typer.Option(None, help="Capture seconds per processing chunk (memory)."),
+              t_u: float = typer.Option(0.05, "--confirm-window", parser=number(gt=0, le=10, unit="s"),
+                                        help="Reorder confirmation window t_u (s)."),
+              min_range: float = typer.Option(0.5, parser=number(ge=0, unit="m"),
+                                              help="Drop returns nearer than this (m)."),
+              max_range: float = typer.Option(130.0, parser=number(gt=0, unit="m"),
+                                              help="Drop returns farther than this (m)."),
+              returns: str = typer.Option("all", parser=choice(*RETURNS),
+                                          help="all, strongest or last (dual-return captures)."),
+              chunk_seconds: float = typer.Option(None, parser=number(gt=0, unit="s"),
+                                                  help="Capture seconds per processing chunk (memory)."),
               pose: str = typer.Option(None, help="Bare capture: static pose N,E,D,ROLL,PITCH,YAW (m, deg) "
                                                   "into a local frame; default: the sensor frame.")):
     """Georeference valid lidar returns along a trajectory and write LAS/LAZ with its CRS
     (a bare capture: in the sensor frame or with a static pose)."""
-    with reported_errors():
-        pcap = source / "raw/lidar.pcap" if source.is_dir() else source
-        size = pcap.stat().st_size if pcap.exists() else 0
-        with byte_progress(size, "cloud") as bar:
-            task = bar.add_task("cloud", total=size)
-            s = build_cloud(source, out, trajectory=trajectory, crs=crs, t_u=t_u, min_range=min_range,
-                            max_range=max_range, returns=returns, chunk_seconds=chunk_seconds, pose=pose,
-                            progress=lambda pos: bar.update(task, completed=pos))
+    check_range_pair(min_range, max_range)
+    if pose is not None and source.is_dir():
+        raise ConfigError(f"--pose {pose}: applies to a bare capture only; {source} is a flight folder, whose "
+                          "trajectory places the points (--trajectory)")
+    pcap = source / "raw/lidar.pcap" if source.is_dir() else source
+    size = pcap.stat().st_size if pcap.exists() else 0
+    with byte_progress(size, "cloud") as bar:
+        task = bar.add_task("cloud", total=size)
+        s = build_cloud(source, out, trajectory=trajectory, crs=crs, t_u=t_u, min_range=min_range,
+                        max_range=max_range, returns=returns, chunk_seconds=chunk_seconds, pose=pose,
+                        progress=lambda pos: bar.update(task, completed=pos))
     con = Console()
     if "trajectory" in s:
         con.print(f"{s['points_out']} of {s['points_in']} returns -> {out} ({s['crs']}, trajectory "
@@ -44,4 +53,4 @@ def cloud_cmd(source: Path = typer.Argument(..., help="Flight folder, or a bare 
         con.print(f"{s['points_out']} of {s['points_in']} returns -> {out} ({s['frame']} frame, no CRS; times: "
                   f"{s['time']}); summary {out}.json", highlight=False)
         for w in s["warnings"]:
-            con.print(f"[yellow]warning:[/yellow] {w}", highlight=False)
+            warn(w)

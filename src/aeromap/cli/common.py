@@ -19,7 +19,7 @@ from rich.console import Console
 from rich.progress import BarColumn, DownloadColumn, Progress, TextColumn, TimeRemainingColumn, TransferSpeedColumn
 
 from aeromap import schema
-from aeromap.errors import AeromapError
+from aeromap.errors import AeromapError, ConfigError
 
 console = Console(stderr=True)
 
@@ -30,7 +30,8 @@ def error_line(exc: BaseException) -> str:
         text = str(exc)
     elif isinstance(exc, OSError):
         names = [str(n) for n in (exc.filename, exc.filename2) if n is not None]
-        reason = exc.strerror or exc.__class__.__name__
+        reason = "is a folder; expected a file" if isinstance(exc, IsADirectoryError) else \
+            exc.strerror or exc.__class__.__name__
         text = f"{' -> '.join(names)}: {reason}" if names else f"{reason}"
     else:
         text = f"{exc.__class__.__name__}: {exc}"
@@ -116,6 +117,13 @@ def rig_value(klass, name: str):
 
     parse.__name__ = "NUMBER" if inner is float else "VALUE"
     return parse
+
+
+def check_range_pair(min_range: float, max_range: float) -> None:
+    """``--min-range`` must be below ``--max-range``."""
+    if min_range >= max_range:
+        raise ConfigError(f"--min-range {min_range:g} --max-range {max_range:g}: allowed: --min-range below "
+                          "--max-range")
 
 
 def is_finite_number(value) -> bool:

@@ -8,7 +8,7 @@ from pathlib import Path
 import typer
 from rich.table import Table
 
-from aeromap.cli.common import console
+from aeromap.cli.common import error_line, say
 from aeromap.errors import AeromapError
 from aeromap.pipeline.inspect import inspect_file
 from aeromap.timebase import format_gps
@@ -16,17 +16,18 @@ from aeromap.timebase import format_gps
 
 def inspect_cmd(files: list[Path] = typer.Argument(..., help="Raw files (pcap, MIP, NovAtel, RTKLIB .pos, NMEA)."),
                 as_json: bool = typer.Option(False, "--json", help="One JSON object per file, one per line.")):
-    """Autodetect the format of raw files and print what they hold."""
+    """Autodetect the format of raw files and print what they hold. A file that cannot be read is
+    reported (one line, or a JSON object with ``error``) and the others are still inspected."""
     failed = 0
     for path in files:
         try:
             summary = inspect_file(path)
-        except AeromapError as e:
+        except (AeromapError, OSError) as e:
             failed += 1
             if as_json:
-                typer.echo(json.dumps({"file": str(path), "format": None, "error": str(e)}))
+                typer.echo(json.dumps({"file": str(path), "format": None, "error": error_line(e)[len("error: "):]}))
             else:
-                console.print(f"[red]error:[/red] {e}", highlight=False)
+                say(error_line(e))
             continue
         if as_json:
             typer.echo(json.dumps(summary))

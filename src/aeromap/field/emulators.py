@@ -22,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
+from aeromap.errors import ConfigError, in_file
 from aeromap.formats import mip, pcap
 from aeromap.pipeline.files import map_file
 
@@ -32,7 +33,8 @@ class LidarEmulator:
     def __init__(self, pcap_path, *, host: str = "127.0.0.1", data_port: int = 2368, position_port: int = 8308,
                  loop: int = 1, speed: float = 1.0, ports=(2368, 8308)):
         buf = map_file(pcap_path)
-        packets, _ = pcap.read_all(buf)
+        with in_file(pcap_path):
+            packets, _ = pcap.read_all(buf)
         udp = (packets.proto == pcap.PROTO_UDP) & np.isin(packets.dst_port, ports)
         self.payloads = [bytes(buf[o:o + n]) for o, n in zip(packets.payload_offset[udp], packets.payload_len[udp])]
         self.ts = packets.ts_ns[udp].astype(np.float64) / 1e9
@@ -288,5 +290,6 @@ def _commands_named(names) -> list:
     wanted = set(names)
     unknown = wanted - {c.name for c in builders}
     if unknown:
-        raise ValueError(f"unknown command names {sorted(unknown)}; known: {sorted(c.name for c in builders)}")
+        raise ConfigError(f"--nack {', '.join(sorted(unknown))}: unknown command; allowed: "
+                          f"{', '.join(sorted(c.name for c in builders))}")
     return [c for c in builders if c.name in wanted]

@@ -14,11 +14,21 @@
   (attitude, position) are forwarded to a remote client as they arrive.
 - :meth:`Recorder.status` is the live status: per sensor packets/bytes in the last second,
   totals, errors, lidar PPS and GPRMC validity, GNSS solution type, IMU filter state, disk
-  space left, recording time.
+  space left, recording time, and whether the recording is complete so far.
+
+Nothing is lost quietly. Every sensor is opened before the folder is made: one that cannot
+start (a UDP port in use, a serial port absent) stops the recording before it begins
+(:class:`SensorError`), unless it was allowed to be missing (``allow_missing``): then the rest
+is recorded, the sensor keeps being retried, and its absence is logged, shown in the status and
+makes the recording incomplete. A sensor thread that dies is restarted (its sockets and ports
+stay open, its pending packets are kept, so what reached the machine is still written) and the
+recording is incomplete. While recording, the folder holds ``INCOMPLETE`` (removed at a complete
+stop; kept, with the reasons, otherwise): a folder left by a crash or a power cut says so.
 """
 
 from __future__ import annotations
 
+import contextlib
 import datetime as dt
 import errno
 import os
@@ -30,38 +40,131 @@ from pathlib import Path
 
 import numpy as np
 
+from aeromap.errors import ConfigError
 from aeromap.formats import mip, novatel, pcap, vlp16
 from aeromap.rig import load_flight_toml
+
+SENSORS = ("lidar", "imu", "gnss")
+INCOMPLETE = "INCOMPLETE"  # present in a flight folder while recording, and after an incomplete recording
+RESTART_DELAY_S = 0.2
+
+
+class SensorError(ConfigError):
+    """A sensor cannot start (its port is in use or absent): nothing was recorded."""
 
 
 class Recorder:
     def __init__(self, rig_path, flights_dir, *, serial: bool = True, host: str = "0.0.0.0",
-                 echo=print, now=None, bridge=None):
+                 echo=print, now=None, bridge=None, allow_missing=()):
         self.rig_path = Path(rig_path)
         self.rig, _ = load_flight_toml(self.rig_path)
-        start = now or dt.datetime.now(dt.timezone.utc)
-        self.folder = Path(flights_dir) / start.strftime("%Y-%m-%dT%H-%M-%SZ")
-        suffix = 1
-        while self.folder.exists():
-            self.folder = Path(flights_dir) / (start.strftime("%Y-%m-%dT%H-%M-%SZ") + f"_{suffix}")
-            suffix += 1
-        (self.folder / "raw").mkdir(parents=True)
-        shutil.copyfile(self.rig_path, self.folder / "flight.toml")
+        unknown = set(allow_missing) - set(SENSORS)
+        if unknown:
+            raise ConfigError(f"--allow-missing {', '.join(sorted(unknown))}: allowed: {', '.join(SENSORS)}")
+        flights_dir = Path(flights_dir)
+        if flights_dir.exists() and not flights_dir.is_dir():
+            raise ConfigError(f"--out {flights_dir}: is a file; expected the folder that holds the flights")
         self.serial, self.host, self.echo, self.bridge = serial, host, echo, bridge
+        self.allow_missing = set(allow_missing)
         self._bridge_buf = b""
         self.stop_event = threading.Event()
-        self.started = time.time()
         self.stopped_because = None
         self._lock = threading.Lock()
-        self._log_file = open(self.folder / "session.log", "a", buffering=1)
-        self.counters = {name: {"packets": 0, "bytes": 0, "errors": 0, "recent": []}
-                         for name in ("lidar", "imu", "gnss")}
-        self.counters["lidar"].update(data_packets=0, position_packets=0, last_position=None)
+        self.counters = {name: {"packets": 0, "bytes": 0, "errors": 0, "recent": [], "restarts": 0,
+                                "missing_since": None, "missing_s": 0.0} for name in SENSORS}
+        self.counters["lidar"].update(data_packets=0, position_packets=0, last_position=None, last_packet=None)
         self.counters["imu"].update(connected=False, gaps=[], tail=b"")
         self.counters["gnss"].update(connected=False, gaps=[], tail=b"")
+        self.problems: list[str] = []  # why the recording is incomplete, as it happens
+        self._udp_pending: list = []
         self._files = {}
         self._threads = []
+        self._socks: dict | None = None
+        self._links: dict = {}
+        missing = self._open_sensors()
+        start = now or dt.datetime.now(dt.timezone.utc)
+        self.folder = flights_dir / start.strftime("%Y-%m-%dT%H-%M-%SZ")
+        suffix = 1
+        while self.folder.exists():
+            self.folder = flights_dir / (start.strftime("%Y-%m-%dT%H-%M-%SZ") + f"_{suffix}")
+            suffix += 1
+        try:
+            (self.folder / "raw").mkdir(parents=True)
+            (self.folder / INCOMPLETE).write_text("recording in progress (or interrupted by a crash or power cut)\n")
+            shutil.copyfile(self.rig_path, self.folder / "flight.toml")
+            self._log_file = open(self.folder / "session.log", "a", buffering=1)
+        except BaseException:
+            self._close_sensors()
+            shutil.rmtree(self.folder, ignore_errors=True)
+            raise
+        self.started = time.time()
         self.log(f"recording into {self.folder} (rig {self.rig.name} from {self.rig_path})")
+        for name, why in missing.items():
+            self._missing(name, why)
+
+    # ------------------------------------------------------------------ sensors at the start
+
+    def _open_sensors(self) -> dict:
+        """Bind the lidar's UDP ports and open the serial ports, before anything is written.
+        Returns {sensor: why} of the sensors allowed to be missing that could not start; raises
+        :class:`SensorError` for one that is not allowed to be missing."""
+        failures = {}
+        try:
+            self._socks = self._bind_udp()
+        except OSError as e:
+            failures["lidar"] = f"cannot listen on {e.strerror}"
+        if self.serial:
+            for name, cfg in (("imu", self.rig.imu), ("gnss", self.rig.gnss)):
+                try:
+                    self._links[name] = _open_serial(cfg.port, cfg.baud)
+                except OSError as e:
+                    failures[name] = f"cannot open {cfg.port} ({os.strerror(e.errno) if e.errno else e})"
+        refused = {k: v for k, v in failures.items() if k not in self.allow_missing}
+        if refused:
+            self._close_sensors()
+            name, why = next(iter(refused.items()))
+            raise SensorError(f"{name}: {why}; nothing recorded (fix the rig's port, free or connect it, or "
+                              f"give --allow-missing {name} to record the other sensors)")
+        return failures
+
+    def _bind_udp(self) -> dict:
+        cfg = self.rig.lidar
+        socks = {}
+        for port in (cfg.data_port, cfg.position_port):
+            s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            socks[port] = s
+            try:
+                s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 16 << 20)
+                s.bind((self.host, port))
+                s.setblocking(False)
+            except OSError as e:
+                for opened in socks.values():
+                    opened.close()
+                raise OSError(e.errno, f"UDP {self.host}:{port} ({e.strerror})") from None
+        return socks
+
+    def _close_sensors(self) -> None:
+        for s in (self._socks or {}).values():
+            s.close()
+        self._socks = None
+        for link in self._links.values():
+            with contextlib.suppress(Exception):
+                link.close()
+        self._links.clear()
+
+    def _missing(self, name: str, why: str) -> None:
+        c = self.counters[name]
+        c["missing_since"] = time.time()
+        self.log(f"MISSING {name}: {why}; recording the other sensors, retrying {name}")
+
+    def _found(self, name: str) -> None:
+        c = self.counters[name]
+        if c["missing_since"] is None:
+            return
+        gap = time.time() - c["missing_since"]
+        c["missing_s"] += gap
+        c["missing_since"] = None
+        self.log(f"{name}: started after {gap:.1f} s missing")
 
     # ------------------------------------------------------------------ messages and files
 
@@ -72,11 +175,19 @@ class Recorder:
         self.echo(message)
 
     def _open(self, rel: str):
+        with self._lock:
+            old = self._files.pop(rel, None)
+        if old is not None:  # reopened by a restarted thread
+            with contextlib.suppress(OSError):
+                old.close()
         f = open(self.folder / rel, "ab")
-        self._files[rel] = f
+        with self._lock:
+            self._files[rel] = f
         return f
 
     def _write(self, f, data: bytes) -> bool:
+        if self.stopped_because == "disk full":
+            return False
         try:
             f.write(data)
             return True
@@ -109,24 +220,28 @@ class Recorder:
         import selectors
 
         cfg = self.rig.lidar
-        socks = {}
-        for port in (cfg.data_port, cfg.position_port):
-            s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-            s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-            s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 16 << 20)
-            s.bind((self.host, port))
-            s.setblocking(False)
-            socks[port] = s
+        c = self.counters["lidar"]
+        while self._socks is None:  # allowed to be missing: retry the ports every second
+            if self.stop_event.wait(1.0):
+                return
+            try:
+                self._socks = self._bind_udp()
+                self._found("lidar")
+            except OSError:
+                continue
         self.log(f"lidar: listening on UDP {cfg.data_port} (data) and {cfg.position_port} (position)")
         f = self._open("raw/lidar.pcap")
         if f.tell() == 0:
             self._write(f, pcap.capture_header("pcap", nanosecond=True))
-        sel = selectors.DefaultSelector()
-        for port, s in socks.items():
-            sel.register(s, selectors.EVENT_READ, port)
-        batch, last_flush, last_packet = [], time.monotonic(), time.monotonic()
+        with selectors.DefaultSelector() as sel:
+            for port, s in self._socks.items():
+                sel.register(s, selectors.EVENT_READ, port)
+            self._receive_udp(sel, f, c)
+
+    def _receive_udp(self, sel, f, c) -> None:
+        batch = self._udp_pending  # kept on the recorder: a restarted thread writes what its predecessor read
+        last_flush, last_packet = time.monotonic(), time.monotonic()
         silent_logged = False
-        c = self.counters["lidar"]
         while not self.stop_event.is_set():
             for key, _ in sel.select(timeout=0.05):
                 s, port = key.fileobj, key.data
@@ -147,13 +262,12 @@ class Recorder:
                 silent_logged = True
             if batch and (len(batch) >= 256 or now - last_flush > 0.1):
                 self._flush_udp(f, batch, c)
-                batch, last_flush = [], now
+                last_flush = now
         if batch:
             self._flush_udp(f, batch, c)
-        for s in socks.values():
-            s.close()
 
-    def _flush_udp(self, f, batch, c) -> None:
+    def _flush_udp(self, f, batch: list, c) -> None:
+        """Write the batch to the capture and empty it (only once it is written)."""
         ts = np.array([b[0] for b in batch], np.int64)
         rec = pcap.serialize_udp(ts, [b[1] for b in batch], np.array([b[3] for b in batch]),
                                  np.array([b[4] for b in batch]), src_ip=batch[0][2], dst_ip="255.255.255.255",
@@ -161,14 +275,17 @@ class Recorder:
         if not self._write(f, rec):
             return
         pos_port = self.rig.lidar.position_port
-        n_pos = sum(1 for b in batch if b[4] == pos_port)
+        written = list(batch)
+        batch.clear()
+        n_pos = sum(1 for b in written if b[4] == pos_port)
         with self._lock:
-            c["packets"] += len(batch)
+            c["packets"] += len(written)
             c["position_packets"] += n_pos
-            c["data_packets"] += len(batch) - n_pos
-            c["bytes"] += sum(len(b[1]) for b in batch)
-            c["recent"].append((time.monotonic(), len(batch)))
-            for b in reversed(batch):
+            c["data_packets"] += len(written) - n_pos
+            c["bytes"] += sum(len(b[1]) for b in written)
+            c["recent"].append((time.monotonic(), len(written)))
+            c["last_packet"] = time.time()
+            for b in reversed(written):
                 if b[4] == pos_port and len(b[1]) == vlp16.POSITION_PACKET_SIZE:
                     c["last_position"] = b[1]
                     break
@@ -186,22 +303,27 @@ class Recorder:
         waiting_logged = False
         gap_start = None
         while not self.stop_event.is_set():
-            try:
-                ser = serial.Serial(port, baud, timeout=0.05)
-            except (serial.SerialException, OSError) as e:
-                if not waiting_logged:
-                    self.log(f"{name}: waiting for {port} ({e.__class__.__name__})")
+            ser = self._links.get(name)
+            if ser is None:
+                try:
+                    ser = self._links[name] = _open_serial(port, baud)
+                except OSError as e:
+                    if not waiting_logged and c["missing_since"] is None:
+                        self.log(f"{name}: waiting for {port} ({e.__class__.__name__})")
                     waiting_logged = True
-                time.sleep(0.2)
-                continue
-            waiting_logged = False
-            if gap_start is not None:
-                gap = (gap_start, time.time())
-                c["gaps"].append(gap)
-                self.log(f"{name}: {port} is back after {gap[1] - gap[0]:.2f} s (gap {_utc(gap[0])} .. {_utc(gap[1])})")
-                gap_start = None
-            else:
+                    self.stop_event.wait(0.2)
+                    continue
+                if gap_start is not None:
+                    gap = (gap_start, time.time())
+                    c["gaps"].append(gap)
+                    self.log(f"{name}: {port} is back after {gap[1] - gap[0]:.2f} s (gap {_utc(gap[0])} .. "
+                             f"{_utc(gap[1])})")
+                    gap_start = None
+            if c["missing_since"] is not None:
+                self._found(name)
+            elif not c["connected"] and gap_start is None and not c["gaps"]:
                 self.log(f"{name}: recording {port} at {baud} baud")
+            waiting_logged = False
             c["connected"] = True
             while not self.stop_event.is_set():
                 try:  # whatever has arrived, at once (waiting for a full block would let the port overflow)
@@ -211,11 +333,14 @@ class Recorder:
                     c["connected"] = False
                     c["errors"] += 1
                     self.log(f"{name}: {port} disappeared at {_utc(gap_start)}")
+                    self._links.pop(name, None)
+                    with contextlib.suppress(Exception):  # closing a vanished port may fail in many ways
+                        ser.close()
                     break
                 if data:
                     offset = f.tell()
                     if not self._write(f, data) or not self._write(index, f"{time.time_ns()},{offset},{len(data)}\n".encode()):
-                        break
+                        return
                     with self._lock:
                         c["bytes"] += len(data)
                         c["packets"] += 1
@@ -223,10 +348,6 @@ class Recorder:
                         c["tail"] = (c["tail"] + data)[-4096:]
                     if name == "imu" and self.bridge is not None:
                         self._feed_bridge(data)
-            try:
-                ser.close()
-            except Exception:  # noqa: BLE001 (closing a vanished port may fail in many ways)
-                pass
 
     def _feed_bridge(self, data: bytes) -> None:
         """Complete estimation-filter packets (attitude, position) of the IMU stream -> the bridge."""
@@ -249,9 +370,45 @@ class Recorder:
                         ("gnss", self._serial_loop, ("gnss", self.rig.gnss.port, self.rig.gnss.baud,
                                                      "raw/gnss.novatel"))]
         for name, fn, args in targets:
-            t = threading.Thread(target=fn, args=args, name=f"record-{name}", daemon=True)
+            t = threading.Thread(target=self._supervised, args=(name, fn, args), name=f"record-{name}", daemon=True)
             t.start()
             self._threads.append(t)
+
+    def _supervised(self, name: str, fn, args) -> None:
+        """Run a sensor's loop; if it dies, log it, count it and start it again until the recording stops."""
+        while not self.stop_event.is_set():
+            try:
+                fn(*args)
+                return
+            except Exception as e:  # noqa: BLE001 (any failure of a sensor thread: recorded, then restarted)
+                c = self.counters.get(name)
+                if c is not None:
+                    c["restarts"] += 1
+                    c["errors"] += 1
+                self.log(f"{name}: recording thread died ({e.__class__.__name__}: {e}); restarting it")
+                self.problems.append(f"{name} thread died ({e.__class__.__name__}) and was restarted")
+                self.stop_event.wait(RESTART_DELAY_S)
+
+    @property
+    def incomplete(self) -> list[str]:
+        """Why the recording is not complete (empty when it is): missing sensors, thread deaths,
+        unplugged serial ports, no lidar packet at all, a full disk."""
+        reasons = list(self.problems)
+        for name, c in self.counters.items():
+            if name != "lidar" and not self.serial:
+                continue
+            if c["missing_since"] is not None:
+                reasons.append(f"{name} missing")
+            elif c["missing_s"] > 0:
+                reasons.append(f"{name} missing for the first {c['missing_s']:.1f} s")
+            if c.get("gaps"):
+                reasons.append(f"{name} unplugged {len(c['gaps'])} times "
+                               f"({sum(b - a for a, b in c['gaps']):.1f} s)")
+        if self.counters["lidar"]["packets"] == 0 and self.counters["lidar"]["missing_since"] is None:
+            reasons.append("no lidar packet received")
+        if self.stopped_because == "disk full":
+            reasons.append("disk full")
+        return reasons
 
     def stop(self, reason: str = "stopped") -> None:
         if self.stopped_because is None:
@@ -261,9 +418,16 @@ class Recorder:
             t.join(timeout=5)
         self._sync()
         s = self.status()
-        self.log(f"recording {self.stopped_because} after {s['recording_s']:.1f} s: lidar "
-                 f"{s['sensors']['lidar']['packets_total']} packets, imu {s['sensors']['imu']['bytes_total']} B, "
-                 f"gnss {s['sensors']['gnss']['bytes_total']} B")
+        incomplete = self.incomplete
+        totals = ", ".join(f"{name} {x['packets_total']} packets" if name == "lidar" else f"{name} {x['bytes_total']} B"
+                           for name, x in s["sensors"].items())
+        self.log(f"recording {self.stopped_because} after {s['recording_s']:.1f} s: {totals}")
+        if incomplete:
+            self.log(f"recording INCOMPLETE: {'; '.join(incomplete)}")
+            (self.folder / INCOMPLETE).write_text("".join(f"{r}\n" for r in incomplete))
+        else:
+            (self.folder / INCOMPLETE).unlink(missing_ok=True)
+        self._close_sensors()
         with self._lock:
             for f in self._files.values():
                 f.close()
@@ -274,12 +438,15 @@ class Recorder:
         now = time.monotonic()
         out = {"folder": str(self.folder), "recording_s": time.time() - self.started,
                "disk_free_bytes": shutil.disk_usage(self.folder).free, "stopped": self.stop_event.is_set(),
-               "sensors": {}}
+               "complete": not self.incomplete, "incomplete": self.incomplete, "sensors": {}}
         with self._lock:
             for name, c in self.counters.items():
+                if name != "lidar" and not self.serial:
+                    continue
                 c["recent"] = [r for r in c["recent"] if now - r[0] <= 1.0]
                 s = {"packets_total" if name == "lidar" else "reads_total": c["packets"],
-                     "bytes_total": c["bytes"], "errors": c["errors"]}
+                     "bytes_total": c["bytes"], "errors": c["errors"], "restarts": c["restarts"],
+                     "missing": c["missing_since"] is not None}
                 if name == "lidar":
                     s.update(packets_last_s=sum(r[1] for r in c["recent"]), data_packets=c["data_packets"],
                              position_packets=c["position_packets"], **_lidar_time_state(c["last_position"]))
@@ -291,6 +458,13 @@ class Recorder:
         if self.bridge is not None:
             out["bridge"] = self.bridge.status()
         return out
+
+
+def _open_serial(port: str, baud: int):
+    """A serial port opened for recording (a failure is an OSError: pyserial's SerialException is one)."""
+    import serial
+
+    return serial.Serial(port, baud, timeout=0.05)
 
 
 def _utc(t: float) -> str:

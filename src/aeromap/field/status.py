@@ -8,9 +8,61 @@ from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 
 from rich.table import Table
 
+from aeromap.errors import ConfigError
 
-def serve(status_fn, port: int, host: str = "127.0.0.1") -> ThreadingHTTPServer:
-    """``GET /status`` -> the JSON of ``status_fn()``; runs in a daemon thread; ``.shutdown()`` stops it."""
+
+MAX_CONNECTIONS = 16
+REQUEST_TIMEOUT_S = 2.0  # a connection idle, or slower than this to send its request, is closed
+
+
+class StatusServer(ThreadingHTTPServer):
+    """A few threads at most: connections beyond ``max_connections`` are closed at once, and each
+    connection is closed after ``timeout_s`` (idle, or sending its request too slowly)."""
+
+    daemon_threads = True
+
+    def __init__(self, address, handler, *, max_connections: int, timeout_s: float):
+        self.slots = threading.BoundedSemaphore(max_connections)
+        self.timeout_s = timeout_s
+        self.refused = 0
+        super().__init__(address, handler)
+
+    def process_request(self, request, client_address):
+        if not self.slots.acquire(blocking=False):
+            self.refused += 1
+            self.shutdown_request(request)
+            return
+        deadline = threading.Timer(self.timeout_s, _hang_up, args=(request,))
+        deadline.daemon = True
+        deadline.start()
+        request.settimeout(self.timeout_s)
+
+        def run():
+            try:
+                self.finish_request(request, client_address)
+            except Exception:  # noqa: BLE001 (a client that hangs up mid-request)
+                pass
+            finally:
+                deadline.cancel()
+                self.shutdown_request(request)
+                self.slots.release()
+
+        threading.Thread(target=run, name="status-request", daemon=True).start()
+
+
+def _hang_up(sock) -> None:
+    import socket
+
+    try:
+        sock.shutdown(socket.SHUT_RDWR)
+    except OSError:
+        pass
+
+
+def serve(status_fn, port: int, host: str = "127.0.0.1", *, max_connections: int = MAX_CONNECTIONS,
+          timeout_s: float = REQUEST_TIMEOUT_S) -> StatusServer:
+    """``GET /status`` -> the JSON of ``status_fn()``; runs in a daemon thread; ``.shutdown()`` stops it.
+    A port that cannot be used raises :class:`~aeromap.errors.ConfigError` naming it."""
 
     class Handler(BaseHTTPRequestHandler):
         def do_GET(self):  # noqa: N802 (http.server's name)
@@ -27,26 +79,31 @@ def serve(status_fn, port: int, host: str = "127.0.0.1") -> ThreadingHTTPServer:
         def log_message(self, *args):
             pass
 
-    server = ThreadingHTTPServer((host, port), Handler)
+    try:
+        server = StatusServer((host, port), Handler, max_connections=max_connections, timeout_s=timeout_s)
+    except OSError as e:
+        raise ConfigError(f"--status-port {port} on {host}: {e.strerror}") from None
     threading.Thread(target=server.serve_forever, name="status-http", daemon=True).start()
     return server
 
 
 def render(s: dict) -> Table:
+    done = "" if s.get("complete", True) else f"  INCOMPLETE: {'; '.join(s['incomplete'])}"
     t = Table(title=f"recording {s['recording_s']:.0f} s -> {s['folder']}  (disk free "
-                    f"{s['disk_free_bytes'] / 1e9:.1f} GB)")
+                    f"{s['disk_free_bytes'] / 1e9:.1f} GB){done}")
     for col in ("sensor", "last second", "total", "errors", "state"):
         t.add_column(col, justify="right")
     li = s["sensors"]["lidar"]
+    state = "MISSING" if li.get("missing") else f"PPS {li['pps']}, GPRMC {'valid' if li['gprmc_valid'] else 'invalid'}" \
+        if li["pps"] is not None else "no position packet yet"
     t.add_row("lidar", f"{li['packets_last_s']} pkts", f"{li['packets_total']} pkts / {li['bytes_total'] / 1e6:.1f} MB",
-              str(li["errors"]), f"PPS {li['pps']}, GPRMC {'valid' if li['gprmc_valid'] else 'invalid'}"
-              if li["pps"] is not None else "no position packet yet")
+              str(li["errors"]), state)
     for name, key in (("imu", "filter_state"), ("gnss", "solution")):
         if name not in s["sensors"]:
             continue
         x = s["sensors"][name]
-        state = ("connected" if x["connected"] else "DISCONNECTED") + (f", {key.replace('_', ' ')} {x[key]}"
-                                                                        if x.get(key) else "")
+        state = "MISSING" if x.get("missing") else ("connected" if x["connected"] else "DISCONNECTED") + \
+            (f", {key.replace('_', ' ')} {x[key]}" if x.get(key) else "")
         t.add_row(name, f"{x['bytes_last_s']} B", f"{x['bytes_total'] / 1e6:.2f} MB", str(x["errors"]),
                   state + (f", {x['gaps']} gaps" if x["gaps"] else ""))
     return t

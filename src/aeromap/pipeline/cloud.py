@@ -272,10 +272,6 @@ def build_cloud(source, out, *, trajectory: str = "ins", crs: str | None = None,
         raise ConfigError(f"{flight}: neither a flight folder (flight.toml) nor a capture file")
     rig, meta = load_flight_toml(flight / "flight.toml")
     origin = trajectories.flight_origin(meta, None if "origin_lat_deg" in meta else load_gnss(flight, rig))
-    traj = load_trajectory(flight, trajectory, origin)
-    lines = flight_lines(traj.t_gps, traj.pos_ned)
-    change = np.flatnonzero(np.diff(lines.astype(np.int32))) + 1  # line ids by the few times they change
-    change_t, line_after = traj.t_gps[change - 1], np.concatenate([lines[:1], lines[change]])
     lat0_deg, lon0_deg = np.degrees(origin[0]), np.degrees(origin[1])
     if crs in (None, "utm"):
         crs_obj = CRS.from_epsg(utm_epsg(lat0_deg, lon0_deg))
@@ -286,6 +282,10 @@ def build_cloud(source, out, *, trajectory: str = "ins", crs: str | None = None,
             crs_obj = CRS.from_user_input(crs)
         except Exception as e:  # pyproj's CRSError
             raise ConfigError(f"--crs {crs!r}: {e}") from None
+    traj = load_trajectory(flight, trajectory, origin)  # after the checks: it may compute a filtered trajectory
+    lines = flight_lines(traj.t_gps, traj.pos_ned)
+    change = np.flatnonzero(np.diff(lines.astype(np.int32))) + 1  # line ids by the few times they change
+    change_t, line_after = traj.t_gps[change - 1], np.concatenate([lines[:1], lines[change]])
     to_crs = NedToCrs(crs_obj, origin) if crs_obj is not None else None
     capture = LidarCapture(flight / "raw/lidar.pcap", data_port=rig.lidar.data_port,
                            position_port=rig.lidar.position_port)

@@ -38,11 +38,20 @@ def read_cloud(path: Path) -> tuple[np.ndarray, np.ndarray, object]:
             for chunk in f.chunk_iterator(2_000_000):
                 xyz.append(np.stack([np.asarray(chunk.x), np.asarray(chunk.y), np.asarray(chunk.z)], 1))
                 ids.append(np.asarray(chunk.point_source_id))
-    except (laspy.errors.LaspyException, OSError, ValueError) as e:
-        raise LasError("a LAS/LAZ point cloud", found=str(e), path=str(path)) from None
+    except Exception as e:  # noqa: BLE001 (laspy and its LAZ backends raise many kinds for a damaged file)
+        raise LasError("a LAS/LAZ point cloud", found=f"{e.__class__.__name__}: {e}", path=str(path)) from None
     if not xyz:
         raise LasError("a LAS/LAZ point cloud with points", found="no points", path=str(path))
     return np.concatenate(xyz), np.concatenate(ids), crs
+
+
+def load_scene(path) -> Scene:
+    """A scene JSON file (``--scene``); errors name the file."""
+    path = Path(path)
+    try:
+        return Scene.from_json(path.read_bytes().decode("utf-8", "replace"))
+    except ConfigError as e:
+        raise ConfigError(f"--scene {path}: {e}") from None
 
 
 def to_ned(xyz: np.ndarray, crs, origin) -> np.ndarray:
@@ -57,9 +66,13 @@ def to_ned(xyz: np.ndarray, crs, origin) -> np.ndarray:
 
 def evaluate_cloud(cloud, scene=None, *, flight=None, max_points: int | None = None) -> dict:
     cloud = Path(cloud)
+    scene = load_scene(scene) if scene is not None else None
     xyz, ids, crs = read_cloud(cloud)
     summary_path = cloud.with_suffix(cloud.suffix + ".json")
-    meta = json.loads(summary_path.read_text()) if summary_path.exists() else {}
+    try:
+        meta = json.loads(summary_path.read_text()) if summary_path.exists() else {}
+    except ValueError:
+        raise ConfigError(f"{summary_path}: not the JSON summary aeromap cloud writes (damaged?)") from None
     out = {"cloud": str(cloud), "points": int(len(xyz)), "trajectory": meta.get("trajectory"),
            "crs": crs.to_string() if crs is not None else "local"}
     if max_points and len(xyz) > max_points:
@@ -75,9 +88,11 @@ def evaluate_cloud(cloud, scene=None, *, flight=None, max_points: int | None = N
             if not (f / "flight.toml").exists():
                 raise ConfigError("the cloud's flight is unknown: give --flight (its origin places the scene)")
             m = load_flight_toml(f / "flight.toml")[1]
+            if "origin_lat_deg" not in m:
+                raise ConfigError(f"{f / 'flight.toml'}: no origin (origin_lat_deg ...) to place the scene")
             origin = (np.radians(m["origin_lat_deg"]), np.radians(m["origin_lon_deg"]), m["origin_h_m"])
         ned = to_ned(xyz, crs, origin)
-        dist, surface = distance_to_scene(Scene.from_json(Path(scene).read_text()), ned)
+        dist, surface = distance_to_scene(scene, ned)
         s = _summary(dist)
         out.update(dist_rmse_m=s["rmse"], dist_p95_m=s["p95"], dist_max_m=s["max"])
         out["per_surface"] = {SURFACES[int(k)]: {"points": int((surface == k).sum()),

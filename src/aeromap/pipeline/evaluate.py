@@ -23,7 +23,7 @@ import numpy as np
 from scipy import stats as sps
 
 from aeromap import frames
-from aeromap.errors import ConfigError
+from aeromap.errors import ConfigError, in_file
 from aeromap.formats import rtklib_pos
 from aeromap.pipeline.navdata import load_gnss, load_imu
 from aeromap.pipeline.tables import read_table
@@ -163,7 +163,8 @@ def raw_scores(flight: Path, truth: dict, origin, t0: float, t1: float) -> dict:
 
 def against_fixes(traj: dict, meta: dict, pos_path: Path, outages: Outages, flight: Path | None) -> dict:
     """Score on the held-out RTK-fixed epochs inside the outage windows."""
-    sol = rtklib_pos.parse(Path(pos_path).read_bytes()).columns
+    with in_file(pos_path):
+        sol = rtklib_pos.parse(Path(pos_path).read_bytes()).columns
     t_fix = sol["t_gps"]
     windows = outages.windows(t_fix[0], t_fix[-1])
     held = in_windows(t_fix, windows) & (sol["q"] == rtklib_pos.Q_FIX)

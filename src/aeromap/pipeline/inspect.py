@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 
 from aeromap import timebase
+from aeromap.errors import in_file
 from aeromap.formats import mip, nmea, novatel, rtklib_pos, vlp16
 from aeromap.pipeline.detect import detect
 from aeromap.pipeline.files import map_file
@@ -187,7 +188,8 @@ def _novatel(path) -> dict:
 
 
 def _rtklib(path) -> dict:
-    pos = rtklib_pos.parse(Path(path).read_bytes())
+    with in_file(path):
+        pos = rtklib_pos.parse(Path(path).read_bytes())
     c = pos.columns
     stats = time_stats(c["t_gps"])
     q, counts = np.unique(c["q"], return_counts=True)

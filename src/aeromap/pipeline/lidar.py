@@ -82,7 +82,9 @@ class LidarCapture:
             udp = packets.proto == pcap.PROTO_UDP
             is_data = udp & (packets.dst_port == self.data_port) & (packets.payload_len == vlp16.DATA_PACKET_SIZE)
             is_pos = udp & (packets.dst_port == self.position_port) & (packets.payload_len == vlp16.POSITION_PACKET_SIZE)
-            self.skipped.add("other_packet", int((~is_data & ~is_pos).sum()))
+            unreadable = ~np.isin(packets.linktype, pcap.LINKTYPES_DECODED)  # counted as errors, not as other traffic
+            self.skipped.add("unsupported_link_type", int(unreadable.sum()))
+            self.skipped.add("other_packet", int((~is_data & ~is_pos & ~unreadable).sum()))
             yield LidarChunk(packets.select(is_data), packets.select(is_pos), pos)
             self._file.release(int(packets.offset[0]) if len(packets) else pos)
             if len(packets) == 0:

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from aeromap.errors import ConfigError
+from aeromap.errors import ConfigError, in_file
 from aeromap.formats import mip, nmea, novatel, rtklib_pos
 from aeromap.pipeline.files import map_file
 from aeromap.rig import Rig
@@ -98,7 +98,8 @@ def load_gnss(flight: Path, rig: Rig, source: str = "auto") -> GnssTable:
     candidates = ["pos", "novatel", "nmea"] if source == "auto" else [source]
     for kind in candidates:
         if kind == "pos" and (raw / "gnss.pos").exists():
-            c = rtklib_pos.parse((raw / "gnss.pos").read_bytes()).columns
+            with in_file(raw / "gnss.pos"):
+                c = rtklib_pos.parse((raw / "gnss.pos").read_bytes()).columns
             n = len(c["t_gps"])
             vel = np.stack([c["vn"], c["ve"], -c["vu"]], 1) if "vn" in c else np.full((n, 3), np.nan)
             vsd = np.stack([c["sdvn"], c["sdve"], c["sdvu"]], 1) if "sdvn" in c else np.full((n, 3), 0.1)

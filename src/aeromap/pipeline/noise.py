@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 
 from aeromap import frames
-from aeromap.errors import AeromapError
+from aeromap.errors import AeromapError, in_file
 from aeromap.formats import mip, novatel, rtklib_pos
 from aeromap.nav.noise import identify
 from aeromap.pipeline.files import atomic_path, map_file
@@ -15,12 +15,16 @@ from aeromap.pipeline.files import atomic_path, map_file
 
 def _gnss_ned(raw: Path):
     if (raw / "gnss.pos").exists():
-        c = rtklib_pos.parse((raw / "gnss.pos").read_bytes()).columns
+        with in_file(raw / "gnss.pos"):
+            c = rtklib_pos.parse((raw / "gnss.pos").read_bytes()).columns
         lat, lon, h, sd = np.radians(c["lat_deg"]), np.radians(c["lon_deg"]), c["h"], np.stack(
             [c["sdn"], c["sde"], c["sdu"]], 1)
         t = c["t_gps"]
     elif (raw / "gnss.novatel").exists():
-        bp = novatel.parse(map_file(raw / "gnss.novatel")).logs["bestpos"]
+        logs = novatel.parse(map_file(raw / "gnss.novatel")).logs
+        if "bestpos" not in logs:
+            return None
+        bp = logs["bestpos"]
         lat, lon, h = np.radians(bp["lat_deg"]), np.radians(bp["lon_deg"]), bp["h"]
         sd, t = np.stack([bp["sd_lat"], bp["sd_lon"], bp["sd_h"]], 1), bp["t_gps"]
     else:

@@ -13,10 +13,11 @@ from pathlib import Path
 import numpy as np
 
 from aeromap import intervals, timebase
-from aeromap.errors import AeromapError
+from aeromap.errors import AeromapError, in_file
 from aeromap.formats import mip, novatel, rtklib_pos, vlp16
 from aeromap.pipeline.files import map_file
 from aeromap.pipeline.lidar import LidarCapture, capture_validity
+from aeromap.rig import Rig, load_flight_toml
 
 GAP_FACTOR = 5.0  # a sensor is invalid across a step longer than this many nominal periods
 
@@ -42,8 +43,9 @@ def _lo_mean_hi(x) -> dict:
     return {"min": float(x.min()), "mean": float(x.mean()), "max": float(x.max())}
 
 
-def lidar_stats(path: Path) -> tuple[dict, np.ndarray, tuple]:
-    cap = LidarCapture(path)
+def lidar_stats(path: Path, rig: Rig | None = None) -> tuple[dict, np.ndarray, tuple]:
+    ports = {} if rig is None else {"data_port": rig.lidar.data_port, "position_port": rig.lidar.position_port}
+    cap = LidarCapture(path, **ports)
     pos = cap.time_reference().position
     validity = capture_validity(cap)  # thesis 3.2.3, the same rule the clouds use
     n_data, n_valid = len(validity.valid), int(validity.valid.sum())
@@ -86,12 +88,15 @@ def imu_stats(path: Path) -> tuple[dict, np.ndarray, tuple]:
 
 def gnss_stats(path: Path) -> tuple[dict, np.ndarray, tuple]:
     if path.suffix == ".pos":
-        c = rtklib_pos.parse(path.read_bytes()).columns
+        with in_file(path):
+            c = rtklib_pos.parse(path.read_bytes()).columns
         t, ok, sd = c["t_gps"], (c["q"] >= 1) & (c["q"] <= 6), np.hypot(c.get("sdn", 0), c.get("sde", 0))
         quality = {rtklib_pos.Q_NAMES.get(int(q), str(q)): int(n) for q, n in zip(*np.unique(c["q"], return_counts=True))}
         errors = 0
     else:
         data = novatel.parse(map_file(path))
+        if "bestpos" not in data.logs:
+            raise AeromapError(f"{path}: no BESTPOS log (the position solution) in {data.skipped.total} bytes skipped")
         bp = data.logs["bestpos"]
         t = bp["t_gps"]
         ok = (bp["sol_status"] == 0) & (bp["pos_type"] != 0) & np.isfinite(t)
@@ -114,9 +119,11 @@ def flight_stats(flight) -> dict:
     raw = flight / "raw"
     if not raw.is_dir():
         raise AeromapError(f"{flight}: not a flight folder (no raw/ inside)")
+    rig = load_flight_toml(flight / "flight.toml")[0] if (flight / "flight.toml").exists() else None
     sensors, valid, spans = {}, {}, []
     gnss_file = raw / "gnss.novatel" if (raw / "gnss.novatel").exists() else raw / "gnss.pos"
-    for name, path, fn in (("lidar", raw / "lidar.pcap", lidar_stats), ("imu", raw / "imu.mip", imu_stats),
+    for name, path, fn in (("lidar", raw / "lidar.pcap", lambda p: lidar_stats(p, rig)),
+                           ("imu", raw / "imu.mip", imu_stats),
                            ("gnss", gnss_file, gnss_stats)):
         if not path.exists():
             sensors[name] = {"file": str(path), "records": 0, "valid": 0, "rate_hz": None, "missing": True}

@@ -7,7 +7,11 @@ from pathlib import Path
 
 import numpy as np
 
-from aeromap.errors import ConfigError
+from aeromap.errors import ConfigError, FormatError
+
+
+class TableError(FormatError):
+    format_name = "a table"
 from aeromap.pipeline.files import atomic_path
 
 TABLE_SUFFIXES = {".parquet": "parquet", ".pq": "parquet", ".csv": "csv", ".las": "las", ".laz": "laz"}
@@ -16,7 +20,8 @@ TABLE_SUFFIXES = {".parquet": "parquet", ".pq": "parquet", ".csv": "csv", ".las"
 def table_kind(path) -> str:
     kind = TABLE_SUFFIXES.get(Path(path).suffix.lower())
     if kind is None:
-        raise ConfigError(f"{path}: output must end in one of {', '.join(sorted(TABLE_SUFFIXES))}")
+        what = "is a folder" if Path(path).is_dir() else "unknown output type"
+        raise ConfigError(f"{path}: {what}; allowed: a file ending in one of {', '.join(sorted(TABLE_SUFFIXES))}")
     return kind
 
 
@@ -85,13 +90,20 @@ def write_table(path, cols: dict, kind: str | None = None) -> None:
 
 def read_table(path) -> dict:
     """Read a Parquet or CSV table written by :func:`write_table` into numpy columns."""
+    import pyarrow as pa
+
     path = Path(path)
-    if path.suffix.lower() == ".csv":
-        import pyarrow.csv as pcsv
+    if path.is_dir():
+        raise TableError("a Parquet or CSV table file", found="a folder", path=str(path))
+    try:
+        if path.suffix.lower() == ".csv":
+            import pyarrow.csv as pcsv
 
-        table = pcsv.read_csv(path)
-    else:
-        import pyarrow.parquet as pq
+            table = pcsv.read_csv(path)
+        else:
+            import pyarrow.parquet as pq
 
-        table = pq.read_table(path)
+            table = pq.read_table(path)
+    except pa.ArrowException as e:
+        raise TableError("a Parquet or CSV table", found=" ".join(str(e).split())[:200], path=str(path)) from None
     return {name: table.column(name).to_numpy() for name in table.column_names}

@@ -45,7 +45,7 @@ class Outages:
             parts = [float(v) for v in text.split(":")]
         except ValueError:
             parts = []
-        if len(parts) not in (3, 4) or parts[1] <= 0 or parts[2] <= 0:
+        if len(parts) not in (3, 4) or not np.isfinite(parts).all() or parts[1] <= 0 or parts[2] <= 0:
             raise ConfigError(f"--outages {text!r}: expected FIRST:EVERY:LENGTH[:MARGIN] seconds, EVERY and LENGTH > 0")
         return cls(*parts)
 
@@ -246,6 +246,9 @@ def compute(flight, *, filter: str = "ins", smooth: bool = True, outages: Outage
     started = time.perf_counter()
     rig, meta = load_flight_toml(flight / "flight.toml")
     imu = load_imu(flight, rig)
+    imu_rate = 1.0 / np.median(np.diff(imu.t[:2000])) if len(imu.t) > 1 else 0.0
+    if rate_hz is not None and not 0 < rate_hz <= 1.01 * imu_rate:
+        raise ConfigError(f"--rate {rate_hz:g}: allowed: up to the IMU rate ({imu_rate:.4g} Hz)")
     gnss = load_gnss(flight, rig, gnss_source)
     windows = outages.windows(gnss.t[0], gnss.t[-1]) if outages else np.zeros((0, 2))
     withheld = in_windows(gnss.t, windows)

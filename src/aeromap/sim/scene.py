@@ -13,6 +13,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from aeromap.errors import ConfigError
+
 SURFACES = {0: "none", 1: "ground", 2: "wall", 3: "roof", 4: "tree", 5: "plate"}
 REFLECTIVITY = {1: 30, 2: 60, 3: 45, 4: 20, 5: 120}
 
@@ -37,10 +39,23 @@ class Scene:
 
     @classmethod
     def from_json(cls, text: str) -> "Scene":
-        d = json.loads(text)
-        g = d["ground"]
-        return cls((g["d0"], g["slope_n"], g["slope_e"]), np.asarray(d["boxes"], np.float64).reshape(-1, 6),
-                   np.asarray(d["trees"], np.float64).reshape(-1, 6), np.asarray(d["plates"], np.float64).reshape(-1, 5))
+        """The scene of :meth:`to_json`; a ConfigError says what is missing or malformed."""
+        try:
+            d = json.loads(text)
+        except ValueError as e:
+            raise ConfigError(f"not JSON ({e}); expected a scene written by aeromap simulate") from None
+        try:
+            g = d["ground"]
+            scene = cls((float(g["d0"]), float(g["slope_n"]), float(g["slope_e"])),
+                        np.asarray(d["boxes"], np.float64).reshape(-1, 6),
+                        np.asarray(d["trees"], np.float64).reshape(-1, 6),
+                        np.asarray(d["plates"], np.float64).reshape(-1, 5))
+        except (KeyError, TypeError, ValueError) as e:
+            raise ConfigError(f"not a scene (needs ground {{d0, slope_n, slope_e}}, boxes, trees, plates; "
+                              f"{e.__class__.__name__}: {e})") from None
+        if not all(np.isfinite(a).all() for a in scene.packed()):
+            raise ConfigError("not a scene: its numbers must be finite")
+        return scene
 
     def packed(self):
         return (np.asarray(self.ground, np.float64), np.ascontiguousarray(self.boxes, np.float64),
