@@ -73,8 +73,9 @@ def pid_alive(pid: int) -> bool:
     return True
 
 
-def remove_stale_partials(folder) -> list[Path]:
-    """Remove the temporaries (``.NAME.partial-PID...``) of dead processes in ``folder``; returns them."""
+def remove_stale_partials(folder, *, recursive: bool = False) -> list[Path]:
+    """Remove the temporaries (``.NAME.partial-PID...``) of dead processes in ``folder`` (and the
+    folders below it when ``recursive``); returns them."""
     folder = Path(folder)
     removed = []
     try:
@@ -82,10 +83,14 @@ def remove_stale_partials(folder) -> list[Path]:
     except OSError:
         return removed
     for entry in entries:
-        m = PARTIAL.match(entry.name)
-        if m is None or pid_alive(int(m.group(1))):
-            continue
         path = Path(entry.path)
+        m = PARTIAL.match(entry.name)
+        if m is None:
+            if recursive and entry.is_dir(follow_symlinks=False):
+                removed += remove_stale_partials(path, recursive=True)
+            continue
+        if pid_alive(int(m.group(1))):
+            continue
         with contextlib.suppress(OSError):
             if entry.is_dir(follow_symlinks=False):
                 shutil.rmtree(path)
@@ -102,8 +107,10 @@ def _sweep_once(folder: Path) -> None:
         _swept.add(folder)
 
 
-def _temp_name(final: Path, suffix: str | None = None) -> Path:
-    """``.STEM.partial-PID.EXT`` beside a file (``suffix`` replaces EXT); ``.NAME.partial-PID`` for a folder."""
+def temp_path(final, suffix: str | None = None) -> Path:
+    """The temporary name of ``final`` for this process: ``.STEM.partial-PID.EXT`` beside it (``suffix``
+    replaces EXT)."""
+    final = Path(final)
     if suffix is None:
         suffix = final.suffix
     stem = final.name[:-len(final.suffix)] if final.suffix else final.name
@@ -164,7 +171,7 @@ def atomic_path(final, suffix: str | None = None):
     """
     final = Path(final)
     created = _prepare(final)
-    tmp = _temp_name(final, suffix)
+    tmp = temp_path(final, suffix)
     try:
         yield tmp
         os.replace(tmp, final)
@@ -186,7 +193,7 @@ def atomic_paths(*finals):
     try:
         for f in finals:
             created += _prepare(f)
-        tmps = [_temp_name(f) for f in finals]
+        tmps = [temp_path(f) for f in finals]
         yield tmps
         with contextlib.suppress(FileNotFoundError):
             finals[-1].unlink()

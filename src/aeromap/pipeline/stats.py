@@ -16,7 +16,7 @@ from aeromap import intervals, timebase
 from aeromap.errors import AeromapError, in_file
 from aeromap.formats import mip, novatel, rtklib_pos, vlp16
 from aeromap.pipeline.files import map_file
-from aeromap.pipeline.lidar import LidarCapture, capture_validity
+from aeromap.pipeline.lidar import LidarCapture, TimeReference, ValidityResult, capture_validity
 from aeromap.rig import Rig, load_flight_toml
 
 GAP_FACTOR = 5.0  # a sensor is invalid across a step longer than this many nominal periods
@@ -43,11 +43,15 @@ def _lo_mean_hi(x) -> dict:
     return {"min": float(x.min()), "mean": float(x.mean()), "max": float(x.max())}
 
 
-def lidar_stats(path: Path, rig: Rig | None = None) -> tuple[dict, np.ndarray, tuple]:
+def lidar_stats(path: Path, ref: TimeReference | None = None, validity: ValidityResult | None = None, *,
+                rig: Rig | None = None) -> tuple[dict, np.ndarray, tuple]:
+    """``ref`` and ``validity``: the capture's time reference and packet validity when already known;
+    ``rig``: the flight's (its lidar ports), else the VLP-16's default ports."""
     ports = {} if rig is None else {"data_port": rig.lidar.data_port, "position_port": rig.lidar.position_port}
     cap = LidarCapture(path, **ports)
-    pos = cap.time_reference().position
-    validity = capture_validity(cap)  # thesis 3.2.3, the same rule the clouds use
+    ref = cap.time_reference() if ref is None else ref
+    pos = ref.position
+    validity = capture_validity(cap, ref=ref) if validity is None else validity  # thesis 3.2.3, as the clouds
     n_data, n_valid = len(validity.valid), int(validity.valid.sum())
     span = validity.t_span
     time_source = "gprmc"
@@ -113,8 +117,9 @@ def gnss_stats(path: Path) -> tuple[dict, np.ndarray, tuple]:
     return entry, iv, (float(tv.min()), float(tv.max())) if len(tv) else (np.nan, np.nan)
 
 
-def flight_stats(flight) -> dict:
-    """Statistics of a flight folder's ``raw/`` files (see the module docstring)."""
+def flight_stats(flight, lidar_time: tuple[TimeReference, ValidityResult] | None = None) -> dict:
+    """Statistics of a flight folder's ``raw/`` files (see the module docstring). ``lidar_time``:
+    the capture's (time reference, packet validity) when already known."""
     flight = Path(flight)
     raw = flight / "raw"
     if not raw.is_dir():
@@ -122,8 +127,8 @@ def flight_stats(flight) -> dict:
     rig = load_flight_toml(flight / "flight.toml")[0] if (flight / "flight.toml").exists() else None
     sensors, valid, spans = {}, {}, []
     gnss_file = raw / "gnss.novatel" if (raw / "gnss.novatel").exists() else raw / "gnss.pos"
-    for name, path, fn in (("lidar", raw / "lidar.pcap", lambda p: lidar_stats(p, rig)),
-                           ("imu", raw / "imu.mip", imu_stats),
+    lidar = lambda p: lidar_stats(p, *(lidar_time or ()), rig=rig)  # noqa: E731
+    for name, path, fn in (("lidar", raw / "lidar.pcap", lidar), ("imu", raw / "imu.mip", imu_stats),
                            ("gnss", gnss_file, gnss_stats)):
         if not path.exists():
             sensors[name] = {"file": str(path), "records": 0, "valid": 0, "rate_hz": None, "missing": True}
