@@ -167,8 +167,8 @@ CASES = [
     ("emulate", "emulate imu --mip {mip} --link {ws}/afile/imu-link", ["afile"]),
     ("emulate", "emulate gnss --novatel {ws}/missing.gps --link {ws}/gnss-link", ["missing.gps"]),
     ("emulate", "emulate gnss --novatel {novatel} --link {ws}/gnss-link --rate 0", ["--rate 0", "> 0"]),
-    ("demo", "demo --duration 0 --out {ws}/demo", ["--duration 0", "> 0"]),
-    ("demo", "demo --out {ws}/afile --duration 1", ["afile"]),
+    ("demo", "demo --duration 0 --out {ws}/demo", ["--duration 0", "> 6"]),
+    ("demo", "demo --out {ws}/afile --duration 10", ["afile"]),
 ]
 
 reliability.expect("bad_inputs", len(CASES))
@@ -183,6 +183,7 @@ def _snapshot(root):
 def ws(tmp_path_factory, data_dir_module):
     from aeromap.pipeline import trajectory as trajectories
     from aeromap.pipeline.cloud import build_cloud
+    from aeromap.pipeline.navdata import load_gnss
     from aeromap.pipeline.simulate import SimulationSpec, run
     from aeromap.rig import Rig, dump_flight_toml
 
@@ -222,7 +223,7 @@ def ws(tmp_path_factory, data_dir_module):
         shutil.copytree(flight, root / name)
         (root / name / "flight.toml").write_text(text)
     # an IMU CSV at 250 Hz over the flight's GNSS span (GPS seconds), and the same in 1980
-    t = np.arange(1000) / 250.0 + float(trajectories.load_gnss(flight, Rig()).t[0])
+    t = np.arange(1000) / 250.0 + float(load_gnss(flight, Rig()).t[0])
     rows = np.column_stack([np.zeros((len(t), 2)), np.ones(len(t)), np.zeros((len(t), 3)), t])
     np.savetxt(root / "imu.csv", rows, delimiter=",", fmt="%.6f")
     rows[:, 6] -= t[0] - 1000.0

@@ -25,7 +25,7 @@ def cloud_cmd(source: Path = typer.Argument(..., help="Flight folder, or a bare 
                                               help="Drop returns nearer than this (m)."),
               max_range: float = typer.Option(130.0, parser=number(gt=0, unit="m"),
                                               help="Drop returns farther than this (m)."),
-              returns: str = typer.Option("all", parser=choice(*RETURNS),
+              returns: str = typer.Option("all", parser=choice(*RETURNS, note="the VLP-16 has no first return"),
                                           help="all, strongest or last (dual-return captures)."),
               chunk_seconds: float = typer.Option(None, parser=number(gt=0, unit="s"),
                                                   help="Capture seconds per processing chunk (memory)."),

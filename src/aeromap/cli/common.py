@@ -86,12 +86,12 @@ def port():
     return parse
 
 
-def choice(*words: str):
-    """A ``parser=`` for an option taking one of ``words``."""
+def choice(*words: str, note: str = ""):
+    """A ``parser=`` for an option taking one of ``words`` (``note``: why others are not, in the message)."""
 
     def parse(text):
         if text not in words:
-            raise typer.BadParameter(f"not allowed; allowed: one of {', '.join(words)}")
+            raise typer.BadParameter(f"not allowed; allowed: one of {', '.join(words)}" + (f" ({note})" if note else ""))
         return text
 
     parse.__name__ = "|".join(words).upper() if len(words) <= 4 else "WORD"

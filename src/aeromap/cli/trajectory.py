@@ -22,6 +22,15 @@ def heading_value(text: str) -> str:
     return text
 
 
+def outages_value(text: str) -> str:
+    """``--outages``: FIRST:EVERY:LENGTH[:MARGIN] seconds."""
+    try:
+        traj.Outages.parse(text)
+    except ConfigError:
+        raise typer.BadParameter("allowed: FIRST:EVERY:LENGTH[:MARGIN] seconds, EVERY and LENGTH > 0") from None
+    return text
+
+
 def trajectory_cmd(flight: Path = typer.Argument(..., help="Flight folder."),
                    filter: str = typer.Option(None, "--filter", parser=choice(*traj.FILTERS),
                                               help="ins (error-state INS + RTS smoother, the default), kf12 or "
@@ -29,7 +38,7 @@ def trajectory_cmd(flight: Path = typer.Argument(..., help="Flight folder."),
                    no_smooth: bool = typer.Option(False, "--no-smooth", help="Forward filter only (ins)."),
                    out: Path = typer.Option(None, "--out", help="Output .parquet or .csv "
                                                                 "(default FLIGHT/products/trajectory_<filter>.parquet)."),
-                   outages: str = typer.Option(None, "--outages", help="Withhold GNSS in windows "
+                   outages: str = typer.Option(None, "--outages", parser=outages_value, help="Withhold GNSS in windows "
                                                                        "FIRST:EVERY:LENGTH[:MARGIN] s after the first epoch."),
                    heading: str = typer.Option(None, parser=heading_value,
                                                help="Initial heading: auto, imu (IMU filter), gnss (course "

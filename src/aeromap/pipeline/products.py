@@ -256,8 +256,8 @@ def resolve_trajectory(flight: Flight, which: str, config: ProcessingConfig) -> 
     if not path.is_file():
         raise ConfigError(f"--trajectory {which}: one of {', '.join(TRAJECTORIES)} or a trajectory file "
                           f"({path} does not exist)")
+    cols = read_table(path)  # before its digest is recorded: a file that is no table leaves nothing
     key = next(iter(flight.manifest.digests([path]).values()))
-    cols = read_table(path)
     if {"lat", "lon", "h"} <= set(cols):
         return _table_trajectory(path, flight.origin(), str(path), key)
     sidecar = trajectories.sidecars(path)[1]
