@@ -17,6 +17,10 @@ from aeromap.field.recorder import Recorder
 from aeromap.formats import mip, pcap
 from aeromap.rig import Rig, dump_flight_toml, load_flight_toml
 
+import reliability
+
+reliability.expect("recorder", 4)
+
 
 def _free_ports(n):
     from bench.soak import _free_udp_ports
@@ -121,6 +125,10 @@ def test_serial_recorder_survives_unplugging(data_dir, rig_file, tmp_path):
         pos = found + n
     assert len(sent) - len(recorded) <= cycles * 65536
     assert recorded.endswith(marker)
+    assert f"imu unplugged {cycles} times" in "; ".join(rec.incomplete)
+    reliability.record("recorder", f"IMU unplugged {cycles} times", f"{cycles} gaps logged with their UTC times; "
+                       "recording goes on", "every chunk a piece of what was sent, in order; lost only what was in "
+                       "the pty at each unplug", 3)
 
 
 def test_gnss_emulator_paces_a_novatel_log(tmp_path):
@@ -294,6 +302,8 @@ def test_a_signal_closes_the_recording(data_dir, rig_file, tmp_path, sig, words)
     data = np.fromfile(folder / "raw/lidar.pcap", np.uint8)
     assert data[:4].tobytes() == bytes.fromhex("4d3cb2a1")  # a valid, closed capture
     assert len(pcap.read_all(data)[0]) == sent
+    reliability.record("recorder", sig, "recording closed cleanly, logged", f"{sent} of {sent} packets in a valid "
+                       "capture", proc.returncode)
 
 
 def test_full_disk_stops_the_recording_cleanly(data_dir, rig_file, tmp_path, monkeypatch):
@@ -329,9 +339,13 @@ def test_full_disk_stops_the_recording_cleanly(data_dir, rig_file, tmp_path, mon
                   position_port=rig.lidar.position_port, speed=20.0).run()
     assert _wait(rec.stop_event.is_set, 5)
     rec.stop()
-    assert rec.stopped_because == "disk full"
+    assert rec.stopped_because == "disk full" and "disk full" in rec.incomplete
     log = (rec.folder / "session.log").read_text()
     assert "disk full while writing" in log and "recording disk full" in log
+    packets, _ = pcap.read_all(np.fromfile(rec.folder / "raw/lidar.pcap", np.uint8))
+    assert len(packets) == 0  # the capture header, no half record
+    reliability.record("recorder", "disk full", "stopped cleanly, logged, files closed", "a valid capture of what "
+                       "fitted", 3)
 
 
 def test_emulate_imu_cli_streams_and_unplugs(data_dir, tmp_path):

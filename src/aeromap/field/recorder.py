@@ -46,7 +46,7 @@ from aeromap.rig import load_flight_toml
 
 SENSORS = ("lidar", "imu", "gnss")
 INCOMPLETE = "INCOMPLETE"  # present in a flight folder while recording, and after an incomplete recording
-RESTART_DELAY_S = 0.2
+RESTART_DELAY_S = 0.01  # before the first restart of a dead sensor thread; doubled for each further one, up to 1 s
 
 
 class SensorError(ConfigError):
@@ -387,7 +387,8 @@ class Recorder:
                     c["errors"] += 1
                 self.log(f"{name}: recording thread died ({e.__class__.__name__}: {e}); restarting it")
                 self.problems.append(f"{name} thread died ({e.__class__.__name__}) and was restarted")
-                self.stop_event.wait(RESTART_DELAY_S)
+                deaths = sum(1 for p in self.problems if p.startswith(f"{name} thread died"))
+                self.stop_event.wait(min(1.0, RESTART_DELAY_S * 2 ** (deaths - 1)))  # no busy loop if it keeps dying
 
     @property
     def incomplete(self) -> list[str]:

@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
+import socket
 import threading
+import time
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 
 from rich.table import Table
@@ -17,25 +20,30 @@ REQUEST_TIMEOUT_S = 2.0  # a connection idle, or slower than this to send its re
 
 class StatusServer(ThreadingHTTPServer):
     """A few threads at most: connections beyond ``max_connections`` are closed at once, and each
-    connection is closed after ``timeout_s`` (idle, or sending its request too slowly)."""
+    connection is closed ``timeout_s`` after it was accepted (idle, or sending its request too
+    slowly) by one reaper thread."""
 
     daemon_threads = True
+    request_queue_size = 128  # accepted at once (and refused if over the cap), not left in the kernel's queue
 
     def __init__(self, address, handler, *, max_connections: int, timeout_s: float):
         self.slots = threading.BoundedSemaphore(max_connections)
         self.timeout_s = timeout_s
         self.refused = 0
+        self._deadlines: dict = {}
+        self._lock = threading.Lock()
+        self._closed = threading.Event()
         super().__init__(address, handler)
+        threading.Thread(target=self._reap, name="status-reaper", daemon=True).start()
 
     def process_request(self, request, client_address):
         if not self.slots.acquire(blocking=False):
             self.refused += 1
             self.shutdown_request(request)
             return
-        deadline = threading.Timer(self.timeout_s, _hang_up, args=(request,))
-        deadline.daemon = True
-        deadline.start()
         request.settimeout(self.timeout_s)
+        with self._lock:
+            self._deadlines[request] = time.monotonic() + self.timeout_s
 
         def run():
             try:
@@ -43,20 +51,29 @@ class StatusServer(ThreadingHTTPServer):
             except Exception:  # noqa: BLE001 (a client that hangs up mid-request)
                 pass
             finally:
-                deadline.cancel()
+                with self._lock:
+                    self._deadlines.pop(request, None)
                 self.shutdown_request(request)
                 self.slots.release()
 
         threading.Thread(target=run, name="status-request", daemon=True).start()
 
+    def _reap(self) -> None:
+        while not self._closed.wait(0.05):
+            now = time.monotonic()
+            with self._lock:
+                expired = [r for r, t in self._deadlines.items() if t <= now]
+            for r in expired:
+                with contextlib.suppress(OSError):
+                    r.shutdown(socket.SHUT_RDWR)
 
-def _hang_up(sock) -> None:
-    import socket
+    def server_close(self) -> None:
+        self._closed.set()
+        super().server_close()
 
-    try:
-        sock.shutdown(socket.SHUT_RDWR)
-    except OSError:
-        pass
+    def shutdown(self) -> None:
+        super().shutdown()
+        self.server_close()
 
 
 def serve(status_fn, port: int, host: str = "127.0.0.1", *, max_connections: int = MAX_CONNECTIONS,
