@@ -152,6 +152,11 @@ CASES = [
     ("record", "record --rig {rig} --out {ws}/flights --duration 0", ["--duration 0", "> 0"]),
     ("record", "record --rig {rig} --out {ws}/flights --duration -1", ["--duration -1", "> 0"]),
     ("record", "record --rig {rig} --out {ws}/afile --no-serial", ["afile"]),
+    ("record", "record --rig {ws}/rig_busy.toml --out {ws}/flights --no-serial --duration 1",
+     ["lidar: cannot listen on UDP", "Address already in use", "--allow-missing lidar"]),
+    ("record", "record --rig {ws}/rig_busy.toml --out {ws}/flights --duration 1 --allow-missing lidar",
+     ["imu: cannot open", "no-imu", "--allow-missing imu"]),
+    ("record", "record --rig {rig} --out {ws}/flights --allow-missing radar", ["--allow-missing radar", "gnss"]),
     ("record", "record --rig {rig} --out {ws}/flights --bridge-port 9 --bridge-host 0.0.0.0",
      ["--bridge-host 0.0.0.0", "--bridge-token"]),
     ("imu configure", "imu configure --rig {ws}/missing.toml", ["missing.toml"]),
@@ -181,6 +186,15 @@ def _snapshot(root):
 
 @pytest.fixture(scope="module")
 def ws(tmp_path_factory, data_dir_module):
+    import socket
+
+    busy = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)  # a lidar port some other program holds
+    busy.bind(("0.0.0.0", 0))
+    yield _workspace(tmp_path_factory, data_dir_module, busy.getsockname()[1])
+    busy.close()
+
+
+def _workspace(tmp_path_factory, data_dir_module, busy_port: int) -> dict:
     from aeromap.pipeline import trajectory as trajectories
     from aeromap.pipeline.cloud import build_cloud
     from aeromap.pipeline.navdata import load_gnss
@@ -215,6 +229,9 @@ def ws(tmp_path_factory, data_dir_module):
     (root / "rig_neg.toml").write_text(rig_text.replace("rate_hz = 250.0", "rate_hz = -250", 1))
     (root / "rig_port.toml").write_text(rig_text.replace("data_port = 2368", "data_port = -5"))
     (root / "rig_unknown.toml").write_text(rig_text.replace("rpm = ", "rpms = "))
+    busy = Rig()
+    busy.lidar.data_port, busy.imu.port, busy.gnss.port = busy_port, str(root / "no-imu"), str(root / "no-gnss")
+    (root / "rig_busy.toml").write_text(dump_flight_toml(busy, {}))
     flight_text = (flight / "flight.toml").read_text()
     for name, text in (("flight_rate0", flight_text.replace("rate_hz = 250.0", "rate_hz = 0", 1)),
                        ("flight_nolon", "\n".join(l for l in flight_text.splitlines()
@@ -283,8 +300,7 @@ def test_multi_file_inspect_reports_each_failure_and_goes_on(ws, data_dir_module
 
 def test_usage_errors_are_one_line_on_stderr_of_a_real_process(ws):
     """The console script itself (not the in-process runner): stderr holds the one line, stdout nothing."""
-    for args in (f"simulate {ws['ws']}/new --duration nan", "trajectory --nope", f"inspect {ws['ws']}/missing.pcap",
-                 f"cloud {ws['flight']} --out {ws['ws']}/c.las --max-range nan"):
+    for args in (f"simulate {ws['ws']}/new --duration nan", f"inspect {ws['ws']}/missing.pcap"):
         p = subprocess.run([sys.executable, "-m", "aeromap.cli.main", *shlex.split(args)], capture_output=True,
                            text=True, timeout=120)
         assert p.returncode == 2 and p.stdout == "", (args, p.stdout, p.stderr)

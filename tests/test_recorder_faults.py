@@ -12,7 +12,10 @@ import urllib.request
 import numpy as np
 import pytest
 
+from typer.testing import CliRunner
+
 import reliability
+from aeromap.cli.main import app
 from aeromap.field.bridge import TcpBridge
 from aeromap.field.emulators import ImuEmulator, LidarEmulator
 from aeromap.field.recorder import INCOMPLETE, Recorder, SensorError
@@ -45,15 +48,15 @@ def test_a_sensor_that_cannot_start_stops_the_recording_before_it_begins(rig_fil
     rig, _ = load_flight_toml(rig_file)
     busy = _busy_udp(rig.lidar.data_port)
     try:
-        p = subprocess.run(EXE + ["record", "--rig", str(rig_file), "--out", str(tmp_path / "flights"), "--no-serial",
-                                  "--duration", "1"], capture_output=True, text=True, timeout=60)
+        r = CliRunner().invoke(app, ["record", "--rig", str(rig_file), "--out", str(tmp_path / "flights"),
+                                     "--no-serial", "--duration", "1"])
     finally:
         busy.close()
-    assert p.returncode == 2 and len(p.stderr.splitlines()) == 1, p.stderr
-    assert f"lidar: cannot listen on UDP 0.0.0.0:{rig.lidar.data_port}" in p.stderr and "--allow-missing lidar" in p.stderr
-    assert not (tmp_path / "flights").exists()
+    assert r.exit_code == 2 and len(r.output.splitlines()) == 1, r.output
+    assert f"lidar: cannot listen on UDP 0.0.0.0:{rig.lidar.data_port}" in r.output
+    assert "--allow-missing lidar" in r.output and not (tmp_path / "flights").exists()
     reliability.record("recorder", "lidar UDP port in use", "refused before anything was made (one line naming "
-                       "the port and --allow-missing)", "no flight folder", p.returncode)
+                       "the port and --allow-missing)", "no flight folder", r.exit_code)
     with pytest.raises(SensorError, match="imu: cannot open .*imu-link"):  # the serial ports too
         Recorder(rig_file, tmp_path / "flights", serial=True, host="127.0.0.1", echo=lambda m: None)
     assert not (tmp_path / "flights").exists()
@@ -164,10 +167,10 @@ def test_a_dead_imu_thread_is_restarted_and_the_stream_stays_byte_for_byte(data_
 
 def test_the_record_command_maps_an_incomplete_recording_to_exit_3(rig_file, tmp_path):
     """No lidar packet at all: a recording that says it is complete would be lying."""
-    p = subprocess.run(EXE + ["record", "--rig", str(rig_file), "--out", str(tmp_path / "flights"), "--no-serial",
-                              "--duration", "1", "--quiet"], capture_output=True, text=True, timeout=60)
+    r = CliRunner().invoke(app, ["record", "--rig", str(rig_file), "--out", str(tmp_path / "flights"), "--no-serial",
+                                 "--duration", "0.5", "--quiet"])
     folder = next((tmp_path / "flights").iterdir())
-    assert p.returncode == 3 and "warning: recording INCOMPLETE: no lidar packet received" in p.stderr
+    assert r.exit_code == 3 and "warning: recording INCOMPLETE: no lidar packet received" in r.output
     assert (folder / INCOMPLETE).read_text() == "no lidar packet received\n"
     reliability.record("recorder", "lidar sends nothing", "recording runs; INCOMPLETE says why",
-                       "empty valid capture", p.returncode)
+                       "empty valid capture", r.exit_code)

@@ -28,8 +28,9 @@ from aeromap.errors import AeromapError, ConfigError
 USAGE_ERROR, BUG = 2, 1
 
 
-class Terminated(KeyboardInterrupt):
-    """SIGTERM, raised in the main thread so that every ``finally`` and temp-file cleanup runs."""
+class Terminated(BaseException):
+    """SIGTERM, raised in the main thread so that every ``finally`` and temp-file cleanup runs (not an
+    ``Exception``, so that nothing on the way catches it as an error)."""
 
 
 class AeromapGroup(TyperGroup):

@@ -5,7 +5,9 @@ Every output is written under a temporary name beside it, ``.NAME.partial-PID.EX
 leaves a partial output under the final name. The temporary is removed when the writer fails or
 is interrupted (Ctrl-C, and SIGTERM through the CLI, which raises it as an interruption); after a
 SIGKILL or a power cut, the next write into the same folder removes the temporaries of processes
-that no longer exist (:func:`remove_stale_partials`).
+that no longer exist (:func:`remove_stale_partials`). A folder replaced whole
+(:func:`staged_folder`) is moved aside as ``.NAME.partial-PID.old`` for the instant of the swap;
+killed then, the old folder is put back by that sweep.
 """
 
 from __future__ import annotations
@@ -22,7 +24,6 @@ import numpy as np
 from aeromap.errors import AeromapError, ConfigError
 
 PARTIAL = re.compile(r"^\..+\.partial-(\d+)(\.[^/]*)?$")
-_swept: set[Path] = set()
 
 
 class MappedFile:
@@ -91,6 +92,12 @@ def remove_stale_partials(folder, *, recursive: bool = False) -> list[Path]:
             continue
         if pid_alive(int(m.group(1))):
             continue
+        original = folder / entry.name[1:entry.name.index(".partial-")]
+        if entry.name.endswith(".old") and entry.is_dir(follow_symlinks=False) and not original.exists():
+            with contextlib.suppress(OSError):  # killed while swapping folders: the old one comes back
+                os.replace(path, original)
+                removed.append(path)
+            continue
         with contextlib.suppress(OSError):
             if entry.is_dir(follow_symlinks=False):
                 shutil.rmtree(path)
@@ -98,13 +105,6 @@ def remove_stale_partials(folder, *, recursive: bool = False) -> list[Path]:
                 path.unlink()
             removed.append(path)
     return removed
-
-
-def _sweep_once(folder: Path) -> None:
-    folder = folder.resolve()
-    if folder not in _swept:
-        remove_stale_partials(folder)
-        _swept.add(folder)
 
 
 def temp_path(final, suffix: str | None = None) -> Path:
@@ -135,7 +135,7 @@ def _make_folders(folder: Path, final: Path) -> list[Path]:
     except BaseException:
         _remove_empty(created)
         raise
-    _sweep_once(folder)
+    remove_stale_partials(folder)
     return created
 
 
@@ -213,6 +213,8 @@ def staged_folder(final, *, force: bool = False):
     temporary folder is removed.
     """
     final = Path(final)
+    if final.parent.is_dir():
+        remove_stale_partials(final.parent)  # first: it may put back a folder a killed swap had moved aside
     if final.exists() and not final.is_dir():
         raise ConfigError(f"{final}: is a file; expected a folder to write")
     if final.is_dir() and any(final.iterdir()) and not force:
@@ -224,12 +226,19 @@ def staged_folder(final, *, force: bool = False):
     try:
         tmp.mkdir()
         yield tmp
-        if final.exists():
-            os.replace(final, old)
-        os.replace(tmp, final)
     except BaseException:
         _discard([tmp], created)
         raise
-    finally:
-        if old.exists():
-            shutil.rmtree(old, ignore_errors=True)
+    moved = False
+    try:
+        if final.exists():
+            os.replace(final, old)
+            moved = True
+        os.replace(tmp, final)
+    except BaseException:
+        if moved and not final.exists():  # the old folder goes back
+            os.replace(old, final)
+        _discard([tmp], created)
+        raise
+    if moved:
+        shutil.rmtree(old, ignore_errors=True)

@@ -165,6 +165,8 @@ class Manifest:
         """Replace product ``name`` by the files ``staged`` (final path -> temp path) as one."""
         with self.updating() as data:
             data["products"].pop(name, None)
+        for final in staged:  # no old file left beside new ones if this is cut short
+            Path(final).unlink(missing_ok=True)
         for final, tmp in staged.items():
             os.replace(tmp, final)
         digests = self.digests(staged)
