@@ -50,10 +50,39 @@ def test_map_accuracy_goals(flight, tmp_path):
     assert len(np.unique(las.point_source_id)) >= 2  # a line and the turn or hover (0)
 
 
-def test_filtered_trajectory_is_reused(flight, tmp_path):
-    _cloud(flight, "kf18", tmp_path)
-    r = runner.invoke(app, ["cloud", str(flight), "--trajectory", "kf18", "--out", str(tmp_path / "again.las")])
-    assert r.exit_code == 0 and "reused" in json.loads((tmp_path / "again.las.json").read_text())["trajectory"]
+def test_filtered_trajectory_is_reused_while_nothing_it_depends_on_changes(flight, tmp_path, monkeypatch):
+    """Reused: the filter does not run again, the product is untouched and the cloud is the same. Recomputed:
+    after a change of a raw input or of the filter's configuration."""
+    import shutil
+
+    from aeromap.pipeline import trajectory as trajectories
+
+    f = tmp_path / "flight"
+    shutil.copytree(flight, f, ignore=shutil.ignore_patterns("products"))
+    runs = []
+    real_compute = trajectories.compute
+    monkeypatch.setattr(trajectories, "compute", lambda *a, **k: runs.append(1) or real_compute(*a, **k))
+
+    def cloud(name):
+        r = runner.invoke(app, ["cloud", str(f), "--trajectory", "kf18", "--out", str(tmp_path / name)])
+        assert r.exit_code == 0, r.output
+        return json.loads((tmp_path / f"{name}.json").read_text())["trajectory"], laspy.read(tmp_path / name)
+
+    product = f / "products/trajectory_kf18.parquet"
+    label, first = cloud("first.las")
+    made = product.stat().st_mtime_ns, product.read_bytes()
+    assert runs == [1] and "computed" in label
+    label, again = cloud("again.las")
+    assert runs == [1] and "reused" in label and (product.stat().st_mtime_ns, product.read_bytes()) == made
+    assert np.array_equal(np.asarray(again.xyz), np.asarray(first.xyz))
+    pos = (f / "raw/gnss.pos").read_text().splitlines()
+    (f / "raw/gnss.pos").write_text("\n".join(pos[:-40]) + "\n")  # the last 2 s of the solution are gone
+    label, _ = cloud("fewer_fixes.las")
+    assert runs == [1, 1] and "computed" in label
+    (f / "aeromap.toml").write_text("[trajectory]\npredict_rate_hz = 250.0\n")
+    label, _ = cloud("slower_prediction.las")
+    assert runs == [1, 1, 1] and "computed" in label
+    assert json.loads((f / "products/trajectory_kf18.parquet.json").read_text())["options"]["predict_rate_hz"] == 250.0
 
 
 def test_chunking_changes_nothing_and_filters_do(flight, tmp_path):

@@ -197,3 +197,21 @@ def test_import_killed(work, tmp_path):
     identical = _tree(out)["raw/imu.mip"] == _tree(tmp_path / "ref")["raw/imu.mip"]
     assert identical
     _row("import imu-csv -> flight folder", "SIGKILL", True, "0 (swept by the rerun)", identical)
+
+
+def test_stale_partials_of_dead_processes_only(tmp_path):
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True,
+                          text=True).stdout.strip()
+    mine, theirs = tmp_path / f".a.partial-{os.getpid()}.las", tmp_path / f".b.partial-{dead}.las"
+    folder, moved = tmp_path / f".c.partial-{dead}", tmp_path / f".d.partial-{dead}.old"
+    keep = tmp_path / ".e.partial-x.las"  # not a process id: not ours to judge
+    for p in (mine, theirs, keep):
+        p.write_text("x")
+    folder.mkdir()
+    (folder / "raw").mkdir()
+    moved.mkdir()
+    (moved / "flight.toml").write_text("old")
+    removed = remove_stale_partials(tmp_path)
+    assert set(removed) == {theirs, folder, moved}
+    assert mine.exists() and keep.exists() and not theirs.exists() and not folder.exists()
+    assert (tmp_path / "d/flight.toml").read_text() == "old"  # a folder moved aside by a killed swap comes back

@@ -21,15 +21,43 @@ def test_real_capture_counts(data_dir):
     assert np.all(np.diff(packets.ts_ns) >= 0)
 
 
-def test_chunked_scan_equals_whole_scan(data_dir):
-    buf = np.fromfile(data_dir / VLP, np.uint8)
-    whole, _ = pcap.read_all(buf)
+def _reference_walk(data: bytes) -> dict:
+    """An independent reading of a classic little-endian pcap of Ethernet/IPv4/UDP frames, record by
+    record with ``struct`` (no code shared with aeromap.formats.pcap)."""
+    import struct
+
+    magic, _, _, _, _, _, link = struct.unpack_from("<IHHiIII", data, 0)
+    assert magic == 0xA1B2C3D4 and link == 1
+    out = {"offset": [], "ts_ns": [], "caplen": [], "payload_offset": [], "payload_len": [], "dst_port": []}
+    pos = 24
+    while pos + 16 <= len(data):
+        sec, usec, caplen, _ = struct.unpack_from("<IIII", data, pos)
+        frame = pos + 16
+        ihl = (data[frame + 14] & 15) * 4
+        udp = frame + 14 + ihl
+        out["offset"].append(frame)
+        out["ts_ns"].append(sec * 1_000_000_000 + usec * 1000)
+        out["caplen"].append(caplen)
+        out["payload_offset"].append(udp + 8)
+        out["payload_len"].append(struct.unpack_from(">H", data, udp + 4)[0] - 8)
+        out["dst_port"].append(struct.unpack_from(">H", data, udp + 2)[0])
+        pos = frame + caplen
+    return {k: np.array(v) for k, v in out.items()}
+
+
+@pytest.mark.parametrize("chunk_packets", [1, 7, 300, 100_000])
+def test_chunked_scan_reads_what_an_independent_reader_reads(data_dir, chunk_packets):
+    data = (data_dir / VLP).read_bytes()
+    ref = _reference_walk(data)
+    buf = np.frombuffer(data, np.uint8)
     state, pos = pcap.open_capture(buf)
     parts = []
     while pos < len(buf):
-        chunk, pos = pcap.scan(buf, state, pos, 300)
-        parts.append(chunk.payload_offset)
-    assert np.array_equal(np.concatenate(parts), whole.payload_offset)
+        chunk, pos = pcap.scan(buf, state, pos, chunk_packets)
+        parts.append(chunk)
+    assert len(ref["offset"]) == 2269
+    for key in ref:
+        assert np.array_equal(np.concatenate([getattr(p, key) for p in parts]), ref[key]), key
 
 
 def test_tcp_payloads_are_located(data_dir):
