@@ -305,3 +305,22 @@ def test_usage_errors_are_one_line_on_stderr_of_a_real_process(ws):
                            text=True, timeout=120)
         assert p.returncode == 2 and p.stdout == "", (args, p.stdout, p.stderr)
         assert len(p.stderr.splitlines()) == 1 and p.stderr.startswith("error: "), (args, p.stderr)
+
+
+def test_a_capture_of_an_unsupported_link_type_is_reported_as_errors(ws, tmp_path, data_dir_module):
+    import json
+
+    data = bytearray((data_dir_module / VLP).read_bytes()[:300_000])
+    data[20:24] = (147).to_bytes(4, "little")  # LINKTYPE_USER0: nothing aeromap can unwrap
+    (tmp_path / "user0.pcap").write_bytes(bytes(data))
+    r = CliRunner().invoke(app, ["inspect", "--json", str(tmp_path / "user0.pcap")])
+    s = json.loads(r.stdout)
+    assert s["skipped"]["unsupported_link_type"] == s["errors"] - s["skipped"].get("truncated", 0) > 200
+    assert s["records"] == 0
+
+
+def test_legal_but_surprising_values_are_warned_about(tmp_path):
+    r = CliRunner().invoke(app, ["simulate", str(tmp_path / "f"), "--duration", "1", "--no-lidar", "--gnss-outage",
+                                 "5:6"])
+    assert r.exit_code == 0 and "warning: --gnss-outage 5:6 starts after the flight's end (1.0 s): no effect" in \
+        r.output

@@ -8,7 +8,7 @@ import typer
 from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 
-from aeromap.cli.common import choice, number, rig_value
+from aeromap.cli.common import choice, number, rig_value, warn
 from aeromap.errors import ConfigError
 from aeromap.pipeline.simulate import MAX_DURATION_S, MAX_SEED, SimulationSpec, run, with_faults
 from aeromap.rig import GnssConfig, ImuConfig, LidarConfig, Rig, load_flight_toml
@@ -66,6 +66,10 @@ def simulate_cmd(outdir: Path = typer.Argument(..., help="Flight folder to write
                   transient=True, disable=not con.is_terminal) as bar:
         task = bar.add_task("lidar", total=1.0)
         result = run(spec, outdir, progress=lambda f: bar.update(task, completed=f), force=force)
+    for what, windows in (("--gnss-outage", rig.gnss.outages), ("--pps-lost", rig.lidar.pps_lost)):
+        for a, b in windows:
+            if a >= result.duration_s:
+                warn(f"{what} {a:g}:{b:g} starts after the flight's end ({result.duration_s:.1f} s): no effect")
     c = result.counts
     Console().print(f"simulated {result.duration_s:.1f} s of '{mission}' (seed {seed}) -> {outdir}/\n"
                     f"  raw/imu.mip {c['imu_samples']} IMU samples; raw/gnss.novatel + raw/gnss.pos "
