@@ -61,13 +61,18 @@ def number(*, gt=None, ge=None, lt=None, le=None, integer: bool = False, unit: s
     meta = {k: v for k, v in (("gt", gt), ("ge", ge), ("lt", lt), ("le", le)) if v is not None}
     if unit:
         meta["unit"] = unit
-    annotation = int if integer else float
+    return _checked(int if integer else float, meta)
+
+
+def _checked(annotation, meta: dict):
+    """A ``parser=`` converting the option's text to ``annotation`` and checking it as
+    :mod:`aeromap.schema` checks a field with this metadata."""
 
     def parse(text):
-        if isinstance(text, (int, float)) and not isinstance(text, bool):  # a default value
+        if not isinstance(text, str):  # a default value
             return text
         try:
-            value = int(text) if integer else float(text)
+            value = int(text) if annotation is int else float(text) if annotation is float else text
         except ValueError:
             value = text
         converted, wrong = schema.problem(annotation, meta, value)
@@ -75,7 +80,7 @@ def number(*, gt=None, ge=None, lt=None, le=None, integer: bool = False, unit: s
             raise typer.BadParameter(f"{wrong}; allowed: {schema.allowed(annotation, meta)}")
         return converted
 
-    parse.__name__ = "INTEGER" if integer else "NUMBER"
+    parse.__name__ = {int: "INTEGER", float: "NUMBER"}.get(annotation, "VALUE")
     return parse
 
 
@@ -101,22 +106,7 @@ def choice(*words: str, note: str = ""):
 def rig_value(klass, name: str):
     """A ``parser=`` checking an option against the rig field it sets (one range for both)."""
     annotation, meta = schema.field_spec(klass, name)
-    inner = float if annotation in (float, float | None) else annotation
-
-    def parse(text):
-        if not isinstance(text, str):
-            return text
-        try:
-            value = float(text) if inner is float else int(text) if inner is int else text
-        except ValueError:
-            value = text
-        converted, wrong = schema.problem(inner, meta, value)
-        if wrong:
-            raise typer.BadParameter(f"{wrong}; allowed: {schema.allowed(inner, meta)}")
-        return converted
-
-    parse.__name__ = "NUMBER" if inner is float else "VALUE"
-    return parse
+    return _checked(float if annotation in (float, float | None) else annotation, meta)
 
 
 def check_range_pair(min_range: float, max_range: float) -> None:
