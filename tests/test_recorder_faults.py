@@ -6,7 +6,6 @@ import socket
 import subprocess
 import sys
 import threading
-import time
 import urllib.request
 
 import numpy as np
@@ -19,7 +18,7 @@ from aeromap.cli.main import app
 from aeromap.field.bridge import TcpBridge
 from aeromap.field.emulators import ImuEmulator, LidarEmulator
 from aeromap.field.recorder import INCOMPLETE, Recorder, SensorError
-from aeromap.formats import mip, pcap
+from aeromap.formats import pcap
 from aeromap.rig import Rig, dump_flight_toml, load_flight_toml
 from test_field import _free_ports, _free_tcp_port, _wait
 

@@ -163,7 +163,6 @@ def test_a_client_that_never_reads_slows_nobody():
             time.sleep(0.03)
         collector.join(30)
         cut = _wait(lambda: bridge.status()["connected"] == 1, 5)  # the idle one, after 0.5 s without progress
-        s = bridge.status()
     finally:
         bridge.close()
     assert got[0] == b"".join(packets) and cut

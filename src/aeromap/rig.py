@@ -125,6 +125,9 @@ class GnssConfig:
     outlier_sigma: float = field(default=10.0, metadata={"ge": 0, "unit": "reported sigmas"})
     outages: Windows = field(default=(), metadata={"ge": 0, "unit": "s"})
     latency_s: float = field(default=0.0, metadata={"ge": 0, "le": 10, "unit": "s"})
+    # the geoid of an RTKLIB solution written with geodetic heights (out-height=geodetic): "rtklib"
+    # (RTKLIB's embedded model, its default out-geoid=internal), "EGM96", "EGM2008" or "EPSG:XXXX"
+    pos_geoid: str = field(default="rtklib", metadata={"nonempty": True})
     port: str = field(default="/dev/ttyUSB0", metadata={"nonempty": True})
     baud: int = field(default=115200, metadata={"gt": 0, "unit": "bit/s"})
 

@@ -23,7 +23,7 @@ from aeromap import frames, timebase
 from aeromap.formats import mip, nmea, novatel, pcap, rtklib_pos, vlp16
 from aeromap import schema
 from aeromap.pipeline.files import atomic_path, staged_folder
-from aeromap.pipeline.tables import write_table
+from aeromap.pipeline.tables import origin_metadata, write_table
 from aeromap.rig import Rig, check_rig, dump_flight_toml
 from aeromap.sim import flight, lidar, missions, sensors
 from aeromap.sim.environment import Environment
@@ -97,7 +97,9 @@ def _write_flight(spec: SimulationSpec, out: Path, name: str, progress) -> tuple
     counts["gnss_epochs"] = n_epochs
     counts["gnss_float_epochs"] = int((~gnss.fixed).sum())
     counts["gnss_outliers"] = int(gnss.outlier.sum())
-    write_table(out / "truth/trajectory.parquet", _truth_table(truth, spec.rig.imu.rate_hz, start_gps, origin))
+    write_table(out / "truth/trajectory.parquet", _truth_table(truth, spec.rig.imu.rate_hz, start_gps, origin),
+                metadata={"product": "simulated truth of the body origin", "origin": origin_metadata(origin),
+                          "configuration": {"mission": str(spec.mission), "seed": spec.seed}})
     with atomic_path(out / "truth/scene.json") as tmp:
         tmp.write_text(scene.to_json())
     if spec.with_lidar:

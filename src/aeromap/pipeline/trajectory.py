@@ -21,10 +21,11 @@ import numpy as np
 
 from aeromap import frames
 from aeromap.errors import ConfigError
+from aeromap.formats import rtklib_pos
 from aeromap.nav import align, ins, linear_kf
 from aeromap.pipeline.files import temp_path as staged_path
 from aeromap.pipeline.navdata import GnssTable, ImuTable
-from aeromap.pipeline.tables import table_kind, write_table
+from aeromap.pipeline.tables import origin_metadata, table_kind, write_table
 from aeromap.rig import Rig
 
 FILTERS = ("kf12", "kf18", "ins")
@@ -328,6 +329,16 @@ def default_path(flight, filter: str) -> Path:
     return Path(flight) / "products" / f"trajectory_{filter}.parquet"
 
 
+EPOCH_FIELDS = {
+    "quality": {"values": {str(k): v for k, v in {0: "none", **rtklib_pos.Q_NAMES}.items()},
+                "description": "solution quality (RTKLIB Q)"},
+    **{f"innov_{k}": {"unit": "m", "frame": "NED", "description": "innovation, measured - predicted"} for k in "ned"},
+    "nis": {"unit": "1", "description": "normalized innovation squared"},
+    "flag": {"values": {str(k): v for k, v in ins.FLAG_NAMES.items()}, "description": "what the filter did"},
+    "accepted": {"description": "used by the filter"},
+}
+
+
 def write(product: TrajectoryProduct, out) -> Path:
     """Write the table, its epochs table and its JSON beside it. The JSON goes last and the old one
     first, so a set without its JSON is visibly incomplete (products go through the manifest)."""
@@ -349,13 +360,29 @@ def write(product: TrajectoryProduct, out) -> Path:
     return out
 
 
+def _in_flight(path: str | None, flight: str | None) -> str | None:
+    """``path`` relative to the flight folder when inside it (raw/imu.mip), else as given."""
+    if path is None or flight is None:
+        return path
+    try:
+        return str(Path(path).resolve().relative_to(Path(flight).resolve()))
+    except ValueError:
+        return path
+
+
 def write_files(product: TrajectoryProduct, out: Path, paths: dict) -> None:
     """Write the three files of a trajectory whose table is ``out`` into ``paths`` (final name ->
     the name to write now, e.g. a temporary one)."""
     out = Path(out)
     kind = table_kind(out)
     epochs_path, json_path = sidecars(out)
-    write_table(paths[out], product.columns, kind)
-    write_table(paths[epochs_path], product.epochs, kind)
+    m = product.meta
+    about = {"filter": m.get("filter"), "smoothed": m.get("smoothed"),  # no paths: a copied flight makes the same bytes
+             "origin": origin_metadata(m["origin_lat_lon_rad_h_m"]),
+             "source": {k: _in_flight(m.get(k), m.get("flight")) for k in ("imu", "gnss")},
+             "configuration": m.get("options")}
+    write_table(paths[out], product.columns, kind, metadata={"product": "trajectory of the body origin", **about})
+    write_table(paths[epochs_path], product.epochs, kind, metadata={"product": "trajectory GNSS epochs", **about},
+                fields=EPOCH_FIELDS)
     paths[json_path].write_text(json.dumps({**product.meta, "trajectory": str(out), "epochs": str(epochs_path)},
                                            indent=1))
