@@ -122,7 +122,7 @@ CASES = [
     ("evaluate trajectory", "evaluate trajectory {ws}/dir --truth {truth}", ["dir"]),
     ("evaluate trajectory", "evaluate trajectory {traj} --truth {ws}/missing.parquet", ["missing.parquet"]),
     ("evaluate trajectory", "evaluate trajectory {traj} --truth {ws}/random.parquet", ["random.parquet"]),
-    ("evaluate trajectory", "evaluate trajectory {traj} --truth {truth} --plots {ws}/afile", ["afile"]),
+    ("evaluate trajectory", "evaluate trajectory {traj} --truth {truth} --plots {ws}/afile", ["afile", "not a folder"]),
     ("evaluate trajectory", "evaluate trajectory {traj} --truth {truth} --outages foo", ["--outages"]),
     ("cloud", "cloud {flight} --out {ws}/c.las --trajectory {ws}/missing.parquet", ["missing.parquet"]),
     ("cloud", "cloud {flight} --out {ws}/c.las --trajectory {ws}/random.parquet", ["random.parquet"]),
@@ -160,7 +160,7 @@ CASES = [
     ("record", "record --rig {rig} --out {ws}/flights --bridge-port 9 --bridge-host 0.0.0.0",
      ["--bridge-host 0.0.0.0", "--bridge-token"]),
     ("imu configure", "imu configure --rig {ws}/missing.toml", ["missing.toml"]),
-    ("imu configure", "imu configure --rig {rig} --port {ws}/no-such-port", ["no-such-port"]),
+    ("imu configure", "imu configure --rig {rig} --port {ws}/no-such-port", ["--port", "no-such-port", "No such file"]),
     ("imu configure", "imu configure --rig {rig} --timeout -1", ["--timeout -1", "> 0"]),
     ("imu configure", "imu configure --rig {rig} --retries -1", ["--retries -1", ">= 0"]),
     ("emulate", "emulate lidar --pcap {ws}/missing.pcap", ["missing.pcap"]),
@@ -172,6 +172,23 @@ CASES = [
     ("emulate", "emulate imu --mip {mip} --link {ws}/afile/imu-link", ["afile"]),
     ("emulate", "emulate gnss --novatel {ws}/missing.gps --link {ws}/gnss-link", ["missing.gps"]),
     ("emulate", "emulate gnss --novatel {novatel} --link {ws}/gnss-link --rate 0", ["--rate 0", "> 0"]),
+    ("process", "process {ws}/missing", ["missing"]),
+    ("process", "process {ws}/flight_rig5", ["flight_rig5", "not a table"]),
+    ("process", "process {flight} --config {ws}/config_unknown.toml", ["config_unknown.toml", "filtre"]),
+    ("process", "process {flight} --config {ws}/config_bad.toml", ["config_bad.toml", "max_range_m", "-1"]),
+    ("process", "process {flight} --config {ws}/binary.toml", ["binary.toml"]),
+    ("process", "process {flight} --until foo", ["--until", "foo"]),
+    ("process-day", "process-day {ws}/afile", ["afile"]),
+    ("process-day", "process-day {ws}/dir --workers 0", ["--workers 0"]),
+    ("report", "report {ws}/missing", ["missing"]),
+    ("report", "report {flight} --out {ws}/dir", ["dir"]),
+    ("config show", "config show {flight} --config {ws}/config_unknown.toml", ["config_unknown.toml", "filtre"]),
+    ("import ulog", "import ulog {ws}/random.bin --out {ws}/imp", ["random.bin"]),
+    ("import ulog", "import ulog {ws}/missing.ulg --out {ws}/imp", ["missing.ulg"]),
+    ("import dataflash", "import dataflash {ws}/random.bin --out {ws}/imp", ["random.bin"]),
+    ("import dataflash", "import dataflash {ws}/empty.bin --out {ws}/imp", ["empty.bin"]),
+    ("import novatel-ins", "import novatel-ins {ws}/random.bin --out {ws}/ins.parquet", ["random.bin"]),
+    ("import novatel-ins", "import novatel-ins {novatel} --out {ws}/ins.parquet --lever-arm 1,2", ["--lever-arm"]),
     ("demo", "demo --duration 0 --out {ws}/demo", ["--duration 0", "> 6"]),
     ("demo", "demo --out {ws}/afile --duration 10", ["afile"]),
 ]
@@ -221,6 +238,8 @@ def _workspace(tmp_path_factory, data_dir_module, busy_port: int) -> dict:
     (root / "wrong_keys.json").write_text('{"a": 1}')
     (root / "binary.toml").write_bytes(bytes(range(256)) * 4)
     (root / "empty.toml").write_text("")
+    (root / "config_unknown.toml").write_text("[trajectory]\nfiltre = \"ins\"\n")
+    (root / "config_bad.toml").write_text("[cloud]\nmax_range_m = -1\n")
     (root / "waypoints_nan.csv").write_text("0,0,-30\nnan,5,-30\n")
     rig_text = dump_flight_toml(Rig(), {})
     (root / "rig.toml").write_text(rig_text)

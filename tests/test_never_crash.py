@@ -97,8 +97,8 @@ def test_rtklib_raises_only_its_error(data):
 
 
 @settings(max_examples=60, deadline=None)
-@given(st.lists(st.binary(max_size=60).filter(lambda b: b"\n" not in b and b"\r" not in b), min_size=1,
-                max_size=6))
+@given(st.lists(st.binary(max_size=60).filter(lambda b: len(("x" + b.decode("utf-8", "replace")).splitlines()) == 1),
+                min_size=1, max_size=6))
 def test_rtklib_solution_lines_among_junk_lines_are_all_read(junk_lines):
     n = 20
     text = rtklib_pos.serialize({"t_gps": 1_400_000_000.0 + np.arange(n), "lat_deg": np.full(n, 50.1),

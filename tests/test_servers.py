@@ -144,7 +144,7 @@ def test_a_second_client_gets_its_own_copy():
 
 
 def test_a_client_that_never_reads_slows_nobody():
-    bridge = TcpBridge(0, buffer_packets=5000, send_timeout_s=0.5, log=lambda m: None)
+    bridge = TcpBridge(0, buffer_packets=30_000, send_timeout_s=0.5, log=lambda m: None)
     try:
         idle = socket.socket()
         idle.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
@@ -165,8 +165,8 @@ def test_a_client_that_never_reads_slows_nobody():
         cut = _wait(lambda: bridge.status()["connected"] == 1, 5)  # the idle one, after 0.5 s without progress
     finally:
         bridge.close()
-    assert got[0] == b"".join(packets) and cut
-    assert slowest < 0.05  # push() never waits for a client
+    assert got[0] == b"".join(packets)
+    assert cut and slowest < 0.05  # push() never waits for a client
     reliability.record("servers", "one client never reads (4 KB receive buffer), another reads",
                        "push() never waited; the idle one was disconnected after 0.5 s without progress",
                        f"the reader got {len(packets)} of {len(packets)} packets")

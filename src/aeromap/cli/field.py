@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import os
 import signal
 import threading
 import time
@@ -126,7 +127,8 @@ def configure_cmd(rig: Path = typer.Option(..., "--rig", help="Rig / flight TOML
     try:
         link = serial.Serial(device or r.imu.port, r.imu.baud, timeout=0.02)
     except OSError as e:  # pyserial's SerialException is one
-        raise ConfigError(f"cannot open the IMU port {device or r.imu.port}: {e}") from None
+        raise ConfigError(f"--port {device or r.imu.port}: cannot open it ({os.strerror(e.errno) if e.errno else e})"
+                          ) from None
     with link:
         result = configure(MipSession(link, timeout_s=timeout, retries=retries,
                                       log=lambda m: con.print(f"[yellow]{m}[/yellow]", highlight=False)),

@@ -11,7 +11,8 @@ from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from rich.table import Table
 
-from aeromap.cli.common import reported_errors
+from aeromap.cli.common import number, reported_errors
+from aeromap.errors import ConfigError
 
 config_app = typer.Typer(no_args_is_help=True, help="The processing configuration.")
 
@@ -96,8 +97,9 @@ def process_cmd(flight: Path = typer.Argument(..., help="Flight folder."),
 
 
 def process_day_cmd(day: Path = typer.Argument(..., help="Folder holding flight folders (at any depth)."),
-                    workers: int = typer.Option(None, "--workers", help="Worker processes of the local Dask "
-                                                                        "cluster (default: one per core)."),
+                    workers: int = typer.Option(None, "--workers", parser=number(integer=True, ge=1, le=1024),
+                                                help="Worker processes of the local Dask cluster (default: one "
+                                                     "per core)."),
                     scheduler: str = typer.Option(None, "--scheduler", help="Address of an existing Dask scheduler "
                                                                             "(e.g. tcp://10.0.0.5:8786) instead of a "
                                                                             "local cluster."),
@@ -150,12 +152,12 @@ def report_cmd(flight: Path = typer.Argument(..., help="Flight folder."),
     from aeromap.pipeline.files import atomic_path
     from aeromap.pipeline.process import process_flight
 
+    if out is not None and (out.is_dir() or out.suffix.lower() != ".html"):
+        raise ConfigError(f"--out {out}: allowed: the path of an .html file")
     con = Console(stderr=True)
     with reported_errors(), StageBars(con, con.is_terminal) as bars:
         s = process_flight(flight, config=config, on_progress=bars)
         if "report" not in s["stages"]:
-            from aeromap.errors import ConfigError
-
             raise ConfigError("[report] enabled = false in the configuration: no report written")
         path = Path(s["stages"]["report"]["files"][0])
         if out is not None:

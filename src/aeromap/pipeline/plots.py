@@ -28,8 +28,7 @@ def _save(fig, path: Path) -> Path:
 def truth_figures(traj: dict, truth: dict, raw: dict | None, out_dir, label: str) -> list[Path]:
     """Position and attitude errors with ±3σ bands; filtered vs measured vs true roll and down."""
     plt = _figure()
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    out_dir = Path(out_dir)  # made by the first figure's atomic write (which refuses a file in the way)
     t = traj["t_gps"]
     inside = (t >= truth["t_gps"][0]) & (t <= truth["t_gps"][-1])
     t = t[inside]
