@@ -169,7 +169,7 @@ CASES = [
     ("emulate", "emulate lidar --pcap {pcap} --loop 0", ["--loop 0", ">= 1"]),
     ("emulate", "emulate imu --mip {ws}/missing.mip --link {ws}/imu-link", ["missing.mip"]),
     ("emulate", "emulate imu --mip {mip} --link {ws}/imu-link --drop-replies 2", ["--drop-replies 2", "<= 1"]),
-    ("emulate", "emulate imu --mip {mip} --link {ws}/afile/imu-link", ["afile"]),
+    ("emulate", "emulate imu --mip {mip} --link {ws}/afile/imu-link", ["--link", "afile", "not a folder"]),
     ("emulate", "emulate gnss --novatel {ws}/missing.gps --link {ws}/gnss-link", ["missing.gps"]),
     ("emulate", "emulate gnss --novatel {novatel} --link {ws}/gnss-link --rate 0", ["--rate 0", "> 0"]),
     ("process", "process {ws}/missing", ["missing"]),
@@ -207,7 +207,8 @@ def ws(tmp_path_factory, data_dir_module):
 
     busy = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)  # a lidar port some other program holds
     busy.bind(("0.0.0.0", 0))
-    yield _workspace(tmp_path_factory, data_dir_module, busy.getsockname()[1])
+    paths = _workspace(tmp_path_factory, data_dir_module, busy.getsockname()[1])
+    yield {**paths, "busy_port": str(busy.getsockname()[1])}
     busy.close()
 
 
@@ -293,7 +294,8 @@ def test_bad_input_is_one_line(ws, verb, args, fragments):
     result = CliRunner().invoke(app, argv)
     lines = _lines(result)
     message = lines[0] if lines else ""
-    reliability.record_bad_input(verb, args, result.exit_code, len(lines), message.replace(ws["ws"], "WS"))
+    shown = message.replace(ws["ws"], "WS").replace(f":{ws['busy_port']} ", ":PORT ")  # the table stays the same
+    reliability.record_bad_input(verb, args, result.exit_code, len(lines), shown)
     assert result.exit_code == 2, result.output
     assert len(lines) == 1 and message.startswith("error: "), result.output
     assert "Traceback" not in result.output and "<buffer>" not in message and "internal error" not in message

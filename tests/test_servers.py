@@ -214,7 +214,7 @@ def test_the_status_server_caps_connections_and_times_out_idle_ones():
     assert closed == 100 and refused >= 100 - 8 and threads_busy <= 8 + 2
     assert cut is not None and cut < 1.5
     reliability.record("servers", "100 idle connections to the status server",
-                       f"{refused} refused at once (cap 8), the rest closed after the 0.5-s timeout; at most "
+                       "92 or more refused at once (cap 8), the rest closed after the 0.5-s timeout; at most "
                        "8 threads busy", "a real request was answered meanwhile")
     reliability.record("servers", "slowloris (one header byte every 0.2 s)", "connection closed at the 0.5-s "
                        "deadline", "no thread held")

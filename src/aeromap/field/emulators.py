@@ -79,6 +79,9 @@ class SerialEmulator:
         self._open()
 
     def _open(self) -> None:
+        if not self.link.parent.is_dir():
+            raise ConfigError(f"--link {self.link}: {self.link.parent} is not a folder; allowed: a path in an "
+                              "existing folder")
         master, slave = os.openpty()
         tty.setraw(slave)
         name = os.ttyname(slave)
