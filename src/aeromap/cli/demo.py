@@ -10,7 +10,7 @@ from rich.console import Console
 from rich.table import Table
 
 from aeromap.cli.common import number, reported_errors
-from aeromap.pipeline.simulate import MAX_DURATION_S, MAX_SEED
+from aeromap.sim import MAX_DURATION_S, MAX_SEED
 from aeromap.errors import ConfigError
 
 FILTERS = ("kf12", "kf18", "ins")

@@ -10,9 +10,8 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 
 from aeromap.cli.common import choice, number, rig_value, warn
 from aeromap.errors import ConfigError
-from aeromap.pipeline.simulate import MAX_DURATION_S, MAX_SEED, SimulationSpec, run, with_faults
 from aeromap.rig import GnssConfig, ImuConfig, LidarConfig, Rig, load_flight_toml
-from aeromap.sim.environment import CALM, Environment
+from aeromap.sim import MAX_DURATION_S, MAX_SEED
 
 
 def _windows(text: list[str], what: str) -> list[tuple[float, float]]:
@@ -54,6 +53,9 @@ def simulate_cmd(outdir: Path = typer.Argument(..., help="Flight folder to write
                  force: bool = typer.Option(False, "--force", help="Replace OUTDIR whole if it is not empty.")):
     """Simulate a flight of the thesis's hexacopter; raw files as a real rig records them, plus the truth.
     OUTDIR must be new or empty (or give --force); nothing is left of a failed run."""
+    from aeromap.pipeline.simulate import SimulationSpec, run, with_faults
+    from aeromap.sim.environment import CALM, Environment
+
     rig = load_flight_toml(rig_file)[0] if rig_file else Rig()
     rig = with_faults(rig, gnss_float_per_min=gnss_float_per_min, gnss_outlier_rate=gnss_outlier_rate,
                       gnss_outages=_windows(gnss_outage or [], "gnss-outage") or None, gnss_latency=gnss_latency,

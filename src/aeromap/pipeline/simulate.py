@@ -25,13 +25,11 @@ from aeromap import schema
 from aeromap.pipeline.files import atomic_path, staged_folder
 from aeromap.pipeline.tables import origin_metadata, write_table
 from aeromap.rig import Rig, check_rig, dump_flight_toml
-from aeromap.sim import flight, lidar, missions, sensors
+from aeromap.sim import MAX_DURATION_S, MAX_SEED, flight, lidar, missions, sensors
 from aeromap.sim.environment import Environment
 from aeromap.sim.scene import Scene, survey_scene
 
 GEOID_UNDULATION_M = 45.0  # constant separation used to write BESTPOS heights above MSL
-MAX_DURATION_S = 7200.0  # the whole truth (1 kHz) is held in memory: about 1 GB per hour
-MAX_SEED = 2 ** 32 - 1
 
 
 @dataclass
