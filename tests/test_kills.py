@@ -42,7 +42,7 @@ from aeromap.cli.main import app
 app(sys.argv[1:], prog_name="aeromap")
 """
 
-reliability.expect("kills", 6)
+reliability.expect("kills", 7)
 
 
 @pytest.fixture(scope="module")
@@ -102,12 +102,13 @@ def test_lidar_decode_killed(work, tmp_path):
     _row("lidar decode -> LAZ", "SIGKILL", True, "0 (swept by the rerun)", identical)
 
 
-def test_lidar_decode_terminated(work, tmp_path):
+@pytest.mark.parametrize("sig,code", [(signal.SIGTERM, 143), (signal.SIGINT, 130)])
+def test_lidar_decode_terminated(work, tmp_path, sig, code):
     pcap = str(work / "flight/raw/lidar.pcap")
     out = tmp_path / "returns.parquet"
-    code, temp = _killed(["lidar", "decode", pcap, "--out", str(out)], out.name, signal.SIGTERM, tmp_path)
-    assert code == 143 and not Path(temp).exists() and not out.exists() and not _partials(tmp_path)
-    _row("lidar decode -> Parquet", "SIGTERM", True, "0 (removed by the process itself, exit 143)", True)
+    got, temp = _killed(["lidar", "decode", pcap, "--out", str(out)], out.name, sig, tmp_path)
+    assert got == code and not Path(temp).exists() and not out.exists() and not _partials(tmp_path)
+    _row("lidar decode -> Parquet", sig.name, True, f"0 (removed by the process itself, exit {code})", True)
 
 
 def test_cloud_killed(work, tmp_path):

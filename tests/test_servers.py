@@ -19,7 +19,7 @@ from aeromap.formats import mip
 from aeromap.rig import Rig, dump_flight_toml
 from test_field import _free_ports, _free_tcp_port, _wait
 
-reliability.expect("servers", 8)
+reliability.expect("servers", 9)
 
 
 def _packets(n, start=0, fields=1):
@@ -207,14 +207,60 @@ def test_the_status_server_caps_connections_and_times_out_idle_ones():
                     break
             except (TimeoutError, BlockingIOError):
                 pass
-        refused = server.refused
+        gave_way = server.refused + server.evicted
     finally:
         server.shutdown()
     assert body == {"ok": True} and latency < 1.0
-    assert closed == 100 and refused >= 100 - 8 and threads_busy <= 8 + 2
+    assert closed == 100 and gave_way >= 100 - 8 and threads_busy <= 8 + 2
     assert cut is not None and cut < 1.5
     reliability.record("servers", "100 idle connections to the status server",
-                       "92 or more refused at once (cap 8), the rest closed after the 0.5-s timeout; at most "
-                       "8 threads busy", "a real request was answered meanwhile")
+                       "at most 8 held at once (8 threads): the oldest evicted for a newcomer, or refused, or closed "
+                       "at the 0.5-s timeout", "a real request was answered meanwhile")
     reliability.record("servers", "slowloris (one header byte every 0.2 s)", "connection closed at the 0.5-s "
                        "deadline", "no thread held")
+
+
+def test_a_recording_loses_nothing_while_its_status_server_is_abused(data_dir, tmp_path):
+    from aeromap.field.emulators import LidarEmulator
+    from aeromap.field.recorder import Recorder
+    from aeromap.formats import pcap
+
+    rig = Rig()
+    rig.lidar.data_port, rig.lidar.position_port = _free_ports(2)
+    rig_file = tmp_path / "rig.toml"
+    rig_file.write_text(dump_flight_toml(rig, {}))
+    rec = Recorder(rig_file, tmp_path / "flights", serial=False, host="127.0.0.1", echo=lambda m: None)
+    server = live.serve(rec.status, _free_tcp_port(), max_connections=8, timeout_s=0.5)
+    port = server.server_address[1]
+    stop, answered = threading.Event(), []
+
+    def hammer(k):
+        while not stop.is_set():
+            try:
+                urllib.request.urlopen(f"http://127.0.0.1:{port}/status", timeout=2).read()
+                answered.append(k)
+            except OSError:
+                pass  # evicted by another poller's newer connection: it tries again
+
+    idle = [socket.create_connection(("127.0.0.1", port), timeout=5) for _ in range(50)]
+    workers = [threading.Thread(target=hammer, args=(k,)) for k in range(4)]
+    rec.start()
+    for w in workers:
+        w.start()
+    try:
+        sent = LidarEmulator(data_dir / "vlp16/rlu_vlp16_100pkts_with_pos.pcap", data_port=rig.lidar.data_port,
+                             position_port=rig.lidar.position_port, loop=20, speed=10.0).run()
+        assert _wait(lambda: rec.status()["sensors"]["lidar"]["packets_total"] == sent, 10)
+    finally:
+        stop.set()
+        for w in workers:
+            w.join(5)
+        server.shutdown()
+        rec.stop()
+        for c in idle:
+            c.close()
+    recorded = len(pcap.read_all(np.fromfile(rec.folder / "raw/lidar.pcap", np.uint8))[0])
+    assert recorded == sent and set(answered) == {0, 1, 2, 3}  # every poller got answers despite the idle ones
+    reliability.record("servers", "50 idle connections and 4 clients polling the status server as fast as they can, "
+                       "during a recording", "every poller answered (idle connections evicted for them)",
+                       f"{sent} of {sent} lidar packets recorded")

@@ -18,10 +18,14 @@ MAX_CONNECTIONS = 16
 REQUEST_TIMEOUT_S = 2.0  # a connection idle, or slower than this to send its request, is closed
 
 
+EVICT_AFTER_S = 0.05  # a connection older than this, still being served, gives way to a newcomer when all are taken
+
+
 class StatusServer(ThreadingHTTPServer):
-    """A few threads at most: connections beyond ``max_connections`` are closed at once, and each
+    """A few threads at most: ``max_connections`` at once. When all are taken, the oldest gives way
+    to a newcomer (a request takes a millisecond: the oldest is an idle or a slow one), and each
     connection is closed ``timeout_s`` after it was accepted (idle, or sending its request too
-    slowly) by one reaper thread."""
+    slowly) by one reaper thread. So idle connections cannot keep the status from its readers."""
 
     daemon_threads = True
     request_queue_size = 128  # accepted at once (and refused if over the cap), not left in the kernel's queue
@@ -29,7 +33,7 @@ class StatusServer(ThreadingHTTPServer):
     def __init__(self, address, handler, *, max_connections: int, timeout_s: float):
         self.slots = threading.BoundedSemaphore(max_connections)
         self.timeout_s = timeout_s
-        self.refused = 0
+        self.refused = self.evicted = 0
         self._deadlines: dict = {}
         self._lock = threading.Lock()
         self._closed = threading.Event()
@@ -38,9 +42,11 @@ class StatusServer(ThreadingHTTPServer):
 
     def process_request(self, request, client_address):
         if not self.slots.acquire(blocking=False):
-            self.refused += 1
-            self.shutdown_request(request)
-            return
+            self._evict_oldest()
+            if not self.slots.acquire(timeout=0.2):
+                self.refused += 1
+                self.shutdown_request(request)
+                return
         request.settimeout(self.timeout_s)
         with self._lock:
             self._deadlines[request] = time.monotonic() + self.timeout_s
@@ -57,6 +63,16 @@ class StatusServer(ThreadingHTTPServer):
                 self.slots.release()
 
         threading.Thread(target=run, name="status-request", daemon=True).start()
+
+    def _evict_oldest(self) -> None:
+        with self._lock:
+            if not self._deadlines:
+                return
+            oldest, deadline = min(self._deadlines.items(), key=lambda item: item[1])
+        if time.monotonic() - (deadline - self.timeout_s) > EVICT_AFTER_S:
+            self.evicted += 1
+            with contextlib.suppress(OSError):
+                oldest.shutdown(socket.SHUT_RDWR)
 
     def _reap(self) -> None:
         while not self._closed.wait(0.05):
