@@ -189,6 +189,9 @@ CASES = [
     ("import dataflash", "import dataflash {ws}/empty.bin --out {ws}/imp", ["empty.bin"]),
     ("import novatel-ins", "import novatel-ins {ws}/random.bin --out {ws}/ins.parquet", ["random.bin"]),
     ("import novatel-ins", "import novatel-ins {novatel} --out {ws}/ins.parquet --lever-arm 1,2", ["--lever-arm"]),
+    ("serve", "serve --root {ws}/missing", ["missing"]),
+    ("serve", "serve --root {ws} --port 70000", ["--port 70000", "65535"]),
+    ("serve", "serve --root {ws} --status-port 0", ["--status-port 0", ">= 1"]),
     ("demo", "demo --duration 0 --out {ws}/demo", ["--duration 0", "> 6"]),
     ("demo", "demo --out {ws}/afile --duration 10", ["afile"]),
 ]

@@ -20,8 +20,8 @@ import typer
 from typer.core import TyperGroup
 
 from aeromap import __version__
-from aeromap.cli import (cloud, demo, evaluate, field, importers, inspect, lidar, noise, process, simulate, stats,
-                         trajectory)
+from aeromap.cli import (cloud, demo, evaluate, field, importers, inspect, lidar, noise, process, serve, simulate,
+                         stats, trajectory)
 from aeromap.cli.common import error_line, is_finite_number, say
 from aeromap.errors import AeromapError, ConfigError
 
@@ -158,6 +158,7 @@ app.command("cloud")(cloud.cloud_cmd)
 app.command("trajectory")(trajectory.trajectory_cmd)
 app.add_typer(evaluate.app, name="evaluate")
 app.command("record")(field.record_cmd)
+app.command("serve")(serve.serve_cmd)
 app.add_typer(field.imu_app, name="imu")
 app.add_typer(field.emulate_app, name="emulate")
 app.add_typer(lidar.app, name="lidar")
