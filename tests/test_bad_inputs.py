@@ -277,9 +277,9 @@ def _workspace(tmp_path_factory, data_dir_module, busy_port: int) -> dict:
 
 @pytest.fixture(scope="module")
 def data_dir_module():
-    from conftest import DATA
+    from pathlib import Path
 
-    return DATA
+    return Path(__file__).parent / "data"
 
 
 def _lines(result) -> list[str]:
