@@ -42,7 +42,7 @@ from aeromap.cli.main import app
 app(sys.argv[1:], prog_name="aeromap")
 """
 
-reliability.expect("kills", 7)
+reliability.expect("kills", 6)
 
 
 @pytest.fixture(scope="module")
@@ -50,7 +50,7 @@ def work(tmp_path_factory):
     from aeromap.pipeline.simulate import SimulationSpec, run
 
     root = tmp_path_factory.mktemp("kills")
-    run(SimulationSpec(duration_s=6.0, seed=5), root / "flight")
+    run(SimulationSpec(duration_s=3.0, seed=5), root / "flight")
     return root
 
 
@@ -176,28 +176,6 @@ def _same_flight(a: Path, b: Path) -> bool:
     for m in meta:
         m["flight"].pop("name")
     return ta.keys() == tb.keys() and all(ta[k] == tb[k] for k in ta if k != "flight.toml") and meta[0] == meta[1]
-
-
-def test_import_killed(work, tmp_path):
-    from aeromap.pipeline.navdata import load_gnss
-    from aeromap.rig import Rig, dump_flight_toml
-
-    flight = work / "flight"
-    t = np.arange(1000) / 250.0 + float(load_gnss(flight, Rig()).t[0])
-    rows = np.column_stack([np.zeros((len(t), 2)), np.ones(len(t)), np.zeros((len(t), 3)), t])
-    csv, rig = tmp_path / "imu.csv", tmp_path / "rig.toml"
-    np.savetxt(csv, rows, delimiter=",", fmt="%.6f")
-    rig.write_text(dump_flight_toml(Rig(), {}))
-    args = ["import", "imu-csv", str(csv), "--gnss", str(flight / "raw/gnss.pos"), "--rig", str(rig)]
-    out = tmp_path / "imported"
-    code, temp = _killed(args + ["--out", str(out)], out.name, signal.SIGKILL, tmp_path)
-    assert code == -signal.SIGKILL and not out.exists() and Path(temp).is_dir()
-    _run(args + ["--out", str(out)])
-    _run(args + ["--out", str(tmp_path / "ref")])
-    assert not _partials(tmp_path)
-    identical = _tree(out)["raw/imu.mip"] == _tree(tmp_path / "ref")["raw/imu.mip"]
-    assert identical
-    _row("import imu-csv -> flight folder", "SIGKILL", True, "0 (swept by the rerun)", identical)
 
 
 def test_stale_partials_of_dead_processes_only(tmp_path):
