@@ -27,8 +27,20 @@ def _windows(text: list[str], what: str) -> list[tuple[float, float]]:
     return out
 
 
+def _angles(text: str) -> tuple:
+    try:
+        values = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        values = ()
+    if len(values) != 3 or not all(abs(v) <= 360 for v in values):
+        raise ConfigError(f"--imu-mounting {text!r}: allowed: ROLL,PITCH,YAW in degrees (-360..360)")
+    return values
+
+
 def simulate_cmd(outdir: Path = typer.Argument(..., help="Flight folder to write."),
-                 mission: str = typer.Option("survey", help="survey, hover, static or a waypoint CSV file (n,e,d)."),
+                 mission: str = typer.Option("survey", help="survey, hover, static, crab (the survey flown "
+                                                            "sideways), walk (hand-held), vehicle (a car that "
+                                                            "reverses) or a waypoint CSV file (n,e,d)."),
                  duration: float = typer.Option(None, parser=number(gt=0, le=MAX_DURATION_S, unit="s"),
                                                 help="Seconds to fly (default: one circuit of the mission)."),
                  seed: int = typer.Option(0, parser=number(integer=True, ge=0, le=MAX_SEED),
@@ -50,6 +62,13 @@ def simulate_cmd(outdir: Path = typer.Argument(..., help="Flight folder to write
                                                       help="Constant yaw error of the IMU's filter (deg)."),
                  reorder_fraction: float = typer.Option(None, parser=rig_value(LidarConfig, "reorder_fraction"),
                                                         help="Fraction of UDP packets delayed 1-4 ms."),
+                 imu_mounting: str = typer.Option(None, help="IMU mounted rotated: ROLL,PITCH,YAW (deg, sensor to "
+                                                             "body; the rig file says so)."),
+                 imu_noise_factor: float = typer.Option(1.0, parser=number(gt=0, le=1000),
+                                                        help="The IMU's noise is this many times the rig's "
+                                                             "(flight.toml keeps the rig's: a datasheet-only rig)."),
+                 no_imu_attitude: bool = typer.Option(False, "--no-imu-attitude",
+                                                      help="The IMU outputs no attitude of its own (no MIP 0x82)."),
                  force: bool = typer.Option(False, "--force", help="Replace OUTDIR whole if it is not empty.")):
     """Simulate a flight of the thesis's hexacopter; raw files as a real rig records them, plus the truth.
     OUTDIR must be new or empty (or give --force); nothing is left of a failed run."""
@@ -60,9 +79,11 @@ def simulate_cmd(outdir: Path = typer.Argument(..., help="Flight folder to write
     rig = with_faults(rig, gnss_float_per_min=gnss_float_per_min, gnss_outlier_rate=gnss_outlier_rate,
                       gnss_outages=_windows(gnss_outage or [], "gnss-outage") or None, gnss_latency=gnss_latency,
                       pps_lost=_windows(pps_lost or [], "pps-lost") or None, return_mode=return_mode,
-                      heading_offset_deg=heading_offset, reorder_fraction=reorder_fraction)
+                      heading_offset_deg=heading_offset, reorder_fraction=reorder_fraction,
+                      imu_mounting_rpy_deg=_angles(imu_mounting) if imu_mounting else None)
     spec = SimulationSpec(mission=mission, duration_s=duration, seed=seed, with_lidar=not no_lidar, rig=rig,
-                          env=CALM if calm else Environment())
+                          env=CALM if calm else Environment(), imu_noise_factor=imu_noise_factor,
+                          imu_attitude=not no_imu_attitude)
     con = Console(stderr=True)
     with Progress(TextColumn("simulating lidar"), BarColumn(), TimeRemainingColumn(), console=con,
                   transient=True, disable=not con.is_terminal) as bar:

@@ -60,12 +60,21 @@ def _auto_or_bool(v) -> str | None:
 
 
 def _heading(v) -> str | None:
-    if isinstance(v, str) and v in ("auto", "imu", "gnss"):
+    if isinstance(v, str) and v in ("auto", "imu", "align", "gnss"):
         return None
     try:
-        return None if math.isfinite(float(v)) else "auto, imu, gnss or a heading in degrees"
+        return None if math.isfinite(float(v)) else "auto, imu, align, gnss or a heading in degrees"
     except (TypeError, ValueError):
-        return "auto, imu, gnss or a heading in degrees"
+        return "auto, imu, align, gnss or a heading in degrees"
+
+
+def _time_offset(v) -> str | None:
+    if v in ("auto", "off"):
+        return None
+    try:
+        return None if abs(float(v)) <= 10.0 else "auto, off or seconds within ±10"
+    except (TypeError, ValueError):
+        return "auto, off or seconds within ±10"
 
 
 def _outages(v) -> str | None:
@@ -115,7 +124,14 @@ SCHEMA: dict[str, dict[str, Key]] = {
                       one_of("ins", "kf18", "kf12")),
         "gnss": Key("auto", (str,), "GNSS source: auto (.pos, else NovAtel, else NMEA), pos, novatel, nmea",
                     one_of("auto", "pos", "novatel", "nmea")),
-        "heading": Key("auto", (str, int, float), "initial heading: auto, imu, gnss or degrees", _heading),
+        "heading": Key("auto", (str, int, float), "initial heading: auto, imu, align (from the data), gnss "
+                                                  "(course) or degrees", _heading),
+        "time_offset": Key("auto", (str, int, float), "ins: IMU-GNSS time offset: auto (estimated), off or seconds",
+                           _time_offset),
+        "time_scale": Key("gnss", (str,), "ins: times of the output: gnss (the solution's) or imu",
+                          one_of("gnss", "imu")),
+        "noise": Key("auto", (str,), "ins: IMU noise: auto (the flight's in motion, at least the rig's) or rig",
+                     one_of("auto", "rig")),
         "smooth": Key(True, (bool,), "ins: run the RTS smoother after the forward filter"),
         "attitude": Key("auto", (str,), "ins: updates from the IMU's own attitude output",
                         one_of("auto", "off", "tilt", "full")),

@@ -35,7 +35,7 @@ from aeromap.pipeline.stats import flight_stats
 from aeromap.pipeline.tables import read_table
 
 # Bump a stage's number when what it writes changes meaning without its code changing.
-VERSIONS = {"tables": 1, "trajectory": 1, "cloud": 1, "report": 1}
+VERSIONS = {"tables": 1, "trajectory": 2, "cloud": 1, "report": 1}
 
 
 @dataclass
@@ -176,7 +176,8 @@ def compute_options(section: dict) -> dict:
     return {"filter": s["filter"], "smooth": s["smooth"], "heading": str(s["heading"]),
             "outages": trajectories.Outages.parse(s["outages"]) if s["outages"] else None,
             "rate_hz": s["rate_hz"] or None, "gnss_source": s["gnss"], "attitude": auto(s["attitude"]),
-            "zupt": auto(s["zupt"]), "nhc": auto(s["nhc"]), "predict_rate_hz": s["predict_rate_hz"]}
+            "zupt": auto(s["zupt"]), "nhc": auto(s["nhc"]), "predict_rate_hz": s["predict_rate_hz"],
+            "time_offset": s["time_offset"], "time_scale": s["time_scale"], "noise": s["noise"]}
 
 
 def trajectory_paths(flight: Flight, filter: str) -> list[Path]:

@@ -99,8 +99,11 @@ class TableWriter:
 
             table = pa.table({k: np.asarray(v) for k, v in cols.items()})
             if self._writer is None:
+                # dictionary encoding only for columns that repeat values: on floats it costs 5x the write
+                # (written chunk by chunk) and saves nothing
+                repeating = [k for k, v in cols.items() if np.asarray(v).dtype.kind != "f"]
                 self._schema = _described_schema(table.schema, self.metadata, self.fields)
-                self._writer = pq.ParquetWriter(self._tmp, self._schema, compression="zstd")
+                self._writer = pq.ParquetWriter(self._tmp, self._schema, compression="zstd", use_dictionary=repeating)
             self._writer.write_table(table.cast(self._schema))
         else:
             if self._csv is None:
