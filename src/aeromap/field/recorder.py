@@ -244,13 +244,7 @@ class Recorder:
         silent_logged = False
         while not self.stop_event.is_set():
             for key, _ in sel.select(timeout=0.05):
-                s, port = key.fileobj, key.data
-                while True:
-                    try:
-                        payload, (ip, src_port) = s.recvfrom(2048)
-                    except BlockingIOError:
-                        break
-                    batch.append((time.time_ns(), payload, ip, src_port, port))
+                self._drain(key.fileobj, key.data, batch)
             now = time.monotonic()
             if batch:
                 last_packet = now
@@ -263,8 +257,20 @@ class Recorder:
             if batch and (len(batch) >= 256 or now - last_flush > 0.1):
                 self._flush_udp(f, batch, c)
                 last_flush = now
+        for port, sock in self._socks.items():  # what reached the machine before the stop is recorded too
+            self._drain(sock, port, batch)
         if batch:
             self._flush_udp(f, batch, c)
+
+    @staticmethod
+    def _drain(sock, port: int, batch: list) -> None:
+        """Every datagram waiting in ``sock`` -> ``batch`` (host receive time ns, payload, source, port)."""
+        while True:
+            try:
+                payload, (ip, src_port) = sock.recvfrom(2048)
+            except BlockingIOError:
+                return
+            batch.append((time.time_ns(), payload, ip, src_port, port))
 
     def _flush_udp(self, f, batch: list, c) -> None:
         """Write the batch to the capture and empty it (only once it is written)."""
@@ -337,17 +343,29 @@ class Recorder:
                     with contextlib.suppress(Exception):  # closing a vanished port may fail in many ways
                         ser.close()
                     break
-                if data:
-                    offset = f.tell()
-                    if not self._write(f, data) or not self._write(index, f"{time.time_ns()},{offset},{len(data)}\n".encode()):
-                        return
-                    with self._lock:
-                        c["bytes"] += len(data)
-                        c["packets"] += 1
-                        c["recent"].append((time.monotonic(), len(data)))
-                        c["tail"] = (c["tail"] + data)[-4096:]
-                    if name == "imu" and self.bridge is not None:
-                        self._feed_bridge(data)
+                if data and not self._record_serial(name, f, index, data):
+                    return
+        ser = self._links.get(name)
+        if ser is not None:  # stopping: what reached the machine before the stop is recorded too
+            with contextlib.suppress(OSError):
+                waiting = ser.in_waiting
+                if waiting:
+                    self._record_serial(name, f, index, ser.read(waiting))
+
+    def _record_serial(self, name: str, f, index, data: bytes) -> bool:
+        """Append a chunk read from a serial port and its index line; False when the disk is full."""
+        c = self.counters[name]
+        offset = f.tell()
+        if not self._write(f, data) or not self._write(index, f"{time.time_ns()},{offset},{len(data)}\n".encode()):
+            return False
+        with self._lock:
+            c["bytes"] += len(data)
+            c["packets"] += 1
+            c["recent"].append((time.monotonic(), len(data)))
+            c["tail"] = (c["tail"] + data)[-4096:]
+        if name == "imu" and self.bridge is not None:
+            self._feed_bridge(data)
+        return True
 
     def _feed_bridge(self, data: bytes) -> None:
         """Complete estimation-filter packets (attitude, position) of the IMU stream -> the bridge."""
