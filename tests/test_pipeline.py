@@ -23,7 +23,7 @@ from aeromap.pipeline import products
 from aeromap.pipeline.config import load_config
 from aeromap.pipeline.flight import Flight
 from aeromap.pipeline.manifest import processing_lock
-from aeromap.pipeline.process import process_flight
+from aeromap.pipeline.process import process_flight, status
 from aeromap.pipeline.tables import read_table, write_table
 
 runner = CliRunner()
@@ -90,6 +90,7 @@ def test_config_errors_name_the_key_and_what_is_allowed(tmp_path, text, words):
 # --- products and the cache ------------------------------------------------------------
 
 def test_process_makes_everything_then_nothing(flight):
+    assert {v["state"] for v in status(flight).values()} == {"missing"}
     s = process_flight(flight)
     assert _states(s) == {"tables": "made", "trajectory": "made", "cloud": "made", "report": "made"}
     for p in s["outputs"]:
@@ -97,6 +98,13 @@ def test_process_makes_everything_then_nothing(flight):
     assert not list(flight.glob("products/**/.*partial*"))
     las = laspy.read(flight / "products/cloud_ins.laz")
     assert len(las.points) == s["cloud"]["points_out"] > 100_000
+    assert {k: v["state"] for k, v in status(flight).items()} == dict.fromkeys(_states(s), "current")
+    (flight / "aeromap.toml").write_text("[cloud]\nreturns = \"strongest\"\n")
+    assert {k: v["state"] for k, v in status(flight).items()} == {"tables": "current", "trajectory": "current",
+                                                                   "cloud": "stale", "report": "stale"}
+    r = runner.invoke(app, ["process", str(flight), "--dry-run", "--json"])
+    assert r.exit_code == 0 and json.loads(r.stdout)["cloud"]["state"] == "stale"
+    (flight / "aeromap.toml").unlink()
     again = process_flight(flight)
     assert set(_states(again).values()) == {"reused"}
     r = runner.invoke(app, ["process", str(flight), "--json"])

@@ -81,11 +81,26 @@ def process_cmd(flight: Path = typer.Argument(..., help="Flight folder."),
                                                                      "tables, trajectory, cloud, report."),
                 until: str = typer.Option(None, "--until", help="Stop after this stage: tables, trajectory, cloud, "
                                                                 "report."),
-                as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON.")):
+                as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON."),
+                dry_run: bool = typer.Option(False, "--dry-run", help="Only say which products are current, out of "
+                                                                      "date or missing (what a run would make).")):
     """Raw flight -> tables -> trajectory -> cloud -> report: runs only what is missing or out of date
     (products keyed by their inputs' content, configuration and code), with progress and a summary."""
-    from aeromap.pipeline.process import process_flight
+    from aeromap.pipeline.process import process_flight, status
 
+    if dry_run:
+        with reported_errors():
+            states = status(flight, config)
+        if as_json:
+            typer.echo(json.dumps(states, indent=1))
+            return
+        t = Table(title=f"{flight}: what `aeromap process` would do", title_justify="left")
+        for col in ("stage", "product", "state", "a run would"):
+            t.add_column(col)
+        for stage, st in states.items():
+            t.add_row(stage, st["product"], st["state"], "reuse it" if st["state"] == "current" else "make it")
+        Console().print(t)
+        return
     con = Console(stderr=True)
     with reported_errors(), StageBars(con, con.is_terminal and not as_json) as bars:
         s = process_flight(flight, config=config, force=True if force else (from_stage or False), until=until,

@@ -40,23 +40,30 @@ def cloud_paths(flight: Flight, trajectory: str, fmt: str) -> list[Path]:
     return [laz, laz.with_name(laz.name + ".json"), laz.with_name(f"cloud_{trajectory}.preview.npz")]
 
 
-def cloud(flight: Flight, config: ProcessingConfig, *, force: bool = False, progress: Progress | None = None,
-          threads: int | None = None) -> products.Made:
-    """The ``cloud_<trajectory>`` product of the ``[cloud]`` configuration."""
+def cloud_plan(flight: Flight, config: ProcessingConfig) -> products.Plan:
     section = config.section("cloud")
     which = config.cloud_trajectory()
     if not flight.raw("lidar.pcap").exists():
         raise ConfigError(f"{flight.path}: no raw/lidar.pcap to build a cloud from")
-    traj = products.resolve_trajectory(flight, which, config)
-    tables = products.tables(flight, section["confirm_window_s"])
-    payload = {"config": {**section, "trajectory": which}, "trajectory": traj.key, "tables": tables.key,
+    payload = {"config": {**section, "trajectory": which}, "trajectory": products.trajectory_key(flight, which, config),
+               "tables": products.tables_plan(flight, section["confirm_window_s"]).key,
                "files": flight.manifest.digests([flight.raw("lidar.pcap")]), "lidar": flight.rig.to_dict()["lidar"],
-               "origin": list(traj.origin)}
-    paths = cloud_paths(flight, which, section["format"])
+               "origin": list(flight.origin(config.values["trajectory"]["gnss"]))}
+    return products.plan("cloud", f"cloud_{which}", payload, cloud_paths(flight, which, section["format"]))
+
+
+def cloud(flight: Flight, config: ProcessingConfig, *, force: bool = False, progress: Progress | None = None,
+          threads: int | None = None) -> products.Made:
+    """The ``cloud_<trajectory>`` product of the ``[cloud]`` configuration (its trajectory and the
+    ``tables`` product made first when they are not current)."""
+    section = config.section("cloud")
+    p = cloud_plan(flight, config)
     size = flight.raw("lidar.pcap").stat().st_size
 
     def make(staged):
-        cloud_path, json_path, preview_path = paths
+        traj = products.resolve_trajectory(flight, config.cloud_trajectory(), config)
+        products.tables(flight, section["confirm_window_s"])
+        cloud_path, json_path, preview_path = p.outputs
         summary = build_cloud(flight, staged[cloud_path], trajectory=traj, crs=section["crs"],
                               t_u=section["confirm_window_s"], min_range=section["min_range_m"],
                               max_range=section["max_range_m"], returns=section["returns"],
@@ -71,23 +78,57 @@ def cloud(flight: Flight, config: ProcessingConfig, *, force: bool = False, prog
         return {k: summary[k] for k in ("points_in", "points_out", "dropped_invalid_time", "packets_dropped",
                                         "flight_lines", "crs") if k in summary}
 
-    return products.ensure(flight, "cloud", f"cloud_{which}", payload, paths, make, force=force)
+    return products.ensure(flight, p, make, force=force)
+
+
+REFERENCE_FILES = ("truth/trajectory.parquet", "truth/scene.json", "reference/autopilot.parquet")
+
+
+def report_plan(flight: Flight, config: ProcessingConfig, upstream: dict) -> products.Plan:
+    """``upstream``: the keys of the products the report shows (stage -> key)."""
+    extra = [flight.path / rel for rel in REFERENCE_FILES if (flight.path / rel).exists()]
+    payload = {"config": config.section("report"), "upstream": dict(upstream),
+               "files": flight.manifest.digests(extra)}
+    return products.plan("report", "report", payload, [flight.products / "report.html"])
 
 
 def report(flight: Flight, config: ProcessingConfig, made: dict, *, force: bool = False) -> products.Made:
     """The ``report`` product: ``products/report.html`` from the products in ``made``."""
     from aeromap.pipeline.report import write_report
 
-    extra = [flight.path / "truth/trajectory.parquet", flight.path / "truth/scene.json",
-             flight.path / "reference/autopilot.parquet"]
-    payload = {"config": config.section("report"), "upstream": {k: m.key for k, m in made.items()},
-               "files": flight.manifest.digests([p for p in extra if p.exists()])}
-    path = flight.products / "report.html"
+    p = report_plan(flight, config, {k: m.key for k, m in made.items()})
 
     def make(staged):
-        return write_report(flight, config, made, staged[path])
+        return write_report(flight, config, made, staged[p.outputs[0]])
 
-    return products.ensure(flight, "report", "report", payload, [path], make, force=force)
+    return products.ensure(flight, p, make, force=force)
+
+
+def stages_for(flight: Flight, config: ProcessingConfig, until: str | None = None) -> list[str]:
+    """The stages ``process`` runs on this flight (no cloud without a capture, no report when off)."""
+    wanted = list(STAGES[: (STAGES.index(until) if until else len(STAGES) - 1) + 1])
+    if not flight.raw("lidar.pcap").exists() and "cloud" in wanted:
+        wanted.remove("cloud")
+    if not config.values["report"]["enabled"] and "report" in wanted:
+        wanted.remove("report")
+    return wanted
+
+
+def status(flight_dir, config=None) -> dict:
+    """Each stage's product and its state (``current``, ``stale``: made under other inputs,
+    options or code, or ``missing``), computed from the keys without making anything."""
+    flight = Flight.open(flight_dir)
+    if not isinstance(config, ProcessingConfig):
+        config = load_config(flight.path, config)
+    plans = {"tables": products.tables_plan(flight, config.values["cloud"]["confirm_window_s"]),
+             "trajectory": products.trajectory_plan(flight, config.section("trajectory"))}
+    wanted = stages_for(flight, config)
+    if "cloud" in wanted:
+        plans["cloud"] = cloud_plan(flight, config)
+    if "report" in wanted:
+        plans["report"] = report_plan(flight, config, {k: v.key for k, v in plans.items()})
+    return {stage: {"product": p.product, "state": p.state(flight), "files": [str(f) for f in p.outputs]}
+            for stage, p in plans.items()}
 
 
 def _estimated_seconds(flight: Flight, config: ProcessingConfig) -> dict:
@@ -117,13 +158,8 @@ def process_flight(flight_dir, *, config=None, force: bool | str = False, until:
     for name, value in (("--until", until), ("--force", force if isinstance(force, str) else None)):
         if value is not None and value not in STAGES:
             raise ConfigError(f"{name} {value!r}: one of {', '.join(STAGES)}")
-    last = STAGES.index(until) if until else len(STAGES) - 1
     first_forced = 0 if force is True else (STAGES.index(force) if isinstance(force, str) else len(STAGES))
-    wanted = list(STAGES[: last + 1])
-    if not flight.raw("lidar.pcap").exists() and "cloud" in wanted:
-        wanted.remove("cloud")
-    if not config.values["report"]["enabled"] and "report" in wanted:
-        wanted.remove("report")
+    wanted = stages_for(flight, config, until)
     estimate = _estimated_seconds(flight, config)
     weights = {st: max(estimate[st], 0.1) for st in wanted}
     before = {st: sum(weights[w] for w in wanted[: wanted.index(st)]) for st in wanted}

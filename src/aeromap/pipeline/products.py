@@ -51,29 +51,49 @@ class Made:
     seconds: float = 0.0
 
 
-def ensure(flight: Flight, stage: str, product: str, payload: dict, outputs: list,
-           make: Callable[[dict], dict], *, force: bool = False) -> Made:
-    """The product ``product`` of ``stage`` under the key of ``payload``; ``make(staged)``
-    writes the files ``staged`` (final path -> temp path; it may leave some unwritten) and
-    returns the product's summary."""
+@dataclass
+class Plan:
+    """What a stage would make and under which key, known before anything is made."""
+
+    stage: str
+    product: str
+    key: str
+    outputs: list
+    config: dict
+
+    def state(self, flight: Flight) -> str:
+        """``current`` (in the manifest under this key, files intact), ``stale`` or ``missing``."""
+        if flight.manifest.is_current(self.product, self.key):
+            return "current"
+        return "stale" if flight.manifest.entry(self.product) is not None else "missing"
+
+
+def plan(stage: str, product: str, payload: dict, outputs: list) -> Plan:
+    """The key of ``stage``'s product from its ``payload`` (configuration, input hashes, upstream keys)."""
     key = key_of({"stage": stage, "version": VERSIONS[stage], "code": code_version(), **payload})
+    return Plan(stage, product, key, [Path(p) for p in outputs], payload.get("config", {}))
+
+
+def ensure(flight: Flight, p: Plan, make: Callable[[dict], dict], *, force: bool = False) -> Made:
+    """The product of plan ``p``, reused when current; else ``make(staged)`` writes the files
+    ``staged`` (final path -> temp path; it may leave some unwritten) and returns the product's
+    summary, and the files are committed as one."""
     manifest = flight.manifest
-    if not force and manifest.is_current(product, key):
-        entry = manifest.entry(product)
+    if not force and manifest.is_current(p.product, p.key):
+        entry = manifest.entry(p.product)
         files = [flight.path / rel for rel, _ in entry["files"]]
-        return Made(stage, product, key, files, True, entry.get("summary", {}))
+        return Made(p.stage, p.product, p.key, files, True, entry.get("summary", {}))
     started = time.perf_counter()
     flight.products.mkdir(parents=True, exist_ok=True)
-    staged = {Path(p): staged_path(p) for p in outputs}
+    staged = {out: staged_path(out) for out in p.outputs}
     try:
         summary = make(staged)
         written = {final: tmp for final, tmp in staged.items() if tmp.exists()}
-        manifest.commit(product, key, written, {"stage": stage, "summary": summary,
-                                                "config": payload.get("config", {})})
+        manifest.commit(p.product, p.key, written, {"stage": p.stage, "summary": summary, "config": p.config})
     finally:
         for tmp in staged.values():
             tmp.unlink(missing_ok=True)
-    return Made(stage, product, key, list(written), False, summary, time.perf_counter() - started)
+    return Made(p.stage, p.product, p.key, list(written), False, summary, time.perf_counter() - started)
 
 
 def _digests(flight: Flight, paths) -> dict:
@@ -126,12 +146,16 @@ def _tables_paths(flight: Flight) -> tuple[Path, Path]:
     return folder / "stats.json", folder / "lidar_time.npz"
 
 
-def tables(flight: Flight, t_u: float = 0.05, *, force: bool = False, progress=None) -> Made:
-    """The ``tables`` product: ``products/tables/stats.json`` (the after-landing statistics,
-    :mod:`.stats`) and ``products/tables/lidar_time.npz`` (time reference + packet validity)."""
+def tables_plan(flight: Flight, t_u: float = 0.05) -> Plan:
     raw = sorted(p for p in (flight.path / "raw").glob("*") if p.is_file() and not p.name.endswith(".index"))
     payload = {"config": {"confirm_window_s": float(t_u)}, "files": _digests(flight, raw),
                "rig": rig_payload(flight)}
+    return plan("tables", "tables", payload, list(_tables_paths(flight)))
+
+
+def tables(flight: Flight, t_u: float = 0.05, *, force: bool = False) -> Made:
+    """The ``tables`` product: ``products/tables/stats.json`` (the after-landing statistics,
+    :mod:`.stats`) and ``products/tables/lidar_time.npz`` (time reference + packet validity)."""
     stats_path, time_path = _tables_paths(flight)
     stats_path.parent.mkdir(parents=True, exist_ok=True)
 
@@ -150,7 +174,7 @@ def tables(flight: Flight, t_u: float = 0.05, *, force: bool = False, progress=N
                 "trajectory_valid_fraction": s["trajectory_valid_fraction"],
                 "lidar_packets_dropped": (lt.validity.dropped if lt else {})}
 
-    return ensure(flight, "tables", "tables", payload, [stats_path, time_path], make, force=force)
+    return ensure(flight, tables_plan(flight, t_u), make, force=force)
 
 
 def lidar_time(flight: Flight, t_u: float = 0.05) -> LidarTime:
@@ -163,7 +187,8 @@ def lidar_time(flight: Flight, t_u: float = 0.05) -> LidarTime:
 
 
 def statistics(flight: Flight, t_u: float = 0.05) -> dict:
-    made = tables(flight, t_u)
+    """The after-landing statistics of the current ``tables`` product (made if needed)."""
+    tables(flight, t_u)
     return json.loads(_tables_paths(flight)[0].read_text())
 
 
@@ -185,23 +210,28 @@ def trajectory_paths(flight: Flight, filter: str) -> list[Path]:
     return [table, *trajectories.sidecars(table)]
 
 
-def trajectory(flight: Flight, section: dict, *, force: bool = False) -> Made:
-    """The ``trajectory_<filter>`` product of the ``[trajectory]`` configuration ``section``."""
-    options = compute_options(section)
-    source = options["gnss_source"]
+def trajectory_plan(flight: Flight, section: dict) -> Plan:
+    source = section["gnss"]
     inputs = [flight.raw("imu.mip"), flight.gnss_path(source)]
     payload = {"config": dict(section), "files": _digests(flight, inputs), "rig": rig_payload(flight),
                "origin": list(flight.origin(source))}
-    paths = trajectory_paths(flight, section["filter"])
+    return plan("trajectory", f"trajectory_{section['filter']}", payload, trajectory_paths(flight, section["filter"]))
+
+
+def trajectory(flight: Flight, section: dict, *, force: bool = False) -> Made:
+    """The ``trajectory_<filter>`` product of the ``[trajectory]`` configuration ``section``."""
+    options = compute_options(section)
+    p = trajectory_plan(flight, section)
+    paths = p.outputs
 
     def make(staged):
         product = trajectories.compute(flight, **options)
-        trajectories.write_files(product, paths[0], {p: staged[p] for p in paths})
+        trajectories.write_files(product, paths[0], {path: staged[path] for path in paths})
         m = product.meta
         return {"filter": m["filter"], "smoothed": m["smoothed"], "samples": m["samples"],
                 "epoch_counts": m["epoch_counts"], "wall_time_s": m["wall_time_s"]}
 
-    return ensure(flight, "trajectory", f"trajectory_{section['filter']}", payload, paths, make, force=force)
+    return ensure(flight, p, make, force=force)
 
 
 @dataclass
@@ -225,6 +255,33 @@ def _table_trajectory(path: Path, origin: Origin, label: str, key: str) -> Traje
     return Trajectory(t["t_gps"], pos, np.stack([t["roll"], t["pitch"], t["yaw"]], 1), origin, label, key)
 
 
+def _raw_key(flight: Flight, config: ProcessingConfig) -> str:
+    gnss_file = flight.gnss_path(config.values["trajectory"]["gnss"])
+    return key_of({"raw": _digests(flight, [flight.raw("imu.mip"), gnss_file]), "rig": rig_payload(flight)})
+
+
+def _file_path(flight: Flight, which: str) -> Path:
+    path = flight.path / "truth/trajectory.parquet" if which == "truth" else Path(which)
+    if not path.is_file():
+        raise ConfigError(f"--trajectory {which}: one of {', '.join(TRAJECTORIES)} or a trajectory file "
+                          f"({path} does not exist)")
+    return path
+
+
+def _file_key(flight: Flight, path: Path) -> str:
+    """A trajectory file's content, with its JSON sidecar (which may hold its origin)."""
+    return key_of({"file": _digests(flight, [path, trajectories.sidecars(path)[1]])})
+
+
+def trajectory_key(flight: Flight, which: str, config: ProcessingConfig) -> str:
+    """The key of the trajectory :func:`resolve_trajectory` would give, without making it."""
+    if which == "raw":
+        return _raw_key(flight, config)
+    if which in ("kf12", "kf18", "ins"):
+        return trajectory_plan(flight, {**config.values["trajectory"], "filter": which}).key
+    return _file_key(flight, _file_path(flight, which))
+
+
 def resolve_trajectory(flight: Flight, which: str, config: ProcessingConfig) -> Trajectory:
     """``raw`` (GNSS + the IMU's attitude), ``truth`` (simulated flights), ``kf12``/``kf18``/``ins``
     (the trajectory product of ``config``'s ``[trajectory]`` with that filter, made if needed) or
@@ -240,9 +297,9 @@ def resolve_trajectory(flight: Flight, which: str, config: ProcessingConfig) -> 
         ant = frames.geodetic_to_ned(g.llh[:, 0], g.llh[:, 1], g.llh[:, 2], *origin)
         ok = np.isfinite(imu.rpy).all(1)
         cols = raw_trajectory(imu.t[ok], np.unwrap(imu.rpy[ok], axis=0), g.t, ant, g.lever_body)
-        key = key_of({"raw": _digests(flight, [flight.raw("imu.mip"), g.source]), "rig": rig_payload(flight)})
         return Trajectory(cols["t_gps"], np.stack([cols["n"], cols["e"], cols["d"]], 1),
-                          np.stack([cols["roll"], cols["pitch"], cols["yaw"]], 1), origin, "raw", key)
+                          np.stack([cols["roll"], cols["pitch"], cols["yaw"]], 1), origin, "raw",
+                          _raw_key(flight, config))
     if which in ("kf12", "kf18", "ins"):
         section = {**config.values["trajectory"], "filter": which}
         made = trajectory(flight, section)
@@ -253,12 +310,9 @@ def resolve_trajectory(flight: Flight, which: str, config: ProcessingConfig) -> 
         return Trajectory(t["t_gps"], np.stack([t["n"], t["e"], t["d"]], 1),
                           np.stack([t["roll"], t["pitch"], t["yaw"]], 1), origin,
                           f"{which} ({'reused' if made.reused else 'computed'} {table})", made.key)
-    path = flight.path / "truth/trajectory.parquet" if which == "truth" else Path(which)
-    if not path.is_file():
-        raise ConfigError(f"--trajectory {which}: one of {', '.join(TRAJECTORIES)} or a trajectory file "
-                          f"({path} does not exist)")
+    path = _file_path(flight, which)
     cols = read_table(path)  # before its digest is recorded: a file that is no table leaves nothing
-    key = next(iter(flight.manifest.digests([path]).values()))
+    key = _file_key(flight, path)
     if {"lat", "lon", "h"} <= set(cols):
         return _table_trajectory(path, flight.origin(), str(path), key)
     sidecar = trajectories.sidecars(path)[1]

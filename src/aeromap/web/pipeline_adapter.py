@@ -11,7 +11,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from aeromap.errors import ConfigError
+from aeromap.errors import AeromapError, ConfigError
 from aeromap.pipeline import config as configuration
 from aeromap.pipeline.files import atomic_path
 from aeromap.pipeline import process as processing
@@ -60,8 +60,15 @@ def comparison_cloud(flight: Path, config, on_progress=None) -> dict:
 # ---------------------------------------------------------------------------- products
 
 def stage_states(flight: Path) -> dict:
-    """``{stage: "done" | "missing"}``: a stage is done when ``products/manifest.json`` records
-    a product of it (the pipeline checks whether it is still current when it runs)."""
+    """``{stage: "done" | "stale" | "missing"}`` from the products' keys (``stale``: made under
+    other inputs, configuration or code: processing would remake it); when the flight's inputs
+    cannot even be read, from what ``products/manifest.json`` records."""
+    try:
+        states = processing.status(flight)
+        return {s: {"current": "done"}.get(states[s]["state"], states[s]["state"]) if s in states else "missing"
+                for s in STAGES}
+    except (AeromapError, OSError, ValueError):
+        pass
     manifest = flight / "products" / "manifest.json"
     try:
         entries = json.loads(manifest.read_text()).get("products", {}) if manifest.is_file() else {}
