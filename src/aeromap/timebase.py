@@ -15,6 +15,7 @@ Other scales met at the boundaries:
 
 from __future__ import annotations
 
+import numba as nb
 import numpy as np
 
 GPS_EPOCH_UNIX = 315964800  # 1980-01-06T00:00:00Z as POSIX seconds
@@ -146,6 +147,31 @@ def place_toh(t_toh, ref_unix):
 def toh_to_gps(t_toh, ref_unix):
     """Lidar time past the UTC hour -> GPS seconds, placed from the UTC reference ``ref_unix``."""
     return utc_to_gps(place_toh(t_toh, ref_unix))
+
+
+def toh_to_gps_by_packet(t_toh, packet, ref_unix, out=None):
+    """:func:`toh_to_gps` of returns whose reference is their packet's: ``t_toh[j]`` placed from
+    ``ref_unix[packet[j]]`` (one reference per packet), the same float64 operations in one pass
+    (into ``out`` if given)."""
+    ref_unix = np.asarray(ref_unix, np.float64)
+    out = np.empty(len(t_toh)) if out is None else out
+    _toh_to_gps_by_packet(np.asarray(t_toh, np.float64), np.asarray(packet), ref_unix,
+                          np.floor(ref_unix / 3600.0) * 3600.0, _LEAP_UNIX, _LEAP_OFFSET, out)
+    return out
+
+
+@nb.njit(cache=True, parallel=True)
+def _toh_to_gps_by_packet(t_toh, packet, ref_unix, hour_unix, leap_unix, leap_offset, out):
+    for j in nb.prange(len(t_toh)):
+        ref = ref_unix[packet[j]]
+        unix = hour_unix[packet[j]] + t_toh[j]  # place_toh
+        if unix - ref > 1800.0:
+            unix = unix - 3600.0
+        if unix - ref < -1800.0:
+            unix = unix + 3600.0
+        # utc_to_gps; after the last leap second (the usual case) without a search
+        k = len(leap_unix) if unix >= leap_unix[-1] else np.searchsorted(leap_unix, unix, side="right")
+        out[j] = unix - GPS_EPOCH_UNIX + leap_offset[k]
 
 
 def format_gps(t_gps: float) -> str:

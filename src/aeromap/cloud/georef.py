@@ -16,60 +16,98 @@ projected on the horizontal.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numba as nb
 import numpy as np
 
 from aeromap import frames
 
 
+BLOCK = 4096  # points per parallel work item: the trajectory interval is searched once per block
+
+
+@nb.njit(cache=True, inline="always")
+def searchsorted_near(a, v, k):
+    """``np.searchsorted(a, v)`` (left) for sorted ``a``, checking first the previous answer ``k``
+    and the next one (successive values close together: no search most of the time)."""
+    n = len(a)
+    if 0 <= k <= n and (k == 0 or a[k - 1] < v) and (k == n or v <= a[k]):
+        return k
+    if 0 <= k < n and a[k] < v and (k + 1 == n or v <= a[k + 1]):
+        return k + 1
+    return np.searchsorted(a, v)
+
+
 @nb.njit(cache=True, parallel=True)
-def _georef(t, xyz, t_traj, pos, quat, R, lever, out, el, scan_deg):
+def _georef(t, x, y, z, t_traj, pos, quat, R, lever, out, el, scan_deg):
     n_traj = len(t_traj)
-    for j in nb.prange(len(t)):
-        i = np.searchsorted(t_traj, t[j]) - 1
-        i = min(max(i, 0), n_traj - 2)
-        f = (t[j] - t_traj[i]) / (t_traj[i + 1] - t_traj[i])
-        f = min(max(f, 0.0), 1.0)
-        q0, q1 = quat[i], quat[i + 1]
-        dot = q0[0] * q1[0] + q0[1] * q1[1] + q0[2] * q1[2] + q0[3] * q1[3]
-        sgn = 1.0
-        if dot < 0:
-            dot, sgn = -dot, -1.0
-        if dot > 0.9995:
-            a, b = 1.0 - f, f * sgn
-        else:
-            th = np.arccos(min(dot, 1.0))
-            a = np.sin((1 - f) * th) / np.sin(th)
-            b = sgn * np.sin(f * th) / np.sin(th)
-        w = a * q0[0] + b * q1[0]
-        x = a * q0[1] + b * q1[1]
-        y = a * q0[2] + b * q1[2]
-        z = a * q0[3] + b * q1[3]
-        nq = 1.0 / np.sqrt(w * w + x * x + y * y + z * z)
-        w, x, y, z = w * nq, x * nq, y * nq, z * nq
-        px, py, pz = xyz[j, 0], xyz[j, 1], xyz[j, 2]
-        b0 = R[0, 0] * px + R[0, 1] * py + R[0, 2] * pz + lever[0]
-        b1 = R[1, 0] * px + R[1, 1] * py + R[1, 2] * pz + lever[1]
-        b2 = R[2, 0] * px + R[2, 1] * py + R[2, 2] * pz + lever[2]
-        out[j, 0] = pos[i, 0] * (1 - f) + pos[i + 1, 0] * f + (1 - 2 * (y * y + z * z)) * b0 \
-            + 2 * (x * y - w * z) * b1 + 2 * (x * z + w * y) * b2
-        out[j, 1] = pos[i, 1] * (1 - f) + pos[i + 1, 1] * f + 2 * (x * y + w * z) * b0 \
-            + (1 - 2 * (x * x + z * z)) * b1 + 2 * (y * z - w * x) * b2
-        out[j, 2] = pos[i, 2] * (1 - f) + pos[i + 1, 2] * f + 2 * (x * z - w * y) * b0 \
-            + 2 * (y * z + w * x) * b1 + (1 - 2 * (x * x + y * y)) * b2
-        if len(scan_deg):
-            rho = np.sqrt(px * px + py * py)  # the beam's azimuth is the point's: its offset shifts z only
-            ce, se = np.cos(el[j]), np.sin(el[j])
-            ux, uy, uz = (ce * px / rho, ce * py / rho, se) if rho > 0 else (0.0, 0.0, se)  # beam, lidar frame
-            v0 = R[0, 0] * ux + R[0, 1] * uy + R[0, 2] * uz
-            v1 = R[1, 0] * ux + R[1, 1] * uy + R[1, 2] * uz
-            v2 = R[2, 0] * ux + R[2, 1] * uy + R[2, 2] * uz
-            dn = (1 - 2 * (y * y + z * z)) * v0 + 2 * (x * y - w * z) * v1 + 2 * (x * z + w * y) * v2
-            de = 2 * (x * y + w * z) * v0 + (1 - 2 * (x * x + z * z)) * v1 + 2 * (y * z - w * x) * v2
-            dd = 2 * (x * z - w * y) * v0 + 2 * (y * z + w * x) * v1 + (1 - 2 * (x * x + y * y)) * v2
-            right_n, right_e = 2 * (x * y - w * z), 1 - 2 * (x * x + z * z)  # body y axis in NED
-            angle = np.arccos(min(max(dd, -1.0), 1.0)) * (180.0 / np.pi)
-            scan_deg[j] = -angle if dn * right_n + de * right_e < 0 else angle
+    with_scan = len(scan_deg) > 0
+    for block in nb.prange((len(t) + BLOCK - 1) // BLOCK):
+        k = -1
+        for j in range(block * BLOCK, min(len(t), (block + 1) * BLOCK)):
+            k = searchsorted_near(t_traj, t[j], k)
+            i = min(max(k - 1, 0), n_traj - 2)
+            f = (t[j] - t_traj[i]) / (t_traj[i + 1] - t_traj[i])
+            f = min(max(f, 0.0), 1.0)
+            dot = quat[i, 0] * quat[i + 1, 0] + quat[i, 1] * quat[i + 1, 1] + quat[i, 2] * quat[i + 1, 2] \
+                + quat[i, 3] * quat[i + 1, 3]
+            sgn = 1.0
+            if dot < 0:
+                dot, sgn = -dot, -1.0
+            if dot > 0.9995:
+                a, b = 1.0 - f, f * sgn
+            else:
+                th = np.arccos(min(dot, 1.0))
+                a = np.sin((1 - f) * th) / np.sin(th)
+                b = sgn * np.sin(f * th) / np.sin(th)
+            w = a * quat[i, 0] + b * quat[i + 1, 0]
+            qx = a * quat[i, 1] + b * quat[i + 1, 1]
+            qy = a * quat[i, 2] + b * quat[i + 1, 2]
+            qz = a * quat[i, 3] + b * quat[i + 1, 3]
+            nq = 1.0 / np.sqrt(w * w + qx * qx + qy * qy + qz * qz)
+            w, qx, qy, qz = w * nq, qx * nq, qy * nq, qz * nq
+            px, py, pz = np.float64(x[j]), np.float64(y[j]), np.float64(z[j])
+            b0 = R[0, 0] * px + R[0, 1] * py + R[0, 2] * pz + lever[0]
+            b1 = R[1, 0] * px + R[1, 1] * py + R[1, 2] * pz + lever[1]
+            b2 = R[2, 0] * px + R[2, 1] * py + R[2, 2] * pz + lever[2]
+            out[j, 0] = pos[i, 0] * (1 - f) + pos[i + 1, 0] * f + (1 - 2 * (qy * qy + qz * qz)) * b0 \
+                + 2 * (qx * qy - w * qz) * b1 + 2 * (qx * qz + w * qy) * b2
+            out[j, 1] = pos[i, 1] * (1 - f) + pos[i + 1, 1] * f + 2 * (qx * qy + w * qz) * b0 \
+                + (1 - 2 * (qx * qx + qz * qz)) * b1 + 2 * (qy * qz - w * qx) * b2
+            out[j, 2] = pos[i, 2] * (1 - f) + pos[i + 1, 2] * f + 2 * (qx * qz - w * qy) * b0 \
+                + 2 * (qy * qz + w * qx) * b1 + (1 - 2 * (qx * qx + qy * qy)) * b2
+            if with_scan:
+                rho = np.sqrt(px * px + py * py)  # the beam's azimuth is the point's: its offset shifts z only
+                ce, se = np.cos(el[j]), np.sin(el[j])
+                ux, uy, uz = (ce * px / rho, ce * py / rho, se) if rho > 0 else (0.0, 0.0, se)  # beam, lidar frame
+                v0 = R[0, 0] * ux + R[0, 1] * uy + R[0, 2] * uz
+                v1 = R[1, 0] * ux + R[1, 1] * uy + R[1, 2] * uz
+                v2 = R[2, 0] * ux + R[2, 1] * uy + R[2, 2] * uz
+                dn = (1 - 2 * (qy * qy + qz * qz)) * v0 + 2 * (qx * qy - w * qz) * v1 + 2 * (qx * qz + w * qy) * v2
+                de = 2 * (qx * qy + w * qz) * v0 + (1 - 2 * (qx * qx + qz * qz)) * v1 + 2 * (qy * qz - w * qx) * v2
+                dd = 2 * (qx * qz - w * qy) * v0 + 2 * (qy * qz + w * qx) * v1 + (1 - 2 * (qx * qx + qy * qy)) * v2
+                right_n, right_e = 2 * (qx * qy - w * qz), 1 - 2 * (qx * qx + qz * qz)  # body y axis in NED
+                angle = np.arccos(min(max(dd, -1.0), 1.0)) * (180.0 / np.pi)
+                scan_deg[j] = -angle if dn * right_n + de * right_e < 0 else angle
+
+
+@dataclass(frozen=True)
+class PoseTrack:
+    """A trajectory prepared for :func:`georeference_along`: sorted times ``t`` (GPS s), body-origin
+    positions ``pos_ned`` (m, n x 3) and attitudes as quaternions ``quat`` (body -> NED, n x 4)."""
+
+    t: np.ndarray
+    pos_ned: np.ndarray
+    quat: np.ndarray
+
+    @classmethod
+    def from_euler(cls, t, pos_ned, rpy) -> "PoseTrack":
+        """From ZYX Euler angles ``rpy`` (rad, n x 3)."""
+        rpy = np.asarray(rpy, np.float64)
+        quat = frames.euler_to_quat(rpy[:, 0], rpy[:, 1], rpy[:, 2])
+        return cls(np.ascontiguousarray(t, np.float64), np.ascontiguousarray(pos_ned, np.float64),
+                   np.ascontiguousarray(quat, np.float64))
 
 
 def georeference(t, xyz_lidar, t_traj, pos_ned, rpy, C_lidar_to_body, lever_arm_body, *, elevation=None):
@@ -80,15 +118,26 @@ def georeference(t, xyz_lidar, t_traj, pos_ned, rpy, C_lidar_to_body, lever_arm_
     point's, as for a spinning lidar whose beam offsets are vertical) returns
     ``(points, scan_angle_deg)`` (LAS scan angle, see the module).
     """
-    quat = frames.euler_to_quat(rpy[:, 0], rpy[:, 1], rpy[:, 2])
-    out = np.empty((len(t), 3))
+    xyz = np.asarray(xyz_lidar)
+    return georeference_along(PoseTrack.from_euler(t_traj, pos_ned, rpy), t, (xyz[:, 0], xyz[:, 1], xyz[:, 2]),
+                              C_lidar_to_body, lever_arm_body, elevation=elevation)
+
+
+def georeference_along(track: PoseTrack, t, xyz_lidar: tuple, C_lidar_to_body, lever_arm_body, *,
+                       elevation=None, alloc=None):
+    """:func:`georeference` along a prepared ``track``, the lidar points given as columns
+    ``(x, y, z)`` (m, any float type: read in place, no copies); the points come back as an
+    (n, 3) array in column-major order. ``alloc(name, shape, dtype)``: where the results go
+    (default: new arrays)."""
+    alloc = alloc or (lambda name, shape, dtype: np.empty(shape, dtype))
+    x, y, z = xyz_lidar
+    out = alloc("points_ned", (3, len(t)), np.float64).T  # columns contiguous: read as vectors downstream
     with_scan = elevation is not None
-    scan = np.empty(len(t) if with_scan else 0)
-    el = np.ascontiguousarray(elevation) if with_scan else np.empty(0, np.float32)
-    _georef(np.asarray(t, np.float64), np.ascontiguousarray(xyz_lidar, np.float64),
-            np.asarray(t_traj, np.float64), np.ascontiguousarray(pos_ned, np.float64), np.ascontiguousarray(quat),
-            np.ascontiguousarray(C_lidar_to_body, np.float64), np.asarray(lever_arm_body, np.float64), out,
-            el, scan)
+    scan = alloc("scan_angle_deg", len(t), np.float64) if with_scan else np.empty(0)
+    el = np.asarray(elevation) if with_scan else np.empty(0, np.float32)
+    _georef(np.asarray(t, np.float64), np.asarray(x), np.asarray(y), np.asarray(z), track.t, track.pos_ned,
+            track.quat, np.ascontiguousarray(C_lidar_to_body, np.float64), np.asarray(lever_arm_body, np.float64),
+            out, el, scan)
     return (out, scan) if with_scan else out
 
 

@@ -14,6 +14,7 @@ import uuid
 from dataclasses import dataclass
 
 import laspy
+import numba as nb
 import numpy as np
 
 #: Adjusted standard GPS time = GPS seconds - 1e9 (LAS global encoding bit 0).
@@ -86,29 +87,122 @@ def _geokey_directory(keys: dict):
     return vlr
 
 
-def points(header: laspy.LasHeader, x, y, z, *, gps_time=None, intensity=None, return_number=None,
-           number_of_returns=None, scan_angle_deg=None, point_source_id=None, extra: dict | None = None):
-    """A laspy ScaleAwarePointRecord for the header from columns (CRS units, LAS units elsewhere);
-    return numbers default to 1 of 1; the scan angle (deg) is clipped to the format's range."""
+@dataclass
+class Records:
+    """Point records and what a writer's header needs to know of them: the stored X/Y/Z integers'
+    and the coordinates' (CRS units) min and max per axis, the GPS time span, and the count of
+    each return number (index 0-15)."""
+
+    points: laspy.ScaleAwarePointRecord
+    int_min: np.ndarray
+    int_max: np.ndarray
+    xyz_min: np.ndarray
+    xyz_max: np.ndarray
+    gps_time_min: float
+    gps_time_max: float
+    return_counts: np.ndarray
+
+
+def points(header: laspy.LasHeader, x, y, z, **columns) -> laspy.ScaleAwarePointRecord:
+    """A laspy ScaleAwarePointRecord for the header from columns (see :func:`records`)."""
+    return records(header, x, y, z, **columns).points
+
+
+def records(header: laspy.LasHeader, x, y, z, *, gps_time=None, intensity=None, return_number=None,
+            number_of_returns=None, scan_angle_deg=None, point_source_id=None, extra: dict | None = None,
+            out: np.ndarray | None = None) -> Records:
+    """Point records for the header from columns (CRS units, LAS units elsewhere); return numbers
+    default to 1 of 1; the scan angle (deg) is clipped to the format's range.
+
+    The records are filled in one compiled pass, as laspy sets them field by field: coordinates
+    ``round((v - offset) / scale)`` (half to even), the scan angle rounded to its unit; the
+    statistics of :class:`Records` come out of the same pass. Raises OverflowError when a value
+    does not fit its field. ``out``: an array of the point format's dtype to fill (reused from
+    chunk to chunk: the fields these columns do not set, such as classification, must hold zeros)."""
+    fmt = header.point_format
     n = len(x)
-    rec = laspy.ScaleAwarePointRecord.zeros(n, header=header)
-    rec.x = np.asarray(x, np.float64)
-    rec.y = np.asarray(y, np.float64)
-    rec.z = np.asarray(z, np.float64)
-    if gps_time is not None:
-        rec.gps_time = gps_time
-    if intensity is not None:
-        rec.intensity = np.asarray(intensity, np.uint16)
-    rec.return_number = 1 if return_number is None else return_number
-    rec.number_of_returns = 1 if number_of_returns is None else number_of_returns
-    if scan_angle_deg is not None:
-        angle = np.asarray(scan_angle_deg, np.float64)
-        if header.point_format.id >= 6:
-            rec.scan_angle = np.clip(np.round(angle / SCAN_ANGLE_UNIT_DEG), -30000, 30000).astype(np.int16)
-        else:
-            rec.scan_angle_rank = np.clip(np.round(angle), -90, 90).astype(np.int8)
-    if point_source_id is not None:
-        rec.point_source_id = point_source_id
+    array = np.zeros(n, fmt.dtype()) if out is None else out
+    rn_bits = fmt.dimension_by_name("return_number").num_bits
+    extended = fmt.id >= 6
+    angle_field = "scan_angle" if extended else "scan_angle_rank"
+
+    def column(values, dtype):  # None: the default; a scalar: every point
+        if values is None:
+            return np.zeros(0, dtype)
+        values = np.asarray(values)
+        return np.broadcast_to(values, (n,)) if values.ndim == 0 else values
+
+    scales, offsets = np.asarray(header.scales, np.float64), np.asarray(header.offsets, np.float64)
+    blocks = (n + _BLOCK - 1) // _BLOCK
+    ints, floats, counts = np.zeros((blocks, 6), np.int64), np.zeros((blocks, 8)), np.zeros((blocks, 16), np.int64)
+    bad_coords, bad_counts = _fill_points(
+        np.asarray(x), np.asarray(y), np.asarray(z), offsets, scales, array["X"], array["Y"], array["Z"],
+        column(gps_time, np.float64), array["gps_time"], column(intensity, np.uint16), array["intensity"],
+        column(return_number, np.uint8), column(number_of_returns, np.uint8), array["bit_fields"], rn_bits,
+        column(scan_angle_deg, np.float64), array[angle_field], SCAN_ANGLE_UNIT_DEG if extended else 1.0,
+        30000 if extended else 90, column(point_source_id, np.uint16), array["point_source_id"], ints, floats, counts)
+    if bad_coords:
+        raise OverflowError(f"{bad_coords} points do not fit the records after applying offset and scale")
+    if bad_counts:
+        raise OverflowError(f"{bad_counts} return numbers or counts exceed the {rn_bits}-bit field")
     for name, values in (extra or {}).items():
-        rec[name] = values
-    return rec
+        array[name] = values
+    rec = laspy.ScaleAwarePointRecord(array, fmt, scales, offsets)
+    if n == 0:
+        return Records(rec, np.zeros(3, np.int64), np.zeros(3, np.int64), np.full(3, np.inf), np.full(3, -np.inf),
+                       np.inf, -np.inf, np.zeros(16, np.int64))
+    return Records(rec, ints[:, 0:6:2].min(0), ints[:, 1:6:2].max(0), floats[:, 0:6:2].min(0),
+                   floats[:, 1:6:2].max(0), float(floats[:, 6].min()), float(floats[:, 7].max()), counts.sum(0))
+
+
+_BLOCK = 16384  # points per parallel work item of _fill_points
+
+
+@nb.njit(cache=True, parallel=True)
+def _fill_points(x, y, z, offsets, scales, X, Y, Z, gps_in, gps, inten_in, inten, rn, nr, bits, rn_bits,
+                 angle_deg, angle, angle_unit, angle_limit, psid_in, psid, ints, floats, counts):
+    """Point record fields from columns (an empty column: the field's default), and per block of
+    points: ``ints`` (min, max of X, Y, Z), ``floats`` (min, max of x, y, z, GPS time), ``counts``
+    (of each return number). Returns the numbers of points whose coordinates, and whose return
+    number or count, do not fit."""
+    bad_coords = 0
+    bad_counts = 0
+    mask = (1 << rn_bits) - 1
+    n = len(x)
+    for block in nb.prange(ints.shape[0]):
+        start = block * _BLOCK
+        big = np.iinfo(np.int64).max
+        Xlo, Xhi, Ylo, Yhi, Zlo, Zhi = big, -big, big, -big, big, -big
+        xlo, xhi, ylo, yhi, zlo, zhi, glo, ghi = np.inf, -np.inf, np.inf, -np.inf, np.inf, -np.inf, np.inf, -np.inf
+        for i in range(start, min(n, start + _BLOCK)):
+            xi, yi, zi = np.float64(x[i]), np.float64(y[i]), np.float64(z[i])
+            qx = np.rint((xi - offsets[0]) / scales[0])
+            qy = np.rint((yi - offsets[1]) / scales[1])
+            qz = np.rint((zi - offsets[2]) / scales[2])
+            if -2147483648.0 <= min(qx, qy, qz) and max(qx, qy, qz) <= 2147483647.0:
+                Xi, Yi, Zi = np.int32(qx), np.int32(qy), np.int32(qz)
+                X[i], Y[i], Z[i] = Xi, Yi, Zi
+                Xlo, Xhi, Ylo, Yhi, Zlo, Zhi = min(Xlo, Xi), max(Xhi, Xi), min(Ylo, Yi), max(Yhi, Yi), \
+                    min(Zlo, Zi), max(Zhi, Zi)
+            else:
+                bad_coords += 1
+            xlo, xhi, ylo, yhi, zlo, zhi = min(xlo, xi), max(xhi, xi), min(ylo, yi), max(yhi, yi), min(zlo, zi), \
+                max(zhi, zi)
+            g = gps_in[i] if len(gps_in) else 0.0
+            gps[i] = g
+            glo, ghi = min(glo, g), max(ghi, g)
+            inten[i] = inten_in[i] if len(inten_in) else 0
+            r = rn[i] if len(rn) else 1
+            c = nr[i] if len(nr) else 1
+            if r > mask or c > mask:
+                bad_counts += 1
+            bits[i] = (r & mask) | ((c & mask) << rn_bits)
+            counts[block, r & 15] += 1
+            angle[i] = min(max(np.rint(angle_deg[i] / angle_unit), -angle_limit), angle_limit) if len(angle_deg) \
+                else 0
+            psid[i] = psid_in[i] if len(psid_in) else 0
+        ints[block, 0], ints[block, 1], ints[block, 2], ints[block, 3], ints[block, 4], ints[block, 5] = \
+            Xlo, Xhi, Ylo, Yhi, Zlo, Zhi
+        floats[block, 0], floats[block, 1], floats[block, 2], floats[block, 3] = xlo, xhi, ylo, yhi
+        floats[block, 4], floats[block, 5], floats[block, 6], floats[block, 7] = zlo, zhi, glo, ghi
+    return bad_coords, bad_counts

@@ -232,14 +232,14 @@ def _count(buf, offsets, min_raw, max_raw, keep_zero, status, counts):
 
 
 @nb.njit(cache=True, parallel=True)
-def _decode(buf, offsets, status, starts, min_raw, max_raw, keep_zero, res, lasers, tab_single, tab_dual,
+def _decode(buf, offsets, status, starts, gaps_all, min_raw, max_raw, keep_zero, res, lasers, tab_single, tab_dual,
             block_us, el, cos_el, sin_el, voff, ring, az_off_rad,
             o_t, o_az, o_el, o_d, o_int, o_laser, o_ring, o_rt, o_x, o_y, o_z, o_pkt, o_rn, o_nr):
     cdeg = np.pi / 18000.0
     for p in nb.prange(len(offsets)):
         if status[p] != 0:
             continue
-        gaps = np.empty(BLOCKS, np.int64)
+        gaps = gaps_all[p]
         n = starts[p]
         o = offsets[p]
         toh_s = (np.int64(buf[o + 1200]) | (np.int64(buf[o + 1201]) << 8) | (np.int64(buf[o + 1202]) << 16)
@@ -312,12 +312,15 @@ def _decode(buf, offsets, status, starts, min_raw, max_raw, keep_zero, res, lase
                 n += 1
 
 
-RETURN_COLUMNS = ("t_toh", "azimuth", "elevation", "distance", "intensity", "laser_id", "ring",
-                  "return_type", "x", "y", "z", "packet", "return_number", "number_of_returns")
+RETURN_DTYPES = {"t_toh": np.float64, "azimuth": np.float32, "elevation": np.float32, "distance": np.float32,
+                 "intensity": np.uint8, "laser_id": np.uint8, "ring": np.uint8, "return_type": np.uint8,
+                 "x": np.float32, "y": np.float32, "z": np.float32, "packet": np.int64,
+                 "return_number": np.uint8, "number_of_returns": np.uint8}
+RETURN_COLUMNS = tuple(RETURN_DTYPES)
 
 
 def decode_data(buf, offsets, table: LaserTable, *, min_range: float = 0.0, max_range: float = 1e9,
-                keep_zero: bool = False) -> tuple[dict, SkipCounts]:
+                keep_zero: bool = False, alloc=None) -> tuple[dict, SkipCounts]:
     """Decode data packets found at ``offsets`` in ``buf`` into per-return columns.
 
     Columns: ``t_toh`` (float64 s past the UTC hour, the return's own firing time),
@@ -327,7 +330,8 @@ def decode_data(buf, offsets, table: LaserTable, *, min_range: float = 0.0, max_
     ``return_number`` / ``number_of_returns``: 1 of 1 in single-return modes and for a dual-mode
     pulse whose two echoes coincide (or whose other echo is empty), else the strongest (earlier)
     echo 1 of 2 and the last 2 of 2; 0 of 0 for kept zero-distance slots. Zero distances are dropped unless ``keep_zero``;
-    other returns outside [min_range, max_range] m are dropped.
+    other returns outside [min_range, max_range] m are dropped. ``alloc(name, n, dtype)``: where
+    the columns go (default: new arrays).
     """
     b = as_u8(buf)
     offsets = np.asarray(offsets, np.int64)
@@ -341,18 +345,12 @@ def decode_data(buf, offsets, table: LaserTable, *, min_range: float = 0.0, max_
     _count(b, offsets, min_raw, max_raw, keep_zero, status, counts)
     starts = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
     total = int(starts[-1])
-    cols = {
-        "t_toh": np.empty(total, np.float64), "azimuth": np.empty(total, np.float32),
-        "elevation": np.empty(total, np.float32), "distance": np.empty(total, np.float32),
-        "intensity": np.empty(total, np.uint8), "laser_id": np.empty(total, np.uint8),
-        "ring": np.empty(total, np.uint8), "return_type": np.empty(total, np.uint8),
-        "x": np.empty(total, np.float32), "y": np.empty(total, np.float32),
-        "z": np.empty(total, np.float32), "packet": np.empty(total, np.int64),
-        "return_number": np.empty(total, np.uint8), "number_of_returns": np.empty(total, np.uint8),
-    }
+    alloc = alloc or (lambda name, n, dtype: np.empty(n, dtype))
+    cols = {k: alloc(k, total, dtype) for k, dtype in RETURN_DTYPES.items()}
     el = np.radians(np.asarray(table.elevation_deg, np.float64))
     az_off = np.radians(np.asarray(table.azimuth_offset_deg or (0.0,) * table.lasers, np.float64))
-    _decode(b, offsets, status, starts, min_raw, max_raw, keep_zero, res, table.lasers,
+    _decode(b, offsets, status, starts, np.empty((len(offsets), BLOCKS), np.int64), min_raw, max_raw, keep_zero,
+            res, table.lasers,
             table.firing_table_us(False), table.firing_table_us(True), table.block_us,
             el, np.cos(el), np.sin(el), np.asarray(table.vertical_offset_m, np.float64), table.ring, az_off,
             *(cols[k] for k in RETURN_COLUMNS))

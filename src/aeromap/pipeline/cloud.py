@@ -20,8 +20,9 @@ import numba as nb
 import numpy as np
 
 from aeromap import frames
-from aeromap.cloud.georef import georeference
+from aeromap.cloud.georef import PoseTrack, georeference_along
 from aeromap.cloud.lines import flight_lines
+from aeromap.cloud.selection import RETURN_FILTERS, select_returns, wanted_returns
 from aeromap.errors import ConfigError
 from aeromap.formats import las, vlp16
 from aeromap.pipeline import products
@@ -31,6 +32,7 @@ from aeromap.pipeline.flight import Flight
 from aeromap.pipeline.las_writer import (NED_AXES, SENSOR_AXES, CloudWriter, bounds, crs_target, local_target,
                                          return_columns, sensor_frame_records)
 from aeromap.pipeline.lidar import DEFAULT_CHUNK_PACKETS, LidarCapture, decode_capture
+from aeromap.pipeline.scratch import Scratch
 
 
 def utm_epsg(lat_deg: float, lon_deg: float) -> int:
@@ -39,7 +41,7 @@ def utm_epsg(lat_deg: float, lon_deg: float) -> int:
     return (32600 if lat_deg >= 0 else 32700) + zone
 
 
-RETURNS = ("all", "strongest", "last")
+RETURNS = RETURN_FILTERS
 
 
 class NedToCrs:
@@ -76,7 +78,8 @@ class NedToCrs:
         return np.stack([one, n, e, d, n * n, n * e, e * e, n * d, e * d, d * d,
                          n ** 3, n * n * e, n * e * e, e ** 3, n * n * d, e * e * d, n * e * d], 1)
 
-    def __call__(self, pts: np.ndarray) -> np.ndarray:
+    def __call__(self, pts: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+        """The points (n, 3) in the CRS (into ``out`` if given, when the fit is used)."""
         if len(pts) < 500:
             self.exact_chunks += 1
             return self.exact(pts)
@@ -93,38 +96,40 @@ class NedToCrs:
             self.exact_chunks += 1
             return self.exact(pts)
         self.fitted_chunks += 1
-        out = np.empty_like(pts)
-        evaluate_cubic(np.ascontiguousarray(pts, np.float64), centre, half, np.ascontiguousarray(coef), out)
+        out = np.empty_like(pts) if out is None else out
+        evaluate_cubic(np.asarray(pts, np.float64), centre, half, np.ascontiguousarray(coef), out)
         return out
 
 
 @nb.njit(cache=True, parallel=True)
 def evaluate_cubic(pts, centre, half, coef, out):
-    """out = basis((pts − centre) / half) @ coef, with :meth:`NedToCrs._basis`'s 17 terms, in one pass."""
+    """out = basis((pts − centre) / half) @ coef, with :meth:`NedToCrs._basis`'s 17 terms summed in
+    their order, in one pass."""
     for i in nb.prange(len(pts)):
         n = (pts[i, 0] - centre[0]) / half[0]
         e = (pts[i, 1] - centre[1]) / half[1]
         d = (pts[i, 2] - centre[2]) / half[2]
-        terms = (1.0, n, e, d, n * n, n * e, e * e, n * d, e * d, d * d,
-                 n * n * n, n * n * e, n * e * e, e * e * e, n * n * d, e * e * d, n * e * d)
+        nn, ne, ee = n * n, n * e, e * e
         for c in range(3):
             acc = 0.0
-            for k in range(17):
-                acc += terms[k] * coef[k, c]
+            acc += 1.0 * coef[0, c]
+            acc += n * coef[1, c]
+            acc += e * coef[2, c]
+            acc += d * coef[3, c]
+            acc += nn * coef[4, c]
+            acc += ne * coef[5, c]
+            acc += ee * coef[6, c]
+            acc += n * d * coef[7, c]
+            acc += e * d * coef[8, c]
+            acc += d * d * coef[9, c]
+            acc += nn * n * coef[10, c]
+            acc += nn * e * coef[11, c]
+            acc += ne * e * coef[12, c]
+            acc += ee * e * coef[13, c]
+            acc += nn * d * coef[14, c]
+            acc += ee * d * coef[15, c]
+            acc += ne * d * coef[16, c]
             out[i, c] = acc
-
-
-_WRITTEN = ("t_gps", "x", "y", "z", "intensity", "return_type", "return_number", "number_of_returns", "elevation",
-            "ring", "laser_id")
-
-
-def _keep_returns(cols: dict, returns: str) -> np.ndarray:
-    rt = cols["return_type"]
-    if returns == "strongest":
-        return (rt == vlp16.RETURN_STRONGEST) | (rt == vlp16.RETURN_BOTH)
-    if returns == "last":
-        return (rt == vlp16.RETURN_LAST) | (rt == vlp16.RETURN_BOTH)
-    return np.ones(len(rt), bool)
 
 
 def chunk_packets_for(chunk_seconds: float | None) -> int:
@@ -183,10 +188,12 @@ def build_cloud(source, out, *, trajectory="ins", crs: str | None = None, t_u: f
     chunk = chunk_packets_for(chunk_seconds)
     lidar_time = products.lidar_time(flight, t_u)
     validity = lidar_time.validity
+    track, span = PoseTrack.from_euler(traj.t_gps, traj.pos_ned, traj.rpy), (traj.t_gps[0], traj.t_gps[-1])
     n_in = n_invalid = n_outside = n_filtered = 0
     R, lever = rig.lidar.mounting.C_sensor_to_body, rig.lidar.mounting.lever_arm_m
     timing = {"decode": 0.0, "georeference": 0.0, "project": 0.0, "write": 0.0}
     sample = PreviewSampler(capture.size, preview_points) if preview is not None else None
+    scratch = Scratch()  # the columns of one chunk, reused by the next
     with atomic_path(out) as tmp:
         writer = CloudWriter(tmp, out.suffix.lower() == ".laz", target,
                              system_identifier=f"{rig.name}: {rig.lidar.model}", threads=threads)
@@ -194,31 +201,28 @@ def build_cloud(source, out, *, trajectory="ins", crs: str | None = None, t_u: f
             clock = time.perf_counter()
             for cols, _ in decode_capture(capture, time_ref="nmea", min_range=min_range, max_range=max_range,
                                           with_packet=True, chunk_packets=chunk, progress=progress,
-                                          ref=lidar_time.ref):
+                                          ref=lidar_time.ref, scratch=scratch):
                 n_in += len(cols["x"])
-                valid = validity.valid[cols["packet"]]
-                inside = (cols["t_gps"] >= traj.t_gps[0]) & (cols["t_gps"] <= traj.t_gps[-1])
-                wanted = _keep_returns(cols, returns)
-                n_invalid += int((~valid).sum())
-                n_outside += int((valid & ~inside).sum())
-                n_filtered += int((valid & inside & ~wanted).sum())
-                keep = valid & inside & wanted
-                sel = {k: cols[k][keep] for k in _WRITTEN}
+                sel, dropped = select_returns(cols, validity.valid, span, returns, change_t, line_after,
+                                              alloc=scratch.empty)
+                n_invalid += dropped["invalid"]
+                n_outside += dropped["outside"]
+                n_filtered += dropped["filtered"]
                 now = time.perf_counter()
                 timing["decode"] += now - clock
-                pts, scan = georeference(sel["t_gps"], np.stack([sel["x"], sel["y"], sel["z"]], 1), traj.t_gps,
-                                         traj.pos_ned, traj.rpy, R, lever, elevation=sel["elevation"])
+                pts, scan = georeference_along(track, sel["t_gps"], (sel["x"], sel["y"], sel["z"]), R, lever,
+                                               elevation=sel["elevation"], alloc=scratch.empty)
                 clock = time.perf_counter()
                 timing["georeference"] += clock - now
-                xyz = to_crs(pts) if to_crs is not None else pts
+                xyz = to_crs(pts, scratch.empty("points_crs", (3, len(pts)), np.float64).T) if to_crs is not None \
+                    else pts
                 now = time.perf_counter()
                 timing["project"] += now - clock
-                line = line_after[np.searchsorted(change_t, sel["t_gps"], side="left")]
-                writer.write(xyz, gps_time=sel["t_gps"] - las.ADJUSTED_GPS_OFFSET, point_source_id=line,
-                             **return_columns(sel, scan))
+                gps_time = np.subtract(sel["t_gps"], las.ADJUSTED_GPS_OFFSET,
+                                       out=scratch.empty("gps_time", len(pts), np.float64))
+                writer.write(xyz, gps_time=gps_time, point_source_id=sel["line"], **return_columns(sel, scan))
                 if sample is not None:
-                    sample.add(xyz=xyz, ned=pts.astype(np.float32), gps_time=sel["t_gps"],
-                               intensity=sel["intensity"], line=line)
+                    sample.add(xyz=xyz, ned=pts, gps_time=sel["t_gps"], intensity=sel["intensity"], line=sel["line"])
                 clock = time.perf_counter()
                 timing["write"] += clock - now
         finally:
@@ -276,7 +280,8 @@ def _crs_label(target) -> str:
 class PreviewSampler:
     """A uniform subsample of a cloud while it streams: every k-th point, k from an upper bound of
     the returns in the capture, thinned again at the end to at most ``points``. Saved compact:
-    coordinates as float32 offsets from ``xyz_offset`` / ``t0_gps`` (sub-millimetre over a survey)."""
+    coordinates as float32 offsets from ``xyz_offset`` / ``t0_gps`` (sub-millimetre over a survey),
+    ``ned`` as float32."""
 
     def __init__(self, capture_bytes: int, points: int):
         upper = capture_bytes / 1248 * vlp16.BLOCKS * vlp16.CHANNELS  # data packets x slots
@@ -286,7 +291,7 @@ class PreviewSampler:
 
     def add(self, **cols) -> None:
         for k, v in cols.items():
-            self.parts.setdefault(k, []).append(np.asarray(v)[:: self.stride])
+            self.parts.setdefault(k, []).append(np.asarray(v)[:: self.stride].copy())
 
     def save(self, path: Path, *, crs: str, origin) -> int:
         cols = {k: np.concatenate(v) for k, v in self.parts.items()} if self.parts else {}
@@ -298,7 +303,8 @@ class PreviewSampler:
         offset = np.floor(cols["xyz"].min(0)) if n else np.zeros(3)
         t0 = float(cols["gps_time"].min()) if n else 0.0
         if n:
-            cols["xyz"] = (cols["xyz"] - offset).astype(np.float32)
+            cols["ned"] = np.ascontiguousarray(cols["ned"], np.float32)
+            cols["xyz"] = np.ascontiguousarray(cols["xyz"] - offset, np.float32)
             cols["gps_time"] = (cols["gps_time"] - t0).astype(np.float32)
         with open(path, "wb") as f:
             np.savez_compressed(f, crs=np.array(crs), origin=np.asarray(origin, np.float64), xyz_offset=offset,
@@ -365,7 +371,7 @@ def build_sensor_cloud(pcap_path: Path, out: Path, *, min_range: float, max_rang
                     writer = CloudWriter(tmp, out.suffix.lower() == ".laz", target,
                                          system_identifier=f"{summary.model} capture")
                 n_in += len(cols["x"])
-                wanted = _keep_returns(cols, returns)
+                wanted = wanted_returns(cols["return_type"], returns)
                 n_filtered += int((~wanted).sum())
                 sel = {k: v[wanted] for k, v in cols.items()}
                 if pose is None:

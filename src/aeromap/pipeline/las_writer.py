@@ -19,6 +19,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
+import laspy
 import numba as nb
 import numpy as np
 
@@ -26,6 +27,7 @@ from aeromap import SOFTWARE, geoid
 from aeromap.cloud.georef import scan_angle_deg
 from aeromap.errors import ConfigError
 from aeromap.formats import las
+from aeromap.pipeline.scratch import Scratch
 
 WKT_VERSIONS = ("WKT1", "WKT2")
 LAS_VERSIONS = tuple(las.POINT_FORMATS)
@@ -163,10 +165,12 @@ def bounds(pts):
 
 class CloudWriter:
     """LAS/LAZ written chunk by chunk (atomically, by the caller's temp path) in ``target``'s
-    layout; records the bounds; the writing of one chunk overlaps the computing of the next
-    (a second thread). ``time_standard``: gps_time holds adjusted standard GPS time (else GPS
-    week time). ``system_identifier`` names the sensor system (32 characters). ``threads`` 1:
-    compress on one thread only (batch workers)."""
+    layout; records the bounds. The point records are built on the calling thread (one compiled
+    pass, :func:`aeromap.formats.las.records`); their compression (LAZ: on every core) overlaps
+    the computing of the next chunk on a second thread. ``time_standard``: gps_time holds
+    adjusted standard GPS time (else GPS week time). ``system_identifier`` names the sensor
+    system (32 characters). ``threads`` 1: everything on the calling thread, compressed on one
+    core (batch workers: one core per flight)."""
 
     def __init__(self, tmp: Path, compress: bool, target: LasTarget, *, time_standard: bool = True,
                  system_identifier: str = "", extra_dims=EXTRA_DIMS, threads: int | None = None):
@@ -176,14 +180,13 @@ class CloudWriter:
         self.threads = threads
         self.system_identifier, self.extra_dims = system_identifier, extra_dims
         self.header = self._writer = None
-        self._pool = ThreadPoolExecutor(max_workers=1)
+        self._pool = ThreadPoolExecutor(max_workers=1) if threads != 1 else None
         self._pending = None
+        self._scratch, self._chunks = Scratch(), 0  # two record buffers: one filled while the other is written
         self.points = 0
         self.lo, self.hi = np.full(3, np.inf), np.full(3, -np.inf)
 
     def write(self, xyz, **columns) -> None:
-        import laspy
-
         if not len(xyz):
             return
         if self._writer is None:
@@ -194,31 +197,72 @@ class CloudWriter:
                                           gps_time_standard=self.time_standard, wkt=t.wkt, geokeys=t.geokeys,
                                           system_identifier=self.system_identifier,
                                           generating_software=SOFTWARE, guid=content_guid(xyz, columns, t))
-            self._writer = laspy.open(self.tmp, mode="w", header=self.header, do_compress=self.compress,
-                                      laz_backend=self._backend() if self.compress else None)
-        if self._pending is not None:
-            self._pending.result()
-        self._pending = self._pool.submit(self._build_and_write, xyz, columns)
-        lo, hi = bounds(np.ascontiguousarray(xyz))
-        self.lo, self.hi = np.minimum(self.lo, lo), np.maximum(self.hi, hi)
+            backend = (laspy.LazBackend.Lazrs if self.threads == 1 else laspy.LazBackend.LazrsParallel) \
+                if self.compress else None
+            self._writer = RecordsWriter(open(self.tmp, "wb"), header=self.header, do_compress=self.compress,
+                                         laz_backend=backend)
+        buffer = self._scratch.empty(f"records{self._chunks % 2}", len(xyz), self.header.point_format.dtype())
+        records = las.records(self.header, xyz[:, 0], xyz[:, 1], xyz[:, 2], **columns, out=buffer)
+        self._chunks += 1
+        if self._pool is None:
+            self._writer.write_records(records)
+        else:
+            if self._pending is not None:
+                self._pending.result()
+            self._pending = self._pool.submit(self._writer.write_records, records)
+        self.lo, self.hi = np.minimum(self.lo, records.xyz_min), np.maximum(self.hi, records.xyz_max)
         self.points += len(xyz)
-
-    def _backend(self):
-        import laspy
-
-        return laspy.LazBackend.Lazrs if self.threads == 1 else laspy.LazBackend.LazrsParallel
-
-    def _build_and_write(self, xyz, columns) -> None:
-        self._writer.write_points(las.points(self.header, xyz[:, 0], xyz[:, 1], xyz[:, 2], **columns))
 
     def close(self) -> None:
         try:
             if self._pending is not None:
                 self._pending.result()
         finally:
-            self._pool.shutdown()
+            if self._pool is not None:
+                self._pool.shutdown()
             if self._writer is not None:
                 self._writer.close()
+
+
+class RecordsWriter(laspy.LasWriter):
+    """laspy's LAS/LAZ writer fed :class:`aeromap.formats.las.Records`: the header's statistics
+    (bounds, GPS time span, points by return) are taken from the records' own pass rather than
+    recomputed by laspy for every chunk; the file is the one laspy's ``write_points`` makes."""
+
+    def write_records(self, records: las.Records) -> None:
+        points = records.points
+        if not len(points):
+            return
+        if self.done:
+            raise laspy.LaspyException("Cannot write points anymore")
+        if points.point_format != self.header.point_format:
+            raise laspy.LaspyException("Incompatible point formats")
+        h = self.header
+        if np.any(points.scales != h.scales) or np.any(points.offsets != h.offsets):
+            raise laspy.LaspyException("The records were built for other scales or offsets")
+        if h.max_point_count() - h.point_count < len(points):
+            raise laspy.LaspyException(f"{len(points)} more points would exceed the file's maximum "
+                                       f"({h.max_point_count()})")
+        # as laspy's LasHeader.grow
+        h.x_max = max(h.x_max, (records.int_max[0] * h.x_scale) + h.x_offset)
+        h.y_max = max(h.y_max, (records.int_max[1] * h.y_scale) + h.y_offset)
+        h.z_max = max(h.z_max, (records.int_max[2] * h.z_scale) + h.z_offset)
+        h.x_min = min(h.x_min, (records.int_min[0] * h.x_scale) + h.x_offset)
+        h.y_min = min(h.y_min, (records.int_min[1] * h.y_scale) + h.y_offset)
+        h.z_min = min(h.z_min, (records.int_min[2] * h.z_scale) + h.z_offset)
+        if "gps_time" in points.array.dtype.names:
+            h.max_gps_time = max(h.max_gps_time, records.gps_time_max)
+            h.min_gps_time = min(h.min_gps_time, records.gps_time_min)
+        by_return = h.number_of_points_by_return
+        for number in np.flatnonzero(records.return_counts[1:]) + 1:
+            if number > len(by_return):
+                break
+            by_return[number - 1] += records.return_counts[number]
+        h.point_count += len(points)
+        extra = h.vlrs.get("ExtraBytesVlr")
+        if extra:
+            extra[0].grow(points)
+        self.point_writer.write_points(points)
 
 
 def content_guid(xyz, columns: dict, target: LasTarget):

@@ -13,6 +13,7 @@ from aeromap.errors import ConfigError, PcapError, Vlp16Error
 from aeromap.formats import pcap, vlp16
 from aeromap.formats.skips import SkipCounts
 from aeromap.pipeline.files import MappedFile
+from aeromap.pipeline.scratch import Scratch
 
 DEFAULT_CHUNK_PACKETS = 5000  # ~6 MB of capture, ~1.9 M returns (~90 MB of columns) at most
 
@@ -151,8 +152,8 @@ OUTPUT_COLUMNS = ("x", "y", "z", "distance", "azimuth", "elevation", "intensity"
 def decode_capture(capture: LidarCapture, *, model: str = "auto", time_ref: str = "auto",
                    min_range: float = 0.0, max_range: float = 1e9, keep_zero: bool = False,
                    chunk_packets: int = DEFAULT_CHUNK_PACKETS, with_packet: bool = False,
-                   progress: Callable[[int], None] | None = None, ref: TimeReference | None = None
-                   ) -> Iterator[tuple[dict, DecodeSummary]]:
+                   progress: Callable[[int], None] | None = None, ref: TimeReference | None = None,
+                   scratch: Scratch | None = None) -> Iterator[tuple[dict, DecodeSummary]]:
     """Decode a capture chunk by chunk, yielding output tables (sensor frame).
 
     ``time_ref``: ``auto`` (the RMC sentences of the position packets when present,
@@ -160,6 +161,7 @@ def decode_capture(capture: LidarCapture, *, model: str = "auto", time_ref: str 
     taken as UTC) or ``none``. The time column is ``t_gps`` when dated, else ``t_toh``.
     ``with_packet`` adds ``packet``: the index of each return's data packet in the capture.
     ``ref``: the capture's time reference when already read (saves a pass over the capture).
+    ``scratch``: decode into its arrays (a chunk's columns are then valid until the next is asked for).
     """
     table = resolve_model(capture, model)
     if time_ref not in ("auto", "nmea", "host", "none"):
@@ -175,9 +177,10 @@ def decode_capture(capture: LidarCapture, *, model: str = "auto", time_ref: str 
                             time_source=TIME_SOURCES["host" if time_ref == "host" else "nmea" if dated else "none"])
     if ref is not None:
         summary.skipped.merge(ref.skipped)
+    alloc = scratch.empty if scratch is not None else (lambda name, n, dtype: np.empty(n, dtype))
     for chunk in capture.chunks(chunk_packets):
         cols, sk = vlp16.decode_data(capture.buf, chunk.data.payload_offset, table, min_range=min_range,
-                                     max_range=max_range, keep_zero=keep_zero)
+                                     max_range=max_range, keep_zero=keep_zero, alloc=alloc)
         summary.skipped.merge(sk)
         first_packet = summary.packets
         summary.packets += len(chunk.data)
@@ -186,13 +189,15 @@ def decode_capture(capture: LidarCapture, *, model: str = "auto", time_ref: str 
         if dated:
             ts = chunk.data.ts_ns
             ref_unix = ts / 1e9 if time_ref == "host" else ref.ref_unix_for(ts)  # per packet, then per return
-            out["t_gps"] = timebase.toh_to_gps(cols["t_toh"], ref_unix[cols["packet"]])
+            out["t_gps"] = timebase.toh_to_gps_by_packet(cols["t_toh"], cols["packet"], ref_unix,
+                                                         out=alloc("t_gps", len(cols["t_toh"]), np.float64))
         else:
             out["t_toh"] = cols["t_toh"]
         for k in OUTPUT_COLUMNS:
             out[k] = cols[k]
         if with_packet:
-            out["packet"] = first_packet + cols["packet"]
+            out["packet"] = np.add(cols["packet"], first_packet, out=alloc("packet_in_capture", len(cols["packet"]),
+                                                                              np.int64))
         if progress is not None:
             progress(chunk.end)
         yield out, summary
