@@ -6,7 +6,8 @@ Run: ``python bench/process.py [--duration 600] [--flight FOLDER] [--day-flights
    short flight, then times ``process`` (tables + ins trajectory + LAZ cloud + report) on a
    fresh copy (content hashes included), prints each stage's time and the real-time factor,
    then times the same stage functions called directly (no manifest, no hashing, no lock):
-   their difference is the pipeline's own overhead.
+   their difference is the pipeline's own overhead. Wall times follow the machine's load (printed
+   beside them); CPU times (user + sys of every thread) do not, so the overhead is given in both.
 2. Copies a shorter flight into a day folder ``--day-flights`` times and times ``process-day``
    with one and with two local workers (every product remade): the speed-up.
 """
@@ -16,6 +17,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import resource
 import shutil
 import sys
 import tempfile
@@ -38,24 +40,35 @@ def simulate(out: Path, duration: float, seed: int) -> None:
           f"({sum(p.stat().st_size for p in out.rglob('*') if p.is_file()) / 1e6:.0f} MB)")
 
 
+def cpu_seconds() -> float:
+    """User + system CPU time of this process (every thread) so far."""
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    return r.ru_utime + r.ru_stime
+
+
+def load() -> str:
+    """The machine's 1-minute load average (a shared machine: wall times depend on it)."""
+    return Path("/proc/loadavg").read_text().split()[0]
+
+
 def fresh_copy(flight: Path, dest: Path) -> Path:
     shutil.copytree(flight, dest, ignore=shutil.ignore_patterns("products", "aeromap.toml"))
     return dest
 
 
-def time_process(flight: Path, duration: float) -> float:
+def time_process(flight: Path, duration: float) -> tuple[float, float]:
     from aeromap.pipeline.process import process_flight
 
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), cpu_seconds()
     s = process_flight(flight)
-    wall = time.perf_counter() - t0
+    wall, cpu = time.perf_counter() - t0, cpu_seconds() - c0
     stages = ", ".join(f"{k} {v['seconds']:.1f} s" for k, v in s["stages"].items())
     print(f"[process] {wall:.1f} s = {duration / wall:.1f}x real time ({s['cloud']['points_out'] / 1e6:.1f} M points "
-          f"to LAZ); stages: {stages}")
-    return wall
+          f"to LAZ; CPU {cpu:.1f} s, load {load()}); stages: {stages}")
+    return wall, cpu
 
 
-def time_stages_directly(flight: Path) -> float:
+def time_stages_directly(flight: Path) -> tuple[float, float]:
     """The stage functions themselves, without the pipeline around them."""
     from aeromap.pipeline import trajectory as tr
     from aeromap.pipeline.cloud import build_cloud
@@ -68,6 +81,7 @@ def time_stages_directly(flight: Path) -> float:
     from aeromap.pipeline.tables import read_table
 
     walls = {}
+    c0 = cpu_seconds()
     t0 = time.perf_counter()
     cap = LidarCapture(flight / "raw/lidar.pcap")
     ref = cap.time_reference()
@@ -91,9 +105,10 @@ def time_stages_directly(flight: Path) -> float:
     made = _made_for_report(f)
     write_report(f, load_config(flight), made, flight / "direct/report.html")
     walls["report"] = time.perf_counter() - t0
-    total = sum(walls.values())
-    print(f"[stages called directly] {total:.1f} s: " + ", ".join(f"{k} {v:.1f} s" for k, v in walls.items()))
-    return total
+    total, cpu = sum(walls.values()), cpu_seconds() - c0
+    print(f"[stages called directly] {total:.1f} s (CPU {cpu:.1f} s, load {load()}): "
+          + ", ".join(f"{k} {v:.1f} s" for k, v in walls.items()))
+    return total, cpu
 
 
 def _made_for_report(f):
@@ -118,7 +133,8 @@ def time_day(flight: Path, n: int, tmp: Path) -> None:
         r = process_day(day, workers=workers, force=True)
         assert all(x["status"] == "ok" for x in r["flights"]), r
         walls[workers] = r["wall_time_s"]
-        print(f"[process-day] {n} flights, {workers} worker(s): {r['wall_time_s']:.1f} s")
+        print(f"[process-day] {n} flights, {workers} worker(s): {r['wall_time_s']:.1f} s (load {load()}; per flight "
+              + ", ".join(f"{x['wall_time_s']:.1f}" for x in r["flights"]) + " s)")
     print(f"[process-day] speed-up with 2 workers: {walls[1] / walls[2]:.2f}x")
 
 
@@ -142,10 +158,11 @@ def main():
             simulate(flight, args.duration, 1)
         duration = tomllib.loads((flight / "flight.toml").read_text())["flight"].get("duration_s", args.duration)
         run = fresh_copy(flight, tmp / "run")
-        wall = time_process(run, duration)
-        direct = time_stages_directly(run)
+        wall, cpu = time_process(run, duration)
+        direct, direct_cpu = time_stages_directly(run)
         print(f"[overhead] process {wall:.1f} s vs its stages called directly {direct:.1f} s: "
-              f"{100 * (wall - direct) / direct:+.1f} %")
+              f"{100 * (wall - direct) / direct:+.1f} % of wall time; CPU {cpu:.1f} s vs {direct_cpu:.1f} s: "
+              f"{100 * (cpu - direct_cpu) / direct_cpu:+.1f} %")
         shutil.rmtree(run)
         short = tmp / "short"
         simulate(short, args.day_duration, 3)

@@ -5,9 +5,13 @@ import json
 import laspy
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from typer.testing import CliRunner
 
+from aeromap import frames
 from aeromap.cli.main import app
+from aeromap.cloud import georef, selection
 from aeromap.cloud.accuracy import plane_thickness, strip_offsets
 from aeromap.cloud.lines import flight_lines
 
@@ -115,3 +119,105 @@ def test_flight_lines_of_a_lawnmower():
     n = np.where(t < 20, 0, np.where(t < 25, 2 * (t - 20), 10))
     ids = flight_lines(t, np.column_stack([n, e, np.zeros_like(t)]))
     assert ids[500] == 1 and ids[4000] == 2 and ids[2250] == 0
+
+
+@pytest.mark.parametrize("returns", selection.RETURN_FILTERS)
+def test_selection_kernel_equals_the_masks(returns):
+    """The fused per-chunk selection keeps, counts and gathers as boolean masks over the decoded
+    columns do, in the returns' order, each with the flight line of its time."""
+    rng = np.random.default_rng(1)
+    n = 70_000  # several parallel blocks
+    cols = {"packet": np.sort(rng.integers(0, 500, n)), "return_type": rng.integers(1, 4, n).astype(np.uint8),
+            "t_gps": np.sort(rng.uniform(0, 100, n)), "x": rng.normal(size=n).astype(np.float32),
+            "y": rng.normal(size=n).astype(np.float32), "z": rng.normal(size=n).astype(np.float32),
+            "elevation": rng.normal(size=n).astype(np.float32), "intensity": rng.integers(0, 256, n).astype(np.uint8),
+            "return_number": rng.integers(0, 3, n).astype(np.uint8), "number_of_returns": rng.integers(0, 3, n).astype(np.uint8),
+            "ring": rng.integers(0, 16, n).astype(np.uint8), "laser_id": rng.integers(0, 16, n).astype(np.uint8)}
+    cols["t_gps"][::97] = np.nan  # an undated return is outside any span
+    valid = rng.random(500) < 0.8
+    change_t, line_after = np.array([10.0, 30.0, 30.5, 80.0]), np.array([0, 1, 0, 2, 0], np.uint16)
+    sel, dropped = selection.select_returns(cols, valid, (5.0, 95.0), returns, change_t, line_after)
+    ok, t = valid[cols["packet"]], cols["t_gps"]
+    inside = (t >= 5.0) & (t <= 95.0)
+    wanted = selection.wanted_returns(cols["return_type"], returns)
+    keep = ok & inside & wanted
+    assert dropped == {"invalid": int((~ok).sum()), "outside": int((ok & ~inside).sum()),
+                       "filtered": int((ok & inside & ~wanted).sum())}
+    assert (returns == "all") == (dropped["filtered"] == 0) and keep.sum() > 10_000
+    for k in selection.KEPT_COLUMNS:
+        assert np.array_equal(sel[k], cols[k][keep]), k
+    assert np.array_equal(sel["line"], line_after[np.searchsorted(change_t, t[keep])])
+
+
+@settings(deadline=None)  # the first call compiles
+@given(st.lists(st.floats(-5, 105) | st.sampled_from([0.0, 1.0, 7.0, 100.0, np.nan]), min_size=1, max_size=60),
+       st.integers(-1, 12))
+def test_searchsorted_near_is_searchsorted(values, hint):
+    """Whatever the hint (the previous answer, or any), the answer is numpy's, ties and NaN included."""
+    a = np.array([0.0, 1.0, 1.0, 2.5, 7.0, 7.0, 7.0, 50.0, 100.0])
+    k = hint
+    for v in values:
+        k = georef.searchsorted_near(a, v, k)
+        assert k == np.searchsorted(a, v), (v, k)
+
+
+def test_georeference_in_any_time_order():
+    """Points out of time order (reordered packets, dual-return block pairs) and outside the
+    trajectory are placed as in time order, with their scan angles."""
+    rng = np.random.default_rng(2)
+    t_traj = np.linspace(0.0, 10.0, 2501)
+    pos = np.cumsum(rng.normal(0, 0.01, (len(t_traj), 3)), 0)
+    rpy = np.cumsum(rng.normal(0, 2e-3, (len(t_traj), 3)), 0)
+    n = 20_000
+    t = np.sort(rng.uniform(-0.5, 10.5, n))
+    xyz = rng.normal(0, 20, (n, 3))
+    el = rng.uniform(-0.3, 0.3, n).astype(np.float32)
+    R, lever = frames.euler_to_dcm(np.pi, 0.0, 0.0), np.array([0.1, 0.0, 0.2])
+    p, a = georef.georeference(t, xyz, t_traj, pos, rpy, R, lever, elevation=el)
+    order = rng.permutation(n)
+    p2, a2 = georef.georeference(t[order], xyz[order], t_traj, pos, rpy, R, lever, elevation=el[order])
+    assert np.array_equal(p2, p[order]) and np.array_equal(a2, a[order])
+    # at a trajectory sample: p_ned = pos + C_body_to_ned · (C_lidar_to_body · p_lidar + lever)
+    q = frames.euler_to_quat(*rpy[1250])
+    assert np.allclose(frames.quat_to_dcm(q) @ (R @ xyz[0] + lever) + pos[1250],
+                       georef.georeference(t_traj[1250:1251], xyz[:1], t_traj, pos, rpy, R, lever)[0])
+
+
+def test_reused_chunk_buffers_change_nothing(flight):
+    """Decoding into reused buffers yields, chunk by chunk, the columns of fresh arrays."""
+    from aeromap.pipeline.lidar import LidarCapture, decode_capture
+    from aeromap.pipeline.scratch import Scratch
+
+    capture = LidarCapture(flight / "raw/lidar.pcap")
+    options = dict(time_ref="nmea", min_range=0.5, with_packet=True, chunk_packets=700)
+    chunks = 0
+    for (fresh, _), (reused, _) in zip(decode_capture(capture, **options),
+                                       decode_capture(capture, **options, scratch=Scratch())):
+        assert fresh.keys() == reused.keys()
+        for k in fresh:
+            assert np.array_equal(fresh[k], reused[k]), k
+        chunks += 1
+    assert chunks > 5
+
+
+def test_preview_is_a_uniform_sample_of_the_cloud(flight, tmp_path):
+    """Every preview point is a point of the cloud (position, time, intensity, flight line), and the
+    preview spans the whole flight rather than the last chunk."""
+    from scipy.spatial import cKDTree
+
+    from aeromap.pipeline.cloud import build_cloud, read_preview
+
+    out = tmp_path / "c.las"
+    s = build_cloud(flight, out, trajectory="truth", preview=tmp_path / "p.npz", preview_points=5000,
+                    chunk_seconds=1.0)
+    p = read_preview(tmp_path / "p.npz")
+    assert 1000 < s["preview_points"] == len(p["xyz"]) <= 5000
+    c = laspy.read(out)
+    xyz = np.stack([np.asarray(c.x), np.asarray(c.y), np.asarray(c.z)], 1)
+    dist, i = cKDTree(xyz).query(p["xyz"])
+    assert dist.max() < 2e-3
+    assert np.allclose(np.asarray(c.gps_time)[i] + 1e9, p["t_gps"], atol=1e-3)
+    assert np.array_equal(np.asarray(c.intensity)[i], p["intensity"])
+    assert np.array_equal(np.asarray(c.point_source_id)[i], p["line"])
+    t = np.asarray(c.gps_time) + 1e9
+    assert np.allclose(np.quantile(p["t_gps"], [0.0, 0.5, 1.0]), np.quantile(t, [0.0, 0.5, 1.0]), atol=0.5)

@@ -243,3 +243,83 @@ def test_inspect_a_cloud(default_cloud):
     assert s["crs"] == "WGS 84 / UTM zone 33N" and s["vertical"] == "ellipsoidal height" and s["wkt_flag"]
     assert s["generating_software"].startswith("aeromap") and s["gps_time"] == "adjusted standard GPS time"
     assert s["t_start_gps"] == pytest.approx(default_cloud[1]["valid_intervals"][0][0], abs=0.01)
+
+
+def _reference_points(header, x, y, z, cols):
+    """Point records as laspy sets them field by field (its scaling and bit packing)."""
+    rec = laspy.ScaleAwarePointRecord.zeros(len(x), header=header)
+    rec.x, rec.y, rec.z = x, y, z
+    rec.gps_time = cols["gps_time"]
+    rec.intensity = cols["intensity"].astype(np.uint16)
+    rec.return_number, rec.number_of_returns = cols["return_number"], cols["number_of_returns"]
+    angle = cols["scan_angle_deg"]
+    if header.point_format.id >= 6:
+        rec.scan_angle = np.clip(np.round(angle / las.SCAN_ANGLE_UNIT_DEG), -30000, 30000).astype(np.int16)
+    else:
+        rec.scan_angle_rank = np.clip(np.round(angle), -90, 90).astype(np.int8)
+    rec.point_source_id = cols["point_source_id"]
+    for name, values in cols["extra"].items():
+        rec[name] = values
+    return rec
+
+
+def _columns(n, seed=0):
+    rng = np.random.default_rng(seed)
+    x, y, z = 400_000 + rng.uniform(0, 900, n), 5.2e6 + rng.uniform(0, 900, n), rng.uniform(-50, 400, n)
+    x[:8] = 400_000 + (np.arange(8) + 0.5) * 1e-3  # about halfway between two stored integers
+    cols = {"gps_time": rng.uniform(3e8, 4e8, n), "intensity": rng.integers(0, 256, n).astype(np.uint8),
+            "return_number": rng.integers(0, 3, n).astype(np.uint8),
+            "number_of_returns": rng.integers(0, 3, n).astype(np.uint8),
+            "scan_angle_deg": rng.uniform(-200, 200, n), "point_source_id": rng.integers(0, 40, n).astype(np.uint16),
+            "extra": {"ring": rng.integers(0, 16, n).astype(np.uint8), "laser_id": rng.integers(0, 16, n).astype(np.uint8)}}
+    cols["scan_angle_deg"][:6] = [0.003, -0.003, 0.009, 90.5, -90.5, 179.99]  # unit halves, both clip limits
+    return x, y, z, cols
+
+
+@pytest.mark.parametrize("version", ["1.4", "1.2"])
+def test_records_equal_laspy_field_by_field(version):
+    from aeromap.pipeline.las_writer import EXTRA_DIMS
+
+    header = las.make_header(np.array([400_000.0, 5.2e6, 0.0]), np.full(3, 1e-3), version=version,
+                             extra_dims=EXTRA_DIMS)
+    x, y, z, cols = _columns(50_000)
+    r = las.records(header, x, y, z, **cols)
+    ref = _reference_points(header, x, y, z, cols)
+    for name in ref.array.dtype.names:
+        assert np.array_equal(r.points.array[name], ref.array[name]), name
+    assert np.array_equal(r.int_min, [ref.X.min(), ref.Y.min(), ref.Z.min()])
+    assert np.array_equal(r.int_max, [ref.X.max(), ref.Y.max(), ref.Z.max()])
+    assert np.array_equal(r.xyz_min, [x.min(), y.min(), z.min()]) and r.gps_time_max == cols["gps_time"].max()
+    assert np.array_equal(r.return_counts, np.bincount(cols["return_number"], minlength=16))
+    reused = np.zeros(len(x), header.point_format.dtype())
+    assert las.records(header, x, y, z, **cols, out=reused).points.array is reused
+    assert reused.tobytes() == ref.array.tobytes()
+    plain = las.points(header, x[:3], y[:3], z[:3])  # defaults: 1 of 1, no time, no angle
+    assert list(plain.return_number) == [1] * 3 and list(plain.number_of_returns) == [1] * 3
+    with pytest.raises(OverflowError):
+        las.records(header, x + 3e6, y, z)
+    with pytest.raises(OverflowError):
+        las.records(header, x[:1], y[:1], z[:1], return_number=np.array([16 if version == "1.4" else 8], np.uint8))
+
+
+@pytest.mark.parametrize("suffix", [".las", ".laz"])
+def test_records_writer_makes_the_file_laspy_makes(tmp_path, suffix):
+    """Chunks through RecordsWriter (header statistics from the records' own pass) give the bytes of
+    laspy's own writer (statistics recomputed by laspy), and both LAZ backends read them."""
+    from aeromap.pipeline.las_writer import EXTRA_DIMS, RecordsWriter
+
+    header = las.make_header(np.array([400_000.0, 5.2e6, 0.0]), np.full(3, 1e-3), extra_dims=EXTRA_DIMS,
+                             guid=__import__("uuid").UUID(int=7))
+    chunks = [_columns(n, seed) for seed, n in enumerate((30_000, 9, 70_000))]
+    compress = suffix == ".laz"
+    ours, theirs = tmp_path / f"ours{suffix}", tmp_path / f"theirs{suffix}"
+    with RecordsWriter(open(ours, "wb"), header=header, do_compress=compress) as w:
+        for x, y, z, cols in chunks:
+            w.write_records(las.records(header, x, y, z, **cols))
+    with laspy.open(theirs, mode="w", header=header, do_compress=compress) as w:
+        for x, y, z, cols in chunks:
+            w.write_points(_reference_points(header, x, y, z, cols))
+    assert ours.read_bytes() == theirs.read_bytes()
+    if compress:
+        c = _read_both(ours)
+        assert len(c.points) == 100_009 and c.header.point_count == 100_009

@@ -71,3 +71,19 @@ def test_toh_placement_recovers_time_near_reference(true_unix, ref_offset):
 def test_toh_to_gps_adds_leap_seconds():
     t = unix("2025-07-08T19:34:00")
     assert tb.toh_to_gps(34 * 60.0, t) == pytest.approx(t - tb.GPS_EPOCH_UNIX + 18)
+
+
+def test_returns_dated_by_their_packet_as_one_by_one():
+    """The compiled per-packet dating gives toh_to_gps's float64 results exactly, across the
+    hour wrap, at a leap second and for packets without a reference (NaN)."""
+    rng = np.random.default_rng(3)
+    refs = np.concatenate([unix("2025-07-08T19:59:59.9") + rng.uniform(-0.5, 0.5, 40),  # around the hour
+                           unix("2017-01-01T00:00:00") + rng.uniform(-2.0, 2.0, 40),  # a leap second
+                           unix("2026-03-01T12:00:00") + rng.uniform(0, 3600, 40), [np.nan]])
+    packet = rng.integers(0, len(refs), 20_000)
+    t_toh = np.mod(np.nan_to_num(refs[packet]) + rng.uniform(-0.01, 0.01, len(packet)), 3600.0)
+    expected = tb.toh_to_gps(t_toh, refs[packet])
+    got = tb.toh_to_gps_by_packet(t_toh, packet, refs)
+    assert np.array_equal(got, expected, equal_nan=True) and np.isnan(got).any()
+    out = np.empty(len(packet))
+    assert tb.toh_to_gps_by_packet(t_toh, packet, refs, out=out) is out

@@ -40,12 +40,18 @@ def searchsorted_near(a, v, k):
 
 
 @nb.njit(cache=True, parallel=True)
-def _georef(t, x, y, z, t_traj, pos, quat, R, lever, out, el, scan_deg):
+def _georef(t, x, y, z, t_traj, pos, quat, R, lever, out, el, scan_deg, cos_el, sin_el, left):
     n_traj = len(t_traj)
     with_scan = len(scan_deg) > 0
     for block in nb.prange((len(t) + BLOCK - 1) // BLOCK):
+        start, end = block * BLOCK, min(len(t), (block + 1) * BLOCK)
+        # the library calls (cos, sin, arccos) in loops of their own: inside the main loop every
+        # call would spill its many live registers
+        if with_scan:
+            for j in range(start, end):
+                cos_el[j], sin_el[j] = np.cos(el[j]), np.sin(el[j])
         k = -1
-        for j in range(block * BLOCK, min(len(t), (block + 1) * BLOCK)):
+        for j in range(start, end):
             k = searchsorted_near(t_traj, t[j], k)
             i = min(max(k - 1, 0), n_traj - 2)
             f = (t[j] - t_traj[i]) / (t_traj[i + 1] - t_traj[i])
@@ -79,7 +85,7 @@ def _georef(t, x, y, z, t_traj, pos, quat, R, lever, out, el, scan_deg):
                 + 2 * (qy * qz + w * qx) * b1 + (1 - 2 * (qx * qx + qy * qy)) * b2
             if with_scan:
                 rho = np.sqrt(px * px + py * py)  # the beam's azimuth is the point's: its offset shifts z only
-                ce, se = np.cos(el[j]), np.sin(el[j])
+                ce, se = cos_el[j], sin_el[j]
                 ux, uy, uz = (ce * px / rho, ce * py / rho, se) if rho > 0 else (0.0, 0.0, se)  # beam, lidar frame
                 v0 = R[0, 0] * ux + R[0, 1] * uy + R[0, 2] * uz
                 v1 = R[1, 0] * ux + R[1, 1] * uy + R[1, 2] * uz
@@ -88,8 +94,12 @@ def _georef(t, x, y, z, t_traj, pos, quat, R, lever, out, el, scan_deg):
                 de = 2 * (qx * qy + w * qz) * v0 + (1 - 2 * (qx * qx + qz * qz)) * v1 + 2 * (qy * qz - w * qx) * v2
                 dd = 2 * (qx * qz - w * qy) * v0 + 2 * (qy * qz + w * qx) * v1 + (1 - 2 * (qx * qx + qy * qy)) * v2
                 right_n, right_e = 2 * (qx * qy - w * qz), 1 - 2 * (qx * qx + qz * qz)  # body y axis in NED
-                angle = np.arccos(min(max(dd, -1.0), 1.0)) * (180.0 / np.pi)
-                scan_deg[j] = -angle if dn * right_n + de * right_e < 0 else angle
+                scan_deg[j] = min(max(dd, -1.0), 1.0)  # cosine from nadir, the angle below
+                left[j] = dn * right_n + de * right_e < 0
+        if with_scan:
+            for j in range(start, end):
+                angle = np.arccos(scan_deg[j]) * (180.0 / np.pi)
+                scan_deg[j] = -angle if left[j] else angle
 
 
 @dataclass(frozen=True)
@@ -133,11 +143,14 @@ def georeference_along(track: PoseTrack, t, xyz_lidar: tuple, C_lidar_to_body, l
     x, y, z = xyz_lidar
     out = alloc("points_ned", (3, len(t)), np.float64).T  # columns contiguous: read as vectors downstream
     with_scan = elevation is not None
-    scan = alloc("scan_angle_deg", len(t), np.float64) if with_scan else np.empty(0)
+    n_scan = len(t) if with_scan else 0
+    scan = alloc("scan_angle_deg", n_scan, np.float64)
     el = np.asarray(elevation) if with_scan else np.empty(0, np.float32)
+    beam = alloc("beam_cos_el", n_scan, np.float64), alloc("beam_sin_el", n_scan, np.float64), \
+        alloc("beam_left", n_scan, np.bool_)
     _georef(np.asarray(t, np.float64), np.asarray(x), np.asarray(y), np.asarray(z), track.t, track.pos_ned,
             track.quat, np.ascontiguousarray(C_lidar_to_body, np.float64), np.asarray(lever_arm_body, np.float64),
-            out, el, scan)
+            out, el, scan, *beam)
     return (out, scan) if with_scan else out
 
 
