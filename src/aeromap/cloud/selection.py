@@ -49,8 +49,14 @@ def _reason(packet_ok, t, t_lo, t_hi, rt, filter_code):
 def _count(packet, packet_valid, t, rt, t_lo, t_hi, filter_code, counts):
     n = len(t)
     for block in nb.prange(counts.shape[0]):
+        kept = invalid = outside = filtered = 0
         for j in range(block * BLOCK, min(n, (block + 1) * BLOCK)):
-            counts[block, _reason(packet_valid[packet[j]], t[j], t_lo, t_hi, rt[j], filter_code)] += 1
+            reason = _reason(packet_valid[packet[j]], t[j], t_lo, t_hi, rt[j], filter_code)
+            kept += reason == 0
+            invalid += reason == 1
+            outside += reason == 2
+            filtered += reason == 3
+        counts[block, 0], counts[block, 1], counts[block, 2], counts[block, 3] = kept, invalid, outside, filtered
 
 
 @nb.njit(cache=True, parallel=True)
