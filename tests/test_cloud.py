@@ -221,3 +221,16 @@ def test_preview_is_a_uniform_sample_of_the_cloud(flight, tmp_path):
     assert np.array_equal(np.asarray(c.point_source_id)[i], p["line"])
     t = np.asarray(c.gps_time) + 1e9
     assert np.allclose(np.quantile(p["t_gps"], [0.0, 0.5, 1.0]), np.quantile(t, [0.0, 0.5, 1.0]), atol=0.5)
+
+
+def test_batch_workers_write_the_same_file(flight, tmp_path):
+    """One thread (a process-day worker: records compressed on the calling thread, lazrs on one
+    core) writes the bytes of the overlapped, parallel writer."""
+    from aeromap.pipeline.cloud import build_cloud
+
+    files = []
+    for threads in (None, 1):
+        out = tmp_path / f"threads{threads}.laz"
+        build_cloud(flight, out, trajectory="truth", threads=threads, chunk_seconds=1.0)
+        files.append(out.read_bytes())
+    assert files[0] == files[1]
