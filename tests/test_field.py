@@ -17,6 +17,10 @@ from aeromap.field.recorder import Recorder
 from aeromap.formats import mip, pcap
 from aeromap.rig import Rig, dump_flight_toml, load_flight_toml
 
+import reliability
+
+reliability.expect("recorder", 4)
+
 
 def _free_ports(n):
     from bench.soak import _free_udp_ports
@@ -72,7 +76,8 @@ def test_lidar_recorded_byte_for_byte(data_dir, rig_file, tmp_path):
 def _record_imu(data_dir, rig_file, tmp_path, cycles, speed, copies=3):
     data = (data_dir / "mip/mip_sdk_test_mip_data.bin").read_bytes()
     em = ImuEmulator(tmp_path / "imu-link", data * copies, speed=speed)
-    rec = Recorder(rig_file, tmp_path / "flights", serial=True, host="127.0.0.1", echo=lambda m: None)
+    rec = Recorder(rig_file, tmp_path / "flights", serial=True, host="127.0.0.1", echo=lambda m: None,
+                   allow_missing=("gnss",))
     rec.start()
     assert _wait(lambda: rec.counters["imu"]["connected"])
     streamer = threading.Thread(target=em.stream)
@@ -120,6 +125,10 @@ def test_serial_recorder_survives_unplugging(data_dir, rig_file, tmp_path):
         pos = found + n
     assert len(sent) - len(recorded) <= cycles * 65536
     assert recorded.endswith(marker)
+    assert f"imu unplugged {cycles} times" in "; ".join(rec.incomplete)
+    reliability.record("recorder", f"IMU unplugged {cycles} times", f"{cycles} gaps logged with their UTC times; "
+                       "recording goes on", "every chunk a piece of what was sent, in order; lost only what was in "
+                       "the pty at each unplug", 3)
 
 
 def test_gnss_emulator_paces_a_novatel_log(tmp_path):
@@ -187,8 +196,10 @@ def test_status_over_http(rig_file, tmp_path):
     try:
         port = server.server_address[1]
         s = json.loads(urllib.request.urlopen(f"http://127.0.0.1:{port}/status", timeout=5).read())
-        assert {"recording_s", "disk_free_bytes", "sensors"} <= set(s) and "lidar" in s["sensors"]
-        assert live.render(s).row_count == 3
+        assert {"recording_s", "disk_free_bytes", "sensors", "complete"} <= set(s)
+        assert set(s["sensors"]) == {"lidar"}  # --no-serial: the serial sensors are not part of this recording
+        assert s["complete"] is False and s["incomplete"] == ["no lidar packet received"]
+        assert live.render(s).row_count == 1
     finally:
         server.shutdown()
         rec.stop()
@@ -259,31 +270,40 @@ def test_bridge_buffers_while_the_client_is_away():
         while time.monotonic() < end and not got.endswith(packets[-1]):
             got += client.recv(65536)
         client.close()
+        assert _wait(lambda: bridge.status()["sent"] == 900, 5)
         s = bridge.status()
         assert got == b"".join(packets[-500:]) and s["dropped"] == 200 and s["clients"] == 2
-        assert s["sent"] == 900
     finally:
         bridge.close()
 
 
-def test_ctrl_c_closes_the_recording(rig_file, tmp_path):
+@pytest.mark.parametrize("sig,words", [("SIGINT", "interrupted (Ctrl-C)"), ("SIGTERM", "terminated (SIGTERM)")])
+def test_a_signal_closes_the_recording(data_dir, rig_file, tmp_path, sig, words):
     import signal
     import subprocess
     import sys
 
+    rig, _ = load_flight_toml(rig_file)
     proc = subprocess.Popen([sys.executable, "-m", "aeromap.cli.main", "record", "--rig", str(rig_file), "--out",
                              str(tmp_path / "flights"), "--no-serial", "--quiet"], stdout=subprocess.PIPE,
                             stderr=subprocess.STDOUT, text=True)
     flights = tmp_path / "flights"
     assert _wait(lambda: flights.exists() and any("listening" in (f / "session.log").read_text()
                                                   for f in flights.iterdir() if (f / "session.log").exists()), 60)
+    folder = next(flights.iterdir())
+    assert (folder / "INCOMPLETE").exists()  # while recording, the folder says so
+    sent = LidarEmulator(data_dir / "vlp16/rlu_vlp16_100pkts_with_pos.pcap", data_port=rig.lidar.data_port,
+                         position_port=rig.lidar.position_port, speed=20.0).run()
     time.sleep(0.5)
-    proc.send_signal(signal.SIGINT)
+    proc.send_signal(getattr(signal, sig))
     out, _ = proc.communicate(timeout=30)
     assert proc.returncode == 0, out
-    folder = next((tmp_path / "flights").iterdir())
-    assert "interrupted (Ctrl-C)" in (folder / "session.log").read_text()
-    assert (folder / "raw/lidar.pcap").read_bytes()[:4] == bytes.fromhex("4d3cb2a1")  # a valid, closed capture
+    assert words in (folder / "session.log").read_text() and not (folder / "INCOMPLETE").exists()
+    data = np.fromfile(folder / "raw/lidar.pcap", np.uint8)
+    assert data[:4].tobytes() == bytes.fromhex("4d3cb2a1")  # a valid, closed capture
+    assert len(pcap.read_all(data)[0]) == sent
+    reliability.record("recorder", sig, "recording closed cleanly, logged", f"{sent} of {sent} packets in a valid "
+                       "capture", proc.returncode)
 
 
 def test_full_disk_stops_the_recording_cleanly(data_dir, rig_file, tmp_path, monkeypatch):
@@ -319,9 +339,13 @@ def test_full_disk_stops_the_recording_cleanly(data_dir, rig_file, tmp_path, mon
                   position_port=rig.lidar.position_port, speed=20.0).run()
     assert _wait(rec.stop_event.is_set, 5)
     rec.stop()
-    assert rec.stopped_because == "disk full"
+    assert rec.stopped_because == "disk full" and "disk full" in rec.incomplete
     log = (rec.folder / "session.log").read_text()
     assert "disk full while writing" in log and "recording disk full" in log
+    packets, _ = pcap.read_all(np.fromfile(rec.folder / "raw/lidar.pcap", np.uint8))
+    assert len(packets) == 0  # the capture header, no half record
+    reliability.record("recorder", "disk full", "stopped cleanly, logged, files closed", "a valid capture of what "
+                       "fitted", 3)
 
 
 def test_emulate_imu_cli_streams_and_unplugs(data_dir, tmp_path):

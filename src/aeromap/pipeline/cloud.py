@@ -175,6 +175,13 @@ def build_cloud(source, out, *, trajectory="ins", crs: str | None = None, t_u: f
         raise ConfigError(f"{source}: neither a flight folder (flight.toml) nor a capture file")
     flight = Flight.open(source)
     rig = flight.rig
+    if crs not in (None, "utm", "ned"):  # checked before a trajectory may be computed
+        from pyproj import CRS
+
+        try:
+            CRS.from_user_input(crs)
+        except Exception as e:  # pyproj's CRSError
+            raise ConfigError(f"--crs {crs!r}: {e}") from None
     traj = trajectory if isinstance(trajectory, products.Trajectory) else \
         products.resolve_trajectory(flight, trajectory, config or load_config(flight.path))
     origin = traj.origin

@@ -242,7 +242,8 @@ def against_fixes(traj: dict, meta: dict, pos_path: Path, outages: Outages, flig
               for k, n in zip(*np.unique(sol["q"][candidates], return_counts=True))}
     lever = np.asarray(rig.gnss.antenna.lever_arm_m, np.float64) if rig is not None else np.zeros(3)
     t = t_fix[held]
-    est = interpolate(traj, t, ["lat", "lon", "h", "roll", "pitch", "yaw"], wrap=False)
+    est = interpolate(traj, t, ["lat", "lon", "h", "roll", "pitch", "yaw"] +
+                      [k for k in ("sd_n", "sd_e", "cov_ne") if k in traj], wrap=False)
     err = _antenna_errors(est, lever, np.radians(sol["lat_deg"][held]), np.radians(sol["lon_deg"][held]),
                           sol["h"][held])
     base = _interpolation_baseline(sol, t_fix, windows, held)
@@ -262,8 +263,39 @@ def against_fixes(traj: dict, meta: dict, pos_path: Path, outages: Outages, flig
             out["windows"].append({"start_s": float(a - t_fix[0]), "end_s": float(b - t_fix[0]), "epochs": int(w.sum()),
                                    "h_rmse_m": summary(h[w])["rmse"], "h_max_m": summary(h[w])["max"],
                                    "v_rmse_m": summary(err[w, 2])["rmse"], "baseline_h_rmse_m": summary(bh[w])["rmse"]})
+    if {"sd_n", "sd_e", "cov_ne"} <= set(est):
+        out.update(outage_nees(err[:, :2], est, t, windows))
     out["_series"] = {"t": t, "h": h, "v": err[:, 2]}
     return out
+
+
+def outage_nees(err_ne, est: dict, t, windows) -> dict:
+    """Horizontal position NEES (2 dof) of the held-out fixes against the trajectory's own
+    covariance (body origin; the fix's own noise is not added: RTK fixes are centimetres, the
+    outage errors metres), with the 95 % band of its mean: the errors within one window are
+    correlated, so the band uses the effective number of independent values (one per window
+    at least)."""
+    P = np.zeros((len(t), 2, 2))
+    P[:, 0, 0], P[:, 1, 1] = est["sd_n"] ** 2, est["sd_e"] ** 2
+    P[:, 0, 1] = P[:, 1, 0] = est["cov_ne"]
+    nees = np.einsum("ni,ni->n", err_ne, np.linalg.solve(P, err_ne[..., None])[..., 0])
+    per_window = [float(np.mean(nees[(t >= a) & (t < b)])) for a, b in windows if ((t >= a) & (t < b)).any()]
+    n_eff = max(float(len(per_window)), min(effective_samples(nees), float(len(nees))))
+    return {"outage_nees_mean": float(np.mean(nees)), "outage_nees_dof": 2,
+            "outage_nees_effective_samples": n_eff, "outage_nees_band95": nees_band(2, n_eff),
+            "outage_nees_per_window": per_window}
+
+
+def on_trajectory_clock(ref: dict, meta: dict) -> dict:
+    """A reference logged on the IMU's clock (an autopilot's estimate) moved onto the time scale of a
+    trajectory given on the GNSS's (``time_scale`` gnss): t + τ(t), with the time offset the
+    trajectory found (its JSON: offset at ``time_offset_t_ref_imu`` and drift)."""
+    if meta.get("time_scale") != "gnss" or meta.get("time_offset_s") is None:
+        return ref
+    t = np.asarray(ref["t_gps"], np.float64)
+    tau = meta["time_offset_s"] + meta.get("time_offset_drift_ppm", 0.0) * 1e-6 * (
+        t - meta.get("time_offset_t_ref_imu", t[0]))
+    return {**ref, "t_gps": t + tau}
 
 
 def load_reference(path) -> tuple[dict, dict]:
@@ -287,20 +319,22 @@ def evaluate(traj_path, truth_path=None, *, reference=None, flight=None, outages
     flight = Path(flight) if flight else (Path(meta["flight"]) if meta.get("flight") else None)
     if flight is not None and not (flight / "flight.toml").exists():
         flight = None
-    if outages is not None:
+    truth_table = truth_path is not None and Path(truth_path).suffix.lower() in (".parquet", ".csv")
+    if outages is not None and not truth_table:  # held-out epochs of a solution (a truth table: its outage windows)
         if truth_path is None:
             if flight is None or not (flight / "raw/gnss.pos").exists():
                 raise ConfigError("--outages needs --truth SOLUTION.pos (the trajectory's flight has no raw/gnss.pos)")
             truth_path = flight / "raw/gnss.pos"
-    elif (truth_path is None) == (reference is None):
+    elif outages is None and (truth_path is None) == (reference is None):
         raise ConfigError("give one of --truth TRUTH (a truth trajectory) and --reference REFERENCE "
                           "(an estimate to compare with, e.g. FLIGHT/reference/autopilot.parquet)")
     base = {"trajectory": str(traj_path), "truth": str(truth_path) if truth_path else None,
             "flight": str(flight) if flight else None, "filter": meta.get("filter"), "smoothed": meta.get("smoothed")}
-    if outages is not None:
+    if outages is not None and not truth_table:
         return {**base, **against_fixes(traj, meta, Path(truth_path), outages, flight, held_out)}
     if reference is not None:
         ref, ref_meta = load_reference(reference)
+        ref = on_trajectory_clock(ref, meta)
         yaw_from = ref_meta.get("last_yaw_reset_gps")
         result = {**base, "reference": ref_meta.get("reference", "reference"), "reference_file": str(reference),
                   "note": "no truth: agreement with the reference's own estimate, not accuracy",
@@ -316,5 +350,33 @@ def evaluate(traj_path, truth_path=None, *, reference=None, flight=None, outages
     if not {"t_gps", "lat", "lon", "h", "roll", "pitch", "yaw"} <= set(truth):
         raise ConfigError(f"{truth_path}: not a trajectory table; to score against a GNSS solution give --outages")
     result = {**base, **against_truth(traj, meta, truth, flight)}
+    if outages is not None:
+        result.update(outages_against_truth(traj, meta, truth, outages))
     result["_traj"], result["_truth"] = traj, truth
     return result
+
+
+def outages_against_truth(traj: dict, meta: dict, truth: dict, outages: Outages) -> dict:
+    """Within the outage windows (the trajectory's own, from its JSON): horizontal error against the
+    truth and its NEES, one sample per second (a simulated flight's version of the held-out fixes)."""
+    windows = np.asarray(meta.get("outage_windows") or [], np.float64).reshape(-1, 2)
+    if not len(windows):
+        raise ConfigError("--outages against a truth: the trajectory was not computed with --outages "
+                          "(its JSON names no outage windows)")
+    t = traj["t_gps"]
+    pick = np.flatnonzero(in_windows(t, windows) & (t >= truth["t_gps"][0]) & (t <= truth["t_gps"][-1]))
+    pick = pick[np.concatenate([[True], np.diff(np.floor(t[pick])) > 0])] if len(pick) else pick
+    if not len(pick):
+        raise ConfigError("no trajectory sample inside the outage windows and the truth's span")
+    tt = t[pick]
+    origin = tuple(meta.get("origin_lat_lon_rad_h_m") or (truth["lat"][0], truth["lon"][0], truth["h"][0]))
+    tru = interpolate(truth, tt, ["lat", "lon", "h"], wrap=False)
+    est = {k: np.asarray(traj[k])[pick] for k in ("lat", "lon", "h", "sd_n", "sd_e", "cov_ne") if k in traj}
+    err = _ned(est, origin) - _ned(tru, origin)
+    h = np.hypot(err[:, 0], err[:, 1])
+    out = {"outages": outages.text(), "outage_samples": int(len(tt)), "outage_h_rmse_m": summary(h)["rmse"],
+           "outage_h_p95_m": summary(h)["p95"], "outage_h_max_m": summary(h)["max"],
+           "outage_v_rmse_m": summary(err[:, 2])["rmse"]}
+    if {"sd_n", "sd_e", "cov_ne"} <= set(est):
+        out.update(outage_nees(err[:, :2], est, tt, windows))
+    return out

@@ -19,7 +19,10 @@ def _gnss_ned(raw: Path):
         g = pos_table(raw / "gnss.pos", np.zeros(3), geoid_model=None)  # any layout; relative heights only
         (lat, lon, h), sd, t = g.llh.T, g.sd_ned, g.t
     elif (raw / "gnss.novatel").exists():
-        bp = novatel.parse(map_file(raw / "gnss.novatel")).logs["bestpos"]
+        logs = novatel.parse(map_file(raw / "gnss.novatel")).logs
+        if "bestpos" not in logs:
+            return None
+        bp = logs["bestpos"]
         lat, lon, h = np.radians(bp["lat_deg"]), np.radians(bp["lon_deg"]), bp["h"]
         sd, t = np.stack([bp["sd_lat"], bp["sd_lon"], bp["sd_h"]], 1), bp["t_gps"]
     else:

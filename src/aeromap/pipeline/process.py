@@ -26,7 +26,8 @@ from aeromap.pipeline import products
 from aeromap.pipeline.cloud import build_cloud
 from aeromap.pipeline.config import ProcessingConfig, load_config
 from aeromap.pipeline.flight import Flight
-from aeromap.pipeline.manifest import processing_lock, remove_stale_partials
+from aeromap.pipeline.files import remove_stale_partials
+from aeromap.pipeline.manifest import processing_lock
 
 STAGES = ("tables", "trajectory", "cloud", "report")
 OVERALL = "overall"  # the progress of the whole run (stages weighted by their estimated durations)
@@ -136,7 +137,7 @@ def process_flight(flight_dir, *, config=None, force: bool | str = False, until:
     made: dict[str, products.Made] = {}
     flight.products.mkdir(parents=True, exist_ok=True)
     with processing_lock(flight.products):
-        remove_stale_partials(flight.products)
+        remove_stale_partials(flight.products, recursive=True)
         for stage in wanted:
             forced = STAGES.index(stage) >= first_forced
             tell(stage, 0.0, "starting")

@@ -27,14 +27,15 @@ from aeromap.errors import ConfigError
 from aeromap.formats.skips import SkipCounts
 from aeromap.pipeline import trajectory as trajectories
 from aeromap.pipeline.config import ProcessingConfig
+from aeromap.pipeline.files import temp_path as staged_path
 from aeromap.pipeline.flight import Flight, Origin
 from aeromap.pipeline.lidar import LidarCapture, TimeReference, ValidityResult, capture_validity
-from aeromap.pipeline.manifest import code_version, key_of, staged_path
+from aeromap.pipeline.manifest import code_version, key_of
 from aeromap.pipeline.stats import flight_stats
 from aeromap.pipeline.tables import read_table
 
 # Bump a stage's number when what it writes changes meaning without its code changing.
-VERSIONS = {"tables": 1, "trajectory": 1, "cloud": 1, "report": 1}
+VERSIONS = {"tables": 1, "trajectory": 2, "cloud": 1, "report": 1}
 
 
 @dataclass
@@ -175,7 +176,8 @@ def compute_options(section: dict) -> dict:
     return {"filter": s["filter"], "smooth": s["smooth"], "heading": str(s["heading"]),
             "outages": trajectories.Outages.parse(s["outages"]) if s["outages"] else None,
             "rate_hz": s["rate_hz"] or None, "gnss_source": s["gnss"], "attitude": auto(s["attitude"]),
-            "zupt": auto(s["zupt"]), "nhc": auto(s["nhc"]), "predict_rate_hz": s["predict_rate_hz"]}
+            "zupt": auto(s["zupt"]), "nhc": auto(s["nhc"]), "predict_rate_hz": s["predict_rate_hz"],
+            "time_offset": s["time_offset"], "time_scale": s["time_scale"], "noise": s["noise"]}
 
 
 def trajectory_paths(flight: Flight, filter: str) -> list[Path]:
@@ -255,8 +257,8 @@ def resolve_trajectory(flight: Flight, which: str, config: ProcessingConfig) -> 
     if not path.is_file():
         raise ConfigError(f"--trajectory {which}: one of {', '.join(TRAJECTORIES)} or a trajectory file "
                           f"({path} does not exist)")
+    cols = read_table(path)  # before its digest is recorded: a file that is no table leaves nothing
     key = next(iter(flight.manifest.digests([path]).values()))
-    cols = read_table(path)
     if {"lat", "lon", "h"} <= set(cols):
         return _table_trajectory(path, flight.origin(), str(path), key)
     sidecar = trajectories.sidecars(path)[1]
