@@ -9,7 +9,8 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
-from aeromap.cli.common import reported_errors
+from aeromap.cli.common import number, reported_errors
+from aeromap.sim import MAX_DURATION_S, MAX_SEED
 from aeromap.errors import ConfigError
 
 FILTERS = ("kf12", "kf18", "ins")
@@ -20,8 +21,9 @@ def _folder_mb(path: Path) -> float:
 
 
 def demo_cmd(out: Path = typer.Option(Path("demo-out"), "--out", help="Folder for the demo's files."),
-             duration: float = typer.Option(25.0, help="Seconds of survey flight to simulate."),
-             seed: int = typer.Option(1, help="Random seed.")):
+             duration: float = typer.Option(25.0, parser=number(gt=6, le=MAX_DURATION_S, unit="s"),
+                                            help="Seconds of survey flight to simulate."),
+             seed: int = typer.Option(1, parser=number(integer=True, ge=0, le=MAX_SEED), help="Random seed.")):
     """End to end: a simulated survey flight of the thesis's hexacopter (GNSS fixed/float switches, a
     window without lidar PPS lock), its raw files inspected, then ``aeromap process`` with each
     filter (trajectory, LAZ cloud, report), every trajectory and cloud scored against the truth."""
@@ -45,7 +47,7 @@ def demo_cmd(out: Path = typer.Option(Path("demo-out"), "--out", help="Folder fo
             raise ConfigError(f"--duration {duration:g}: must be more than 6 s")
         pps_gap = (0.4 * duration, 0.4 * duration + 2.0)
         rig = with_faults(Rig(), gnss_float_per_min=2.0, pps_lost=[pps_gap])
-        result = run(SimulationSpec(duration_s=duration, seed=seed, rig=rig), flight_dir)
+        result = run(SimulationSpec(duration_s=duration, seed=seed, rig=rig), flight_dir, force=True)  # the demo's own
         c = result.counts
         con.print(f"[bold]1.[/bold] simulated {duration:g} s of a lawnmower survey at 30 m in wind (seed {seed}; GNSS "
                   f"fixed->float switches 2/min, lidar PPS lost {pps_gap[0]:g}-{pps_gap[1]:g} s) -> {flight_dir}/ "

@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from aeromap import frames, geoid
-from aeromap.errors import ConfigError, GeoidError
+from aeromap.errors import ConfigError, GeoidError, in_file
 from aeromap.formats import mip, nmea, novatel, rtklib_pos
 from aeromap.pipeline.files import MappedFile, map_file
 from aeromap.rig import Rig
@@ -156,7 +156,8 @@ def pos_table(path: Path, lever_body, *, geoid_model: str | None = geoid.RTKLIB_
 
     ``geoid_model`` None leaves geodetic heights as written (``GnssTable.height`` says which),
     for callers that use no absolute height."""
-    pos = rtklib_pos.parse(Path(path).read_bytes())
+    with in_file(path):
+        pos = rtklib_pos.parse(Path(path).read_bytes())
     c = pos.columns
     n = len(c["t_gps"])
     if pos.datum.upper() != "WGS84":

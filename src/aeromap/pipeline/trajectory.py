@@ -50,7 +50,7 @@ from aeromap.nav import noise as imu_noise
 from aeromap.nav.config import InsConfig, build_config
 from aeromap.nav.states import COV_ATT, COV_POS, TIME_OFF, TIME_RATE, initial_covariance
 from aeromap.nav.strapdown import apply_position_correction
-from aeromap.pipeline.manifest import staged_path
+from aeromap.pipeline.files import temp_path as staged_path
 from aeromap.pipeline.navdata import GnssTable, ImuTable
 from aeromap.pipeline.spill import DiskNodeStore
 from aeromap.pipeline.tables import TableWriter, origin_metadata, table_kind, write_table
@@ -79,7 +79,7 @@ class Outages:
             parts = [float(v) for v in text.split(":")]
         except ValueError:
             parts = []
-        if len(parts) not in (3, 4) or parts[1] <= 0 or parts[2] <= 0:
+        if len(parts) not in (3, 4) or not np.isfinite(parts).all() or parts[1] <= 0 or parts[2] <= 0:
             raise ConfigError(f"--outages {text!r}: expected FIRST:EVERY:LENGTH[:MARGIN] seconds, EVERY and LENGTH > 0")
         return cls(*parts)
 
@@ -624,6 +624,9 @@ def compute_from_tables(imu: ImuTable, gnss: GnssTable, rig: Rig, origin, *, fli
     if time_scale not in TIME_SCALES:
         raise ConfigError(f"time scale {time_scale!r}: one of {', '.join(TIME_SCALES)}")
     started = time.perf_counter()
+    imu_rate = 1.0 / np.median(np.diff(imu.t[:2000])) if len(imu.t) > 1 else 0.0
+    if rate_hz is not None and not 0 < rate_hz <= 1.01 * imu_rate:
+        raise ConfigError(f"--rate {rate_hz:g}: allowed: up to the IMU rate ({imu_rate:.4g} Hz)")
     windows = outages.windows(gnss.t[0], gnss.t[-1]) if outages else np.zeros((0, 2))
     withheld = in_windows(gnss.t, windows)
     cfg = build_config(rig, heading=heading, time_offset=time_offset, zupt=zupt, nhc=nhc, attitude=attitude,
@@ -747,7 +750,6 @@ def write(product: TrajectoryProduct, out) -> Path:
     kind = table_kind(out)
     if kind not in ("parquet", "csv"):
         raise ConfigError(f"{out}: a trajectory is written as .parquet or .csv")
-    out.parent.mkdir(parents=True, exist_ok=True)
     epochs_path, json_path = sidecars(out)
     json_path.unlink(missing_ok=True)
     order = (out, epochs_path, json_path)
