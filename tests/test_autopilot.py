@@ -251,6 +251,22 @@ def test_cli_import_and_inspect(data_dir, tmp_path):
     assert df["skipped"]["truncated_last_message_bytes"] == 24
     result = runner.invoke(app, ["import", "ulog", str(data_dir / PX4_NO_GNSS), "--out", str(tmp_path / "g")])
     assert result.exit_code == 2 and "no GNSS time in the log" in " ".join(result.output.split())
+    assert not (tmp_path / "g").exists()
+
+
+def test_import_refuses_a_folder_in_use_and_replaces_it_whole_with_force(data_dir, tmp_path):
+    """An import over another flight must not leave that flight's files beside the new ones."""
+    flight = tmp_path / "f"
+    (flight / "raw").mkdir(parents=True)
+    (flight / "raw/lidar.pcap").write_bytes(b"another flight")
+    for kind, log in (("dataflash", PLANE), ("ulog", PX4)):
+        result = runner.invoke(app, ["import", kind, str(data_dir / log), "--out", str(flight)])
+        assert result.exit_code == 2 and "not empty" in result.output and "--force" in result.output
+        assert (flight / "raw/lidar.pcap").exists() and not (flight / "flight.toml").exists()
+    result = runner.invoke(app, ["import", "ulog", str(data_dir / PX4), "--out", str(flight), "--force"])
+    assert result.exit_code == 0, result.output
+    assert sorted(p.name for p in (flight / "raw").iterdir()) == ["gnss.pos", "imu.mip"]
+    assert load_flight_toml(flight / "flight.toml")[1]["name"] == "f"
 
 
 def test_board_rotations_are_proper_and_named_as_their_axes_go():

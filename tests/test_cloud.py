@@ -1,6 +1,7 @@
 """Point clouds: filtered trajectories, map accuracy against the scene, truth-free metrics, bare captures."""
 
 import json
+from pathlib import Path
 
 import laspy
 import numpy as np
@@ -30,9 +31,11 @@ def _cloud(flight, which, tmp, *extra, suffix=".las"):
     out = tmp / f"{which}{suffix}"
     r = runner.invoke(app, ["cloud", str(flight), "--trajectory", which, "--out", str(out), *extra])
     assert r.exit_code == 0, r.output
-    r = runner.invoke(app, ["evaluate", "cloud", str(out), "--scene", str(flight / "truth/scene.json"), "--json"])
+    r = runner.invoke(app, ["evaluate", "cloud", str(out), "--json"])  # the scene: the flight's truth
     assert r.exit_code == 0, r.output
-    return json.loads(r.output), out
+    s = json.loads(r.output)
+    assert Path(s["scene"]).resolve() == (flight / "truth/scene.json").resolve()
+    return s, out
 
 
 def test_map_accuracy_goals(flight, tmp_path):

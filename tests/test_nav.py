@@ -163,6 +163,12 @@ def test_ins_smoother_meets_the_accuracy_goals(survey):
     assert np.median(np.diff(cols["t_gps"])) == pytest.approx(1 / 250, abs=1e-6)
 
 
+def test_outages_that_fit_nowhere_are_refused(survey):
+    r = runner.invoke(app, ["trajectory", str(survey), "--outages", "50:10:5", "--out", str(survey / "o.parquet")])
+    assert r.exit_code == 2 and "no window fits" in " ".join(r.output.split()), r.output
+    assert not (survey / "o.parquet").exists()
+
+
 def test_forward_filter_is_worse_than_the_smoother_but_beats_raw(survey):
     fwd, _ = _score(survey, "ins", "--no-smooth")
     smooth, _ = _score(survey, "ins")

@@ -90,7 +90,9 @@ def test_config_errors_name_the_key_and_what_is_allowed(tmp_path, text, words):
 # --- products and the cache ------------------------------------------------------------
 
 def test_process_makes_everything_then_nothing(flight):
+    before = sorted(p.relative_to(flight) for p in flight.rglob("*"))
     assert {v["state"] for v in status(flight).values()} == {"missing"}
+    assert sorted(p.relative_to(flight) for p in flight.rglob("*")) == before  # a dry run writes nothing
     s = process_flight(flight)
     assert _states(s) == {"tables": "made", "trajectory": "made", "cloud": "made", "report": "made"}
     for p in s["outputs"]:
@@ -104,6 +106,18 @@ def test_process_makes_everything_then_nothing(flight):
                                                                    "cloud": "stale", "report": "stale"}
     r = runner.invoke(app, ["process", str(flight), "--dry-run", "--json"])
     assert r.exit_code == 0 and json.loads(r.stdout)["cloud"]["state"] == "stale"
+    plan = json.loads(r.stdout)
+    assert {k: v["action"] for k, v in plan.items()} == {"tables": "reuse", "trajectory": "reuse", "cloud": "make",
+                                                         "report": "make"}
+    # the dry run says what a run with the same --force / --from / --until would do
+    forced = status(flight, force=True, until="trajectory")
+    assert list(forced) == ["tables", "trajectory"] and {v["action"] for v in forced.values()} == {"make"}
+    assert {k: v["action"] for k, v in status(flight, force="trajectory").items()} == {
+        "tables": "reuse", "trajectory": "make", "cloud": "make", "report": "make"}
+    r = runner.invoke(app, ["process", str(flight), "--dry-run", "--from", "cloud", "--until", "trajectory"])
+    assert r.exit_code == 2 and "--from cloud comes after --until trajectory" in r.output
+    r = runner.invoke(app, ["process", str(flight), "--dry-run", "--from", "bogus"])
+    assert r.exit_code == 2 and "--from 'bogus'" in r.output
     (flight / "aeromap.toml").unlink()
     again = process_flight(flight)
     assert set(_states(again).values()) == {"reused"}
@@ -308,6 +322,19 @@ def test_process_day_local_cluster_one_broken_flight(flight, tmp_path):
     assert "imu.mip" in results["broken"]["error"]
     assert (day / "a/flight1/products/report.html").is_file()
     assert results["flight1"]["worker_pid"] != os.getpid()
+
+
+def test_process_day_refuses_bad_options_before_any_work(flight, tmp_path):
+    day = _day(flight, tmp_path)
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[cloud]\nmin_rang_m = 1\n")
+    before = sorted(day.rglob("*"))
+    for args, words in ((["--config", str(bad)], "unknown key [cloud] min_rang_m"),
+                        (["--scheduler", "bogus"], "--scheduler 'bogus': not a scheduler address"),
+                        (["--scheduler", "http://127.0.0.1:8786"], "not a scheduler address")):
+        r = runner.invoke(app, ["process-day", str(day), *args])
+        assert r.exit_code == 2 and words in " ".join(r.output.split()), r.output
+    assert sorted(day.rglob("*")) == before
 
 
 def test_process_day_on_a_dask_scheduler_and_worker(flight, tmp_path):

@@ -7,7 +7,7 @@ from pathlib import Path
 import typer
 from rich.console import Console
 
-from aeromap.cli.common import byte_progress, check_range_pair, choice, number, warn
+from aeromap.cli.common import byte_progress, check_range_pair, choice, count, number, warn
 from aeromap.errors import ConfigError
 from aeromap.pipeline.cloud import RETURNS, build_cloud
 
@@ -57,7 +57,7 @@ def cloud_cmd(source: Path = typer.Argument(..., help="Flight folder, or a bare 
     con = Console()
     if "trajectory" in s:
         con.print(f"{s['points_out']} of {s['points_in']} returns -> {out} ({s['crs']}, trajectory "
-                  f"{s['trajectory']}, {s['flight_lines']} flight lines); packets dropped {s['packets_dropped']}; "
+                  f"{s['trajectory']}, {count(s['flight_lines'], 'flight line')}); packets dropped {s['packets_dropped']}; "
                   f"summary {out}.json", highlight=False)
     else:
         con.print(f"{s['points_out']} of {s['points_in']} returns -> {out} ({s['frame']} frame, no map CRS; times: "

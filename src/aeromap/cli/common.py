@@ -38,6 +38,11 @@ def error_line(exc: BaseException) -> str:
     return "error: " + " ".join(text.split())
 
 
+def count(n: int, noun: str) -> str:
+    """``1 flight line``, ``3 flight lines``."""
+    return f"{n} {noun}" + ("" if n == 1 else "s")
+
+
 def say(line: str) -> None:
     """One line on stderr, unwrapped (rich would fold long paths over several lines)."""
     sys.stderr.write(line + "\n")

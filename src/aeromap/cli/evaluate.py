@@ -93,7 +93,7 @@ def _m(v) -> str:
 
 @app.command("cloud")
 def cloud_cmd(cloud: Path = typer.Argument(..., help="Point cloud (.las/.laz) written by aeromap cloud."),
-              scene: Path = typer.Option(None, "--scene", help="True scene (a simulated flight's truth/scene.json)."),
+              scene: Path = typer.Option(None, "--scene", help="True scene (default: the cloud's flight's truth/scene.json when it has one)."),
               flight: Path = typer.Option(None, "--flight", help="Flight folder (default: the cloud's summary)."),
               as_json: bool = typer.Option(False, "--json", help="Print JSON.")):
     """Distance of the points to the true surfaces (per surface type), plane thickness, strip offsets."""

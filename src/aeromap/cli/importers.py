@@ -13,6 +13,8 @@ from aeromap.timebase import format_gps
 
 app = typer.Typer(help="Import public GNSS/INS data and autopilot logs into flight folders.", no_args_is_help=True)
 
+_FORCE_HELP = "Replace OUT whole if it is not empty."
+
 
 @app.command("imu-csv")
 def imu_csv_cmd(imu_csv: Path = typer.Argument(..., help="IMU CSV file."),
@@ -28,7 +30,7 @@ def imu_csv_cmd(imu_csv: Path = typer.Argument(..., help="IMU CSV file."),
                                                    "default: tag when --tag is given."),
                 time_offset: float = typer.Option(0.0, help="Seconds added to every IMU time (logging delay)."),
                 no_trim: bool = typer.Option(False, "--no-trim", help="Keep the first and last rows."),
-                force: bool = typer.Option(False, "--force", help="Replace OUT whole if it is not empty.")):
+                force: bool = typer.Option(False, "--force", help=_FORCE_HELP)):
     """IMU CSV + RTKLIB solution -> a flight folder (raw/imu.mip, raw/gnss.pos, flight.toml).
     OUT must be new or empty (or give --force); nothing is left of a failed import."""
     layout = CsvLayout(tuple(c.strip() for c in columns.split(",")), accel_unit, gyro_unit,
@@ -44,12 +46,12 @@ def imu_csv_cmd(imu_csv: Path = typer.Argument(..., help="IMU CSV file."),
 
 
 def _autopilot_cmd(kind: str, log: Path, out: Path, rig: Path | None, imu_instance: int | None,
-                   gnss_instance: int | None) -> None:
+                   gnss_instance: int | None, force: bool) -> None:
     from aeromap.pipeline.autopilot.flight import import_dataflash, import_ulog
 
     with reported_errors():
         run = import_ulog if kind == "ulog" else import_dataflash
-        s = run(log, out, rig=rig, imu_instance=imu_instance, gnss_instance=gnss_instance)
+        s = run(log, out, rig=rig, imu_instance=imu_instance, gnss_instance=gnss_instance, force=force)
     con = Console()
     con.print(f"{s['imu_rows']} IMU samples ({s['imu_source']}, {s['imu_rate_hz']:.1f} Hz), {s['gnss_epochs']} GNSS "
               f"epochs ({s['gnss_source']}), {format_gps(s['start_gps'])} .. {format_gps(s['end_gps'])} -> {out}/; "
@@ -73,9 +75,11 @@ def ulog_cmd(log: Path = typer.Argument(..., help="PX4 ULog (.ulg)."),
              out: Path = typer.Option(..., "--out", help="Flight folder to write."),
              rig: Path = typer.Option(None, "--rig", help=_RIG_HELP),
              imu_instance: int = typer.Option(None, "--imu-instance", help=_IMU_HELP),
-             gnss_instance: int = typer.Option(None, "--gnss-instance", help=_GNSS_HELP)):
-    """PX4 flight log -> a flight folder (raw/imu.mip, raw/gnss.pos, reference/autopilot.parquet, flight.toml)."""
-    _autopilot_cmd("ulog", log, out, rig, imu_instance, gnss_instance)
+             gnss_instance: int = typer.Option(None, "--gnss-instance", help=_GNSS_HELP),
+             force: bool = typer.Option(False, "--force", help=_FORCE_HELP)):
+    """PX4 flight log -> a flight folder (raw/imu.mip, raw/gnss.pos, reference/autopilot.parquet, flight.toml).
+    OUT must be new or empty (or give --force); nothing is left of a failed import."""
+    _autopilot_cmd("ulog", log, out, rig, imu_instance, gnss_instance, force)
 
 
 @app.command("dataflash")
@@ -83,9 +87,11 @@ def dataflash_cmd(log: Path = typer.Argument(..., help="ArduPilot DataFlash log 
                   out: Path = typer.Option(..., "--out", help="Flight folder to write."),
                   rig: Path = typer.Option(None, "--rig", help=_RIG_HELP),
                   imu_instance: int = typer.Option(None, "--imu-instance", help=_IMU_HELP),
-                  gnss_instance: int = typer.Option(None, "--gnss-instance", help=_GNSS_HELP)):
-    """ArduPilot flight log -> a flight folder (raw/imu.mip, raw/gnss.pos, reference/autopilot.parquet, flight.toml)."""
-    _autopilot_cmd("dataflash", log, out, rig, imu_instance, gnss_instance)
+                  gnss_instance: int = typer.Option(None, "--gnss-instance", help=_GNSS_HELP),
+                  force: bool = typer.Option(False, "--force", help=_FORCE_HELP)):
+    """ArduPilot flight log -> a flight folder (raw/imu.mip, raw/gnss.pos, reference/autopilot.parquet, flight.toml).
+    OUT must be new or empty (or give --force); nothing is left of a failed import."""
+    _autopilot_cmd("dataflash", log, out, rig, imu_instance, gnss_instance, force)
 
 
 @app.command("novatel-ins")

@@ -11,10 +11,11 @@ from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from rich.table import Table
 
-from aeromap.cli.common import number, reported_errors
+from aeromap.cli.common import count, number, reported_errors
 from aeromap.errors import ConfigError
 
 config_app = typer.Typer(no_args_is_help=True, help="The processing configuration.")
+STATE_WORDS = {"current": "current", "stale": "out of date", "missing": "missing"}
 
 
 class StageBars:
@@ -66,7 +67,7 @@ def _print_summary(con: Console, s: dict) -> None:
     if "cloud" in s:
         c = s["cloud"]
         con.print(f"cloud: {c['points_out']:,} points written of {c['points_in']:,} decoded ({c['crs']}, "
-                  f"{c['flight_lines']} flight lines); lidar packets dropped: "
+                  f"{count(c['flight_lines'], 'flight line')}); lidar packets dropped: "
                   f"{', '.join(f'{n} {k}' for k, n in c['packets_dropped'].items() if n) or 'none'}", highlight=False)
     report = s["stages"].get("report")
     if report:
@@ -88,9 +89,10 @@ def process_cmd(flight: Path = typer.Argument(..., help="Flight folder."),
     (products keyed by their inputs' content, configuration and code), with progress and a summary."""
     from aeromap.pipeline.process import process_flight, status
 
+    forced = True if force else (from_stage or False)
     if dry_run:
         with reported_errors():
-            states = status(flight, config)
+            states = status(flight, config, force=forced, until=until)
         if as_json:
             typer.echo(json.dumps(states, indent=1))
             return
@@ -98,13 +100,12 @@ def process_cmd(flight: Path = typer.Argument(..., help="Flight folder."),
         for col in ("stage", "product", "state", "a run would"):
             t.add_column(col)
         for stage, st in states.items():
-            t.add_row(stage, st["product"], st["state"], "reuse it" if st["state"] == "current" else "make it")
+            t.add_row(stage, st["product"], STATE_WORDS[st["state"]], f"{st['action']} it")
         Console().print(t)
         return
     con = Console(stderr=True)
     with reported_errors(), StageBars(con, con.is_terminal and not as_json) as bars:
-        s = process_flight(flight, config=config, force=True if force else (from_stage or False), until=until,
-                           on_progress=bars)
+        s = process_flight(flight, config=config, force=forced, until=until, on_progress=bars)
     if as_json:
         typer.echo(json.dumps(s, indent=1))
     else:
@@ -188,8 +189,11 @@ def config_show_cmd(flight: Path = typer.Argument(None, help="Flight folder (its
                     as_json: bool = typer.Option(False, "--json", help="Print JSON: values and sources.")):
     """The effective processing configuration and where each value came from."""
     from aeromap.pipeline.config import SCHEMA, load_config
+    from aeromap.pipeline.flight import Flight
 
     with reported_errors():
+        if flight is not None:
+            Flight.open(flight)  # a flight folder, or one line saying what it is not
         cfg = load_config(flight, config)
     if as_json:
         typer.echo(json.dumps({"values": cfg.to_dict(),

@@ -41,7 +41,8 @@ def trajectory_cmd(flight: Path = typer.Argument(..., help="Flight folder."),
                                                                 "(default FLIGHT/products/trajectory_<filter>.parquet)."),
                    outages: str = typer.Option(None, "--outages", parser=outages_value,
                                                help="Withhold GNSS in windows FIRST:EVERY:LENGTH[:MARGIN] s after "
-                                                    "the first epoch."),
+                                                    "the first epoch (no window starts within MARGIN s of the "
+                                                    "last epoch; default 30)."),
                    heading: str = typer.Option(None, parser=heading_value,
                                                help="Initial heading: auto (the default: the IMU filter's when it "
                                                     "agrees with the data, else aligned from the data), align "

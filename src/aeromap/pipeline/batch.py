@@ -12,12 +12,14 @@ at once.
 
 from __future__ import annotations
 
+import logging
 import os
 import time
 from pathlib import Path
 from typing import Callable
 
 from aeromap.errors import AeromapError, ConfigError
+from aeromap.pipeline.config import read_layer
 
 
 def find_flights(day) -> list[Path]:
@@ -57,8 +59,8 @@ def process_day(day, *, workers: int | None = None, scheduler: str | None = None
     from dask.distributed import Client, LocalCluster, as_completed
 
     flights = find_flights(day)
-    if config is not None and not Path(config).is_file():
-        raise ConfigError(f"--config {config}: no such file")
+    if config is not None:
+        read_layer(config)  # a bad file is said once, before any work
     if workers is not None and workers < 1:
         raise ConfigError(f"--workers {workers}: must be at least 1")
     started = time.perf_counter()
@@ -67,11 +69,14 @@ def process_day(day, *, workers: int | None = None, scheduler: str | None = None
     if scheduler is None:
         n = workers or cores
         cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address="127.0.0.1:0",
-                               host="127.0.0.1", silence_logs=40)
+                               host="127.0.0.1", silence_logs=logging.CRITICAL)  # per-flight errors are in the results
         client = Client(cluster)
     else:
         try:
             client = Client(scheduler, timeout=10)
+        except ValueError as e:
+            raise ConfigError(f"--scheduler {scheduler!r}: not a scheduler address ({e}); allowed: "
+                              "[tcp://]HOST:PORT, e.g. tcp://10.0.0.5:8786") from None
         except (OSError, TimeoutError) as e:
             raise AeromapError(f"--scheduler {scheduler}: cannot connect ({e})") from None
         try:

@@ -60,7 +60,8 @@ class NedToCrs:
 
         self.origin = origin
         self.tolerance = np.broadcast_to(np.asarray(tolerance, np.float64), (3,))
-        self._to = best_transformer("EPSG:4979", crs, f"--crs {crs.name!r}")
+        what = f"the output CRS {crs.name!r} (--crs" + (", --vertical)" if crs.is_compound else ")")
+        self._to = best_transformer("EPSG:4979", crs, what)
         self.transformation = {"description": self._to.description,
                                "accuracy_m": self._to.accuracy if self._to.accuracy >= 0 else None}
         self.exact_chunks = self.fitted_chunks = 0
@@ -280,8 +281,10 @@ def _crs_label(target) -> str:
     ``EPSG:32633+3855`` (compound), or "local NED"."""
     if target.crs is None:
         return "local NED"
-    return target.crs.to_string() if target.crs.is_compound or target.crs.is_geocentric else \
-        target.crs.to_2d().to_string()
+    if target.crs.is_compound:
+        codes = [c.to_epsg() for c in target.crs.sub_crs_list]
+        return f"EPSG:{codes[0]}+{codes[1]}" if None not in codes else target.crs.to_string()
+    return target.crs.to_string() if target.crs.is_geocentric else target.crs.to_2d().to_string()
 
 
 class PreviewSampler:

@@ -66,16 +66,22 @@ def to_ned(xyz: np.ndarray, crs, origin) -> np.ndarray:
 
 
 def evaluate_cloud(cloud, scene=None, *, flight=None, max_points: int | None = None) -> dict:
+    """Plane thickness and strip offsets of a cloud, and its distance to the true scene: ``scene``,
+    or by default the truth of its flight (``flight``, else the one its summary names) when it
+    has one (``truth/scene.json`` of a simulated flight)."""
     cloud = Path(cloud)
-    scene = load_scene(scene) if scene is not None else None
     xyz, ids, crs = read_cloud(cloud)
     summary_path = cloud.with_suffix(cloud.suffix + ".json")
     try:
         meta = json.loads(summary_path.read_text()) if summary_path.exists() else {}
     except ValueError:
         raise ConfigError(f"{summary_path}: not the JSON summary aeromap cloud writes (damaged?)") from None
+    if scene is None:
+        known = Path(flight or meta.get("flight") or "") / "truth/scene.json"
+        scene = known if (flight or meta.get("flight")) and known.is_file() else None
     out = {"cloud": str(cloud), "points": int(len(xyz)), "trajectory": meta.get("trajectory"),
-           "crs": crs.to_string() if crs is not None else "local"}
+           "crs": crs.to_string() if crs is not None else "local", "scene": str(scene) if scene else None}
+    scene = load_scene(scene) if scene is not None else None
     if max_points and len(xyz) > max_points:
         pick = np.random.default_rng(0).choice(len(xyz), max_points, replace=False)
         xyz, ids = xyz[np.sort(pick)], ids[np.sort(pick)]

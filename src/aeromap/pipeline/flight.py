@@ -29,7 +29,7 @@ Origin = tuple[float, float, float]  # lat (rad), lon (rad), ellipsoidal h (m)
 class Flight:
     """One flight folder (``flight.toml``, ``raw/``, ``products/``)."""
 
-    def __init__(self, path):
+    def __init__(self, path, *, read_only: bool = False):
         self.path = Path(path)
         if not self.path.is_dir():
             raise ConfigError(f"{self.path}: no such flight folder")
@@ -37,13 +37,15 @@ class Flight:
         if not self.toml_path.is_file():
             raise ConfigError(f"{self.path}: not a flight folder (no flight.toml)")
         self.rig, self.meta = load_flight_toml(self.toml_path)
-        self.manifest = Manifest(self.products)
+        self.manifest = Manifest(self.products, read_only=read_only)
         self._imu: ImuTable | None = None
         self._gnss: dict[str, GnssTable] = {}
 
     @classmethod
-    def open(cls, flight) -> "Flight":
-        return flight if isinstance(flight, Flight) else cls(flight)
+    def open(cls, flight, *, read_only: bool = False) -> "Flight":
+        """``read_only``: its manifest is never written (the origin and the content hashes it
+        would record are computed, not kept)."""
+        return flight if isinstance(flight, Flight) else cls(flight, read_only=read_only)
 
     @property
     def name(self) -> str:

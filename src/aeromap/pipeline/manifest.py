@@ -83,10 +83,11 @@ class Manifest:
     """``products/manifest.json`` of one flight. Every change is a read-modify-write under a
     short file lock, written atomically."""
 
-    def __init__(self, products: Path):
+    def __init__(self, products: Path, *, read_only: bool = False):
         self.products = Path(products)
         self.path = self.products / MANIFEST_NAME
         self._lock_path = self.products / ".manifest.lock"
+        self.read_only = read_only  # nothing is written (what a dry run may look at)
 
     def read(self) -> dict:
         try:
@@ -106,7 +107,11 @@ class Manifest:
 
     @contextlib.contextmanager
     def updating(self):
-        """Yield the manifest's data for changes; written back when the block ends without error."""
+        """Yield the manifest's data for changes; written back when the block ends without error
+        (read-only: the changes are dropped)."""
+        if self.read_only:
+            yield self.read()
+            return
         with _flock(self._lock_path):
             data = self.read()
             yield data

@@ -114,21 +114,39 @@ def stages_for(flight: Flight, config: ProcessingConfig, until: str | None = Non
     return wanted
 
 
-def status(flight_dir, config=None) -> dict:
-    """Each stage's product and its state (``current``, ``stale``: made under other inputs,
-    options or code, or ``missing``), computed from the keys without making anything."""
-    flight = Flight.open(flight_dir)
+def _first_forced(force: bool | str, until: str | None) -> int:
+    """Index of the first stage ``force`` reruns (past the last: none); checks the stage names."""
+    for name, value in (("--until", until), ("--from", force if isinstance(force, str) else None)):
+        if value is not None and value not in STAGES:
+            raise ConfigError(f"{name} {value!r}: one of {', '.join(STAGES)}")
+    if isinstance(force, str) and until is not None and STAGES.index(force) > STAGES.index(until):
+        raise ConfigError(f"--from {force} comes after --until {until}: nothing would run")
+    return 0 if force is True else (STAGES.index(force) if isinstance(force, str) else len(STAGES))
+
+
+def status(flight_dir, config=None, *, force: bool | str = False, until: str | None = None) -> dict:
+    """Each stage's product, its state (``current``, ``stale``: made under other inputs,
+    options or code, or ``missing``) and what a run with these ``force`` and ``until``
+    (as :func:`process_flight`'s) would do with it (``action``: reuse or make), computed from
+    the keys without making or writing anything."""
+    flight = Flight.open(flight_dir, read_only=True)
     if not isinstance(config, ProcessingConfig):
         config = load_config(flight.path, config)
+    first_forced = _first_forced(force, until)
     plans = {"tables": products.tables_plan(flight, config.values["cloud"]["confirm_window_s"]),
              "trajectory": products.trajectory_plan(flight, config.section("trajectory"))}
-    wanted = stages_for(flight, config)
+    wanted = stages_for(flight, config, until)
     if "cloud" in wanted:
         plans["cloud"] = cloud_plan(flight, config)
     if "report" in wanted:
         plans["report"] = report_plan(flight, config, {k: v.key for k, v in plans.items()})
-    return {stage: {"product": p.product, "state": p.state(flight), "files": [str(f) for f in p.outputs]}
-            for stage, p in plans.items()}
+    out = {}
+    for stage in wanted:
+        p = plans[stage]
+        state = p.state(flight)
+        action = "reuse" if state == "current" and STAGES.index(stage) < first_forced else "make"
+        out[stage] = {"product": p.product, "state": state, "action": action, "files": [str(f) for f in p.outputs]}
+    return out
 
 
 def _estimated_seconds(flight: Flight, config: ProcessingConfig) -> dict:
@@ -155,10 +173,7 @@ def process_flight(flight_dir, *, config=None, force: bool | str = False, until:
     flight = Flight.open(flight_dir)
     if not isinstance(config, ProcessingConfig):
         config = load_config(flight.path, config)
-    for name, value in (("--until", until), ("--force", force if isinstance(force, str) else None)):
-        if value is not None and value not in STAGES:
-            raise ConfigError(f"{name} {value!r}: one of {', '.join(STAGES)}")
-    first_forced = 0 if force is True else (STAGES.index(force) if isinstance(force, str) else len(STAGES))
+    first_forced = _first_forced(force, until)
     wanted = stages_for(flight, config, until)
     estimate = _estimated_seconds(flight, config)
     weights = {st: max(estimate[st], 0.1) for st in wanted}

@@ -628,6 +628,10 @@ def compute_from_tables(imu: ImuTable, gnss: GnssTable, rig: Rig, origin, *, fli
     if rate_hz is not None and not 0 < rate_hz <= 1.01 * imu_rate:
         raise ConfigError(f"--rate {rate_hz:g}: allowed: up to the IMU rate ({imu_rate:.4g} Hz)")
     windows = outages.windows(gnss.t[0], gnss.t[-1]) if outages else np.zeros((0, 2))
+    if outages and not len(windows):
+        raise ConfigError(f"--outages {outages.text()}: no window fits the {gnss.t[-1] - gnss.t[0]:.0f} s of GNSS "
+                          f"(windows start FIRST s after its first epoch and none within MARGIN s of its last, "
+                          f"{outages.margin:g} s here): give a smaller FIRST or MARGIN")
     withheld = in_windows(gnss.t, windows)
     cfg = build_config(rig, heading=heading, time_offset=time_offset, zupt=zupt, nhc=nhc, attitude=attitude,
                        noise=noise, **(ins_options or {}))

@@ -33,7 +33,7 @@ from aeromap.errors import ConfigError, GeoidError
 from aeromap.formats import mip, rtklib_pos
 from aeromap.pipeline.autopilot import events
 from aeromap.pipeline.autopilot.log import AutopilotLog, ClockFit, fit_boot_to_gps, series_rate
-from aeromap.pipeline.files import atomic_path
+from aeromap.pipeline.files import atomic_path, staged_folder
 from aeromap.pipeline.tables import write_table
 from aeromap.rig import GnssConfig, ImuConfig, Mounting, PlatformConfig, Rig, dump_flight_toml, load_flight_toml
 from aeromap.timebase import gps_to_week_tow
@@ -234,8 +234,9 @@ def _rig_from_log(log: AutopilotLog, imu_rate: float, gnss_rate: float | None, a
     return rig, sources
 
 
-def import_autopilot_log(log: AutopilotLog, out, rig_path=None) -> dict:
-    """Write the flight folder ``out`` from a read log; returns a summary."""
+def import_autopilot_log(log: AutopilotLog, out, rig_path=None, *, name: str | None = None) -> dict:
+    """Write the flight folder ``out`` (named ``name``, default its own name) from a read log;
+    returns a summary."""
     out = Path(out)
     delay = float(log.gnss_delay_s.value)
     fit = fit_boot_to_gps(log.gnss, delay, log.path)
@@ -312,7 +313,7 @@ def import_autopilot_log(log: AutopilotLog, out, rig_path=None) -> dict:
     if heights.startswith("above"):
         warnings.append("the log gives heights above mean sea level only and the EGM96 grid is not installed: "
                         "raw/gnss.pos heights are AMSL, not ellipsoidal")
-    meta = {"name": out.name, "simulated": False, "imported": True, "source_format": log.kind,
+    meta = {"name": name or out.name, "simulated": False, "imported": True, "source_format": log.kind,
             "start_gps": float(t_imu[0]), "duration_s": float(t_imu[-1] - t_imu[0]),
             "origin_lat_deg": float(np.degrees(origin[0])), "origin_lon_deg": float(np.degrees(origin[1])),
             "origin_h_m": origin[2],
@@ -356,13 +357,20 @@ def _toml_safe(value):
     return value
 
 
-def import_ulog(path, out, *, rig=None, imu_instance=None, gnss_instance=None) -> dict:
+def import_ulog(path, out, *, rig=None, imu_instance=None, gnss_instance=None, force: bool = False) -> dict:
+    """A PX4 log into the flight folder ``out`` (absent or empty, unless ``force``: then replaced
+    whole; nothing is left of a failed import)."""
     from aeromap.pipeline.autopilot.ulog import read_ulog
 
-    return import_autopilot_log(read_ulog(path, imu_instance=imu_instance, gnss_instance=gnss_instance), out, rig)
+    with staged_folder(out, force=force) as folder:
+        log = read_ulog(path, imu_instance=imu_instance, gnss_instance=gnss_instance)
+        return import_autopilot_log(log, folder, rig, name=Path(out).name)
 
 
-def import_dataflash(path, out, *, rig=None, imu_instance=None, gnss_instance=None) -> dict:
+def import_dataflash(path, out, *, rig=None, imu_instance=None, gnss_instance=None, force: bool = False) -> dict:
+    """An ArduPilot log into the flight folder ``out`` (as :func:`import_ulog`)."""
     from aeromap.pipeline.autopilot.dataflash import read_dataflash
 
-    return import_autopilot_log(read_dataflash(path, imu_instance=imu_instance, gnss_instance=gnss_instance), out, rig)
+    with staged_folder(out, force=force) as folder:
+        log = read_dataflash(path, imu_instance=imu_instance, gnss_instance=gnss_instance)
+        return import_autopilot_log(log, folder, rig, name=Path(out).name)
