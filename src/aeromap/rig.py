@@ -45,6 +45,16 @@ class Mounting:
             raise ConfigError(f"{where}: lever_arm_m needs three values")
         return cls(tuple(map(tuple, R.tolist())), lever)
 
+    def turned(self, rpy_body_rad=(0.0, 0.0, 0.0), lever_offset_m=(0.0, 0.0, 0.0)) -> "Mounting":
+        """This mounting turned by a small rotation in the body frame and moved by an offset:
+        ``rotation' = euler_to_dcm(roll, pitch, yaw) @ rotation``, ``lever' = lever + offset``
+        (rad, m; body FRD). Roll turns about the body's forward axis. This is the convention of a
+        boresight (mounting) error: the simulator's ``--lidar-mount-error`` and what ``aeromap
+        calibrate`` finds."""
+        R = euler_to_dcm(*np.asarray(rpy_body_rad, np.float64)) @ self.C_sensor_to_body
+        lever = np.asarray(self.lever_arm_m, np.float64) + np.asarray(lever_offset_m, np.float64)
+        return Mounting(tuple(map(tuple, R.tolist())), tuple(float(v) for v in lever))
+
     def to_dict(self) -> dict:
         out = {"mounting_matrix": [list(r) for r in self.rotation], "lever_arm_m": list(self.lever_arm_m)}
         roll, pitch, yaw = dcm_to_euler(self.C_sensor_to_body)
@@ -98,6 +108,9 @@ class LidarConfig:
     rpm: float = 600.0
     return_mode: str = "strongest"  # strongest | last | dual
     range_noise_sd_m: float = 0.03
+    time_offset_s: float = 0.0  # added to the lidar's timestamps to give the trajectory's GPS time
+    calibrated_utc: str = ""  # when the mounting / time offset were last calibrated (aeromap calibrate)
+    calibrated_from: str = ""  # the flight they were calibrated from
     min_range_m: float = 0.5
     max_range_m: float = 100.0
     position_rate_hz: float = 145.0  # measured on real VLP-16 captures

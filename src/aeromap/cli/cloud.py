@@ -24,7 +24,11 @@ def cloud_cmd(source: Path = typer.Argument(..., help="Flight folder, or a bare 
               returns: str = typer.Option("all", help="all, strongest or last (dual-return captures)."),
               chunk_seconds: float = typer.Option(None, help="Capture seconds per processing chunk (memory)."),
               pose: str = typer.Option(None, help="Bare capture: static pose N,E,D,ROLL,PITCH,YAW (m, deg) "
-                                                  "into a local frame; default: the sensor frame.")):
+                                                  "into a local frame; default: the sensor frame."),
+              rig: Path = typer.Option(None, help="Rig file whose lidar mounting and time offset to use instead "
+                                                  "of the flight's (e.g. FLIGHT/products/rig_calibrated.toml)."),
+              strip_adjust: bool = typer.Option(False, "--strip-adjust", help="Apply the per-line strip "
+                                                "corrections of aeromap calibrate (products/strip_adjustment.json).")):
     """Georeference valid lidar returns along a trajectory and write LAS/LAZ with its CRS
     (a bare capture: in the sensor frame or with a static pose)."""
     with reported_errors():
@@ -33,8 +37,8 @@ def cloud_cmd(source: Path = typer.Argument(..., help="Flight folder, or a bare 
         with byte_progress(size, "cloud") as bar:
             task = bar.add_task("cloud", total=size)
             s = build_cloud(source, out, trajectory=trajectory, crs=crs, t_u=t_u, min_range=min_range,
-                            max_range=max_range, returns=returns, chunk_seconds=chunk_seconds, pose=pose,
-                            progress=lambda pos: bar.update(task, completed=pos))
+                            max_range=max_range, returns=returns, chunk_seconds=chunk_seconds, pose=pose, rig=rig,
+                            strip_adjust=strip_adjust, progress=lambda pos: bar.update(task, completed=pos))
     con = Console()
     if "trajectory" in s:
         con.print(f"{s['points_out']} of {s['points_in']} returns -> {out} ({s['crs']}, trajectory "

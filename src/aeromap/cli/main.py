@@ -5,7 +5,7 @@ from __future__ import annotations
 import typer
 
 from aeromap import __version__
-from aeromap.cli import cloud, demo, evaluate, field, importers, inspect, lidar, noise, simulate, stats, trajectory
+from aeromap.cli import calibrate, cloud, demo, evaluate, field, importers, inspect, lidar, noise, simulate, stats, trajectory
 
 app = typer.Typer(name="aeromap", no_args_is_help=True, add_completion=False,
                   help="Lidar mapping from a multicopter: record raw sensor data, reconstruct the "
@@ -29,6 +29,7 @@ app.command("demo")(demo.demo_cmd)
 app.command("stats")(stats.stats_cmd)
 app.command("simulate")(simulate.simulate_cmd)
 app.command("cloud")(cloud.cloud_cmd)
+app.command("calibrate")(calibrate.calibrate_cmd)
 app.command("trajectory")(trajectory.trajectory_cmd)
 app.add_typer(evaluate.app, name="evaluate")
 app.command("record")(field.record_cmd)

@@ -28,8 +28,22 @@ def _windows(text: list[str], what: str) -> list[tuple[float, float]]:
     return out
 
 
+def _numbers(text: str | None, what: str, counts: tuple[int, ...]) -> tuple[float, ...]:
+    if text is None:
+        return ()
+    try:
+        values = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        values = ()
+    if len(values) not in counts:
+        raise ConfigError(f"--{what} {text!r}: expected {' or '.join(map(str, counts))} comma-separated numbers")
+    return values
+
+
 def simulate_cmd(outdir: Path = typer.Argument(..., help="Flight folder to write."),
-                 mission: str = typer.Option("survey", help="survey, hover, static or a waypoint CSV file (n,e,d)."),
+                 mission: str = typer.Option("survey", help="survey, cross-survey (boresight calibration: cross "
+                                                            "lines at two heights), hover, static or a waypoint CSV "
+                                                            "file (n,e,d[,yaw_deg])."),
                  duration: float = typer.Option(None, help="Seconds to fly (default: one circuit of the mission)."),
                  seed: int = typer.Option(0, help="Seed of every random process."),
                  no_lidar: bool = typer.Option(False, "--no-lidar", help="Skip the lidar (fast)."),
@@ -42,7 +56,15 @@ def simulate_cmd(outdir: Path = typer.Argument(..., help="Flight folder to write
                  gnss_latency: float = typer.Option(None, help="GNSS solution latency (s)."),
                  pps_lost: list[str] = typer.Option(None, help="Lidar PPS lost START:END (s), repeatable."),
                  heading_offset: float = typer.Option(None, help="Constant yaw error of the IMU's filter (deg)."),
-                 reorder_fraction: float = typer.Option(None, help="Fraction of UDP packets delayed 1-4 ms.")):
+                 reorder_fraction: float = typer.Option(None, help="Fraction of UDP packets delayed 1-4 ms."),
+                 lidar_mount_error: str = typer.Option(None, help="R,P,Y[,DX,DY,DZ]: the lidar's true mounting is the "
+                                                                  "rig file's turned by R,P,Y (deg, body frame) and "
+                                                                  "moved by DX,DY,DZ (m); truth/rig.toml has it."),
+                 lidar_time_offset: float = typer.Option(0.0, help="The lidar's clock runs this many seconds behind "
+                                                                    "GPS time (true = stamp + offset)."),
+                 scene: str = typer.Option(None, help="survey (buildings, trees, plates) or calibration (plus "
+                                                      "gable-roofed houses); default: calibration for the "
+                                                      "cross-survey, else survey.")):
     """Simulate a flight of the thesis's hexacopter; raw files as a real rig records them, plus the truth."""
     with reported_errors():
         rig = load_flight_toml(rig_file)[0] if rig_file else Rig()
@@ -52,8 +74,11 @@ def simulate_cmd(outdir: Path = typer.Argument(..., help="Flight folder to write
                           heading_offset_deg=heading_offset, reorder_fraction=reorder_fraction)
         if rig.lidar.return_mode not in ("strongest", "last", "dual"):
             raise ConfigError(f"return mode must be strongest, last or dual, got {rig.lidar.return_mode!r}")
+        mount_error = _numbers(lidar_mount_error, "lidar-mount-error", (3, 6))
         spec = SimulationSpec(mission=mission, duration_s=duration, seed=seed, with_lidar=not no_lidar, rig=rig,
-                              env=CALM if calm else Environment())
+                              env=CALM if calm else Environment(),
+                              lidar_mount_error=mount_error or (0.0,) * 6, lidar_time_offset_s=lidar_time_offset,
+                              scene=scene)
         con = Console(stderr=True)
         with Progress(TextColumn("simulating lidar"), BarColumn(), TimeRemainingColumn(), console=con,
                       transient=True, disable=not con.is_terminal) as bar:
@@ -65,4 +90,4 @@ def simulate_cmd(outdir: Path = typer.Argument(..., help="Flight folder to write
                     f"{c['gnss_epochs']} epochs ({c['gnss_float_epochs']} float, {c['gnss_outliers']} outliers)"
                     + (f"; raw/lidar.pcap {c['lidar_data_packets']} data + {c['lidar_position_packets']} position "
                        f"packets ({c['lidar_delayed_packets']} delayed)" if 'lidar_data_packets' in c else "")
-                    + "\n  truth/trajectory.parquet, truth/scene.json, flight.toml", highlight=False)
+                    + "\n  truth/trajectory.parquet, truth/scene.json, truth/rig.toml, flight.toml", highlight=False)

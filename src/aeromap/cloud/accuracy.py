@@ -15,7 +15,8 @@ from __future__ import annotations
 import numpy as np
 
 
-def _group_moments(keys: np.ndarray, xyz: np.ndarray):
+def group_moments(keys: np.ndarray, xyz: np.ndarray):
+    """Per distinct key (sorted): (key, count, mean (k, 3), covariance (k, 3, 3)) of the points."""
     if not len(keys):
         return keys, np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 3, 3))
     order = np.argsort(keys, kind="stable")
@@ -38,7 +39,7 @@ def planar_patches(xyz, *, cell: float = 2.0, min_points: int = 30, max_flatness
     xyz = np.asarray(xyz, np.float64)
     ij = np.floor(xyz[:, :2] / cell).astype(np.int64)
     keys = (ij[:, 0] << 32) ^ (ij[:, 1] & 0xFFFFFFFF)
-    k, count, centroid, cov = _group_moments(keys, xyz)
+    k, count, centroid, cov = group_moments(keys, xyz)
     big = count >= min_points
     k, count, centroid, cov = k[big], count[big], centroid[big], cov[big]
     w, v = np.linalg.eigh(cov)
@@ -66,7 +67,7 @@ def strip_offsets(xyz, line_id, *, min_line_points: int = 15, **kw) -> dict:
     on_patch = np.isin(keys, k) & (line_id > 0)
     pk, pl, pxyz = keys[on_patch], line_id[on_patch], xyz[on_patch]
     combo = np.searchsorted(k, pk) * 65536 + pl  # (patch index, line)
-    ck, ccount, cmean, _ = _group_moments(combo, pxyz)
+    ck, ccount, cmean, _ = group_moments(combo, pxyz)
     cell = ck // 65536
     offset = np.einsum("ij,ij->i", cmean - centroid[cell], normal[cell])
     keep = ccount >= min_line_points

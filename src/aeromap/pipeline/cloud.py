@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numba as nb
@@ -44,6 +44,8 @@ class Trajectory:
     pos_ned: np.ndarray
     rpy: np.ndarray
     source: str
+    pos_sd: np.ndarray | None = None  # (n, 3) m, N E D, when the filter gave them
+    rpy_sd: np.ndarray | None = None  # (n, 3) rad
 
 
 TRAJECTORIES = ("raw", "truth", "kf12", "kf18", "ins")
@@ -94,7 +96,10 @@ def load_trajectory(flight: Path, which: str, origin) -> Trajectory:
         pos = np.stack([t["n"], t["e"], t["d"]], 1)
     else:
         pos = frames.geodetic_to_ned(t["lat"], t["lon"], t["h"], *origin)
-    return Trajectory(t["t_gps"], pos, np.stack([t["roll"], t["pitch"], t["yaw"]], 1), label)
+    sd = {"sd_n", "sd_e", "sd_d", "sd_roll", "sd_pitch", "sd_yaw"} <= set(t)
+    return Trajectory(t["t_gps"], pos, np.stack([t["roll"], t["pitch"], t["yaw"]], 1), label,
+                      np.stack([t["sd_n"], t["sd_e"], t["sd_d"]], 1) if sd else None,
+                      np.stack([t["sd_roll"], t["sd_pitch"], t["sd_yaw"]], 1) if sd else None)
 
 
 class NedToCrs:
@@ -254,9 +259,12 @@ def chunk_packets_for(chunk_seconds: float | None) -> int:
 
 def build_cloud(source, out, *, trajectory: str = "ins", crs: str | None = None, t_u: float = 0.05,
                 min_range: float = 0.5, max_range: float = 130.0, returns: str = "all",
-                chunk_seconds: float | None = None, pose=None, progress=None) -> dict:
+                chunk_seconds: float | None = None, pose=None, rig=None, strip_adjust: bool = False,
+                progress=None) -> dict:
     """Write the cloud of a flight folder (or of a bare pcap, see :func:`build_sensor_cloud`) to
-    ``out`` (.las/.laz) and ``out``.json; returns the summary."""
+    ``out`` (.las/.laz) and ``out``.json; returns the summary. ``rig``: a rig file (or Rig) whose
+    lidar mounting and time offset replace the flight's (e.g. the one ``aeromap calibrate`` wrote);
+    ``strip_adjust``: add the flight's per-line strip corrections (``products/strip_adjustment.json``)."""
     from pyproj import CRS
 
     source, out = Path(source), Path(out)
@@ -270,9 +278,21 @@ def build_cloud(source, out, *, trajectory: str = "ins", crs: str | None = None,
     flight = source
     if not (flight / "flight.toml").exists():
         raise ConfigError(f"{flight}: neither a flight folder (flight.toml) nor a capture file")
+    lidar_rig, mounting_from = rig, "flight.toml"
     rig, meta = load_flight_toml(flight / "flight.toml")
+    if lidar_rig is not None:
+        if isinstance(lidar_rig, (str, Path)):
+            lidar_rig, mounting_from = load_flight_toml(lidar_rig)[0], str(lidar_rig)
+        else:
+            mounting_from = "the rig given"
+        rig = replace(rig, lidar=lidar_rig.lidar)
     origin = trajectories.flight_origin(meta, None if "origin_lat_deg" in meta else load_gnss(flight, rig))
     traj = load_trajectory(flight, trajectory, origin)
+    corrections = None
+    if strip_adjust:
+        from aeromap.pipeline.calibrate import load_strip_adjustment
+
+        corrections = load_strip_adjustment(flight, rig, trajectory)
     lines = flight_lines(traj.t_gps, traj.pos_ned)
     change = np.flatnonzero(np.diff(lines.astype(np.int32))) + 1  # line ids by the few times they change
     change_t, line_after = traj.t_gps[change - 1], np.concatenate([lines[:1], lines[change]])
@@ -301,6 +321,7 @@ def build_cloud(source, out, *, trajectory: str = "ins", crs: str | None = None,
             for cols, _ in decode_capture(capture, time_ref="nmea", min_range=min_range, max_range=max_range,
                                           with_packet=True, chunk_packets=chunk, progress=progress):
                 n_in += len(cols["x"])
+                cols["t_gps"] = cols["t_gps"] + rig.lidar.time_offset_s  # the trajectory's time
                 valid = validity.valid[cols["packet"]]
                 inside = (cols["t_gps"] >= traj.t_gps[0]) & (cols["t_gps"] <= traj.t_gps[-1])
                 wanted = _keep_returns(cols, returns)
@@ -313,6 +334,8 @@ def build_cloud(source, out, *, trajectory: str = "ins", crs: str | None = None,
                 timing["decode"] += now - clock
                 pts = georeference(sel["t_gps"], np.stack([sel["x"], sel["y"], sel["z"]], 1), traj.t_gps,
                                    traj.pos_ned, traj.rpy, R, lever)
+                if corrections is not None:
+                    pts += corrections.at(sel["t_gps"])
                 clock = time.perf_counter()
                 timing["georeference"] += clock - now
                 xyz = to_crs(pts) if to_crs is not None else pts
@@ -328,6 +351,9 @@ def build_cloud(source, out, *, trajectory: str = "ins", crs: str | None = None,
         if writer.points == 0:
             raise ConfigError(f"{flight}: no valid lidar return inside the trajectory's time span")
     result = {"cloud": str(out), "flight": str(flight.resolve()), "trajectory": traj.source,
+              "lidar_mounting": {**rig.lidar.mounting.to_dict(), "time_offset_s": rig.lidar.time_offset_s,
+                                 "from": mounting_from},
+              "strip_adjust": corrections is not None,
               "crs": crs_obj.to_string() if crs_obj else "local NED", "origin_lat_lon_rad_h_m": list(map(float, origin)),
               "points_in": n_in, "points_out": writer.points, "dropped_invalid_time": n_invalid,
               "dropped_outside_trajectory": n_outside, "dropped_by_return_filter": n_filtered,

@@ -142,6 +142,7 @@ OUTPUT_COLUMNS = ("x", "y", "z", "distance", "azimuth", "elevation", "intensity"
 def decode_capture(capture: LidarCapture, *, model: str = "auto", time_ref: str = "auto",
                    min_range: float = 0.0, max_range: float = 1e9, keep_zero: bool = False,
                    chunk_packets: int = DEFAULT_CHUNK_PACKETS, with_packet: bool = False,
+                   select_packets: np.ndarray | None = None,
                    progress: Callable[[int], None] | None = None) -> Iterator[tuple[dict, DecodeSummary]]:
     """Decode a capture chunk by chunk, yielding output tables (sensor frame).
 
@@ -149,6 +150,7 @@ def decode_capture(capture: LidarCapture, *, model: str = "auto", time_ref: str 
     else seconds past the hour), ``nmea`` (required), ``host`` (the capture clock
     taken as UTC) or ``none``. The time column is ``t_gps`` when dated, else ``t_toh``.
     ``with_packet`` adds ``packet``: the index of each return's data packet in the capture.
+    ``select_packets`` (bool per data packet, capture order) decodes only those packets.
     """
     table = resolve_model(capture, model)
     if time_ref not in ("auto", "nmea", "host", "none"):
@@ -161,11 +163,14 @@ def decode_capture(capture: LidarCapture, *, model: str = "auto", time_ref: str 
     if ref is not None:
         summary.skipped.merge(ref.skipped)
     for chunk in capture.chunks(chunk_packets):
-        cols, sk = vlp16.decode_data(capture.buf, chunk.data.payload_offset, table, min_range=min_range,
-                                     max_range=max_range, keep_zero=keep_zero)
-        summary.skipped.merge(sk)
         first_packet = summary.packets
         summary.packets += len(chunk.data)
+        chosen = np.arange(len(chunk.data)) if select_packets is None else \
+            np.flatnonzero(select_packets[first_packet:summary.packets])
+        cols, sk = vlp16.decode_data(capture.buf, chunk.data.payload_offset[chosen], table, min_range=min_range,
+                                     max_range=max_range, keep_zero=keep_zero)
+        cols["packet"] = chosen[cols["packet"]]
+        summary.skipped.merge(sk)
         summary.returns += len(cols["x"])
         out = {}
         if dated:

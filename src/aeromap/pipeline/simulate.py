@@ -9,6 +9,11 @@ Layout (the same a real recording has)::
     OUT/raw/gnss.pos            post-processed RTK solution (RTKLIB)
     OUT/truth/trajectory.parquet  body-origin truth at the IMU rate
     OUT/truth/scene.json        the scene the lidar saw
+    OUT/truth/rig.toml          the rig as flown: the lidar's true mounting and time offset
+
+``lidar_mount_error`` (roll, pitch, yaw deg, then optionally dx, dy, dz m) and
+``lidar_time_offset_s`` make the flown lidar differ from the rig written to flight.toml
+(:meth:`aeromap.rig.Mounting.turned`; the lidar's clock runs that many seconds behind).
 """
 
 from __future__ import annotations
@@ -20,13 +25,14 @@ from typing import Callable
 import numpy as np
 
 from aeromap import frames, timebase
+from aeromap.errors import ConfigError
 from aeromap.formats import mip, nmea, novatel, pcap, rtklib_pos, vlp16
 from aeromap.pipeline.files import atomic_path
 from aeromap.pipeline.tables import write_table
-from aeromap.rig import Rig, dump_flight_toml
+from aeromap.rig import LidarConfig, Rig, dump_flight_toml
 from aeromap.sim import flight, lidar, missions, sensors
 from aeromap.sim.environment import Environment
-from aeromap.sim.scene import Scene, survey_scene
+from aeromap.sim.scene import SCENES, Scene
 
 GEOID_UNDULATION_M = 45.0  # constant separation used to write BESTPOS heights above MSL
 
@@ -44,6 +50,17 @@ class SimulationSpec:
     origin_h_m: float = 150.0  # ellipsoidal height of the NED origin (ground), the thesis's site height
     start_utc: str = "2026-05-04T10:00:00"
     lidar_chunk_s: float = 2.0
+    lidar_mount_error: tuple = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)  # roll, pitch, yaw (deg), dx, dy, dz (m), body frame
+    lidar_time_offset_s: float = 0.0  # true time = lidar timestamp + this (on top of the rig's time_offset_s)
+    scene: str | None = None  # survey or calibration (None: calibration for the cross-survey, else survey)
+
+    def flown_rig(self) -> Rig:
+        """The rig as flown: the rig file's, with the lidar mounting and clock errors applied."""
+        err = tuple(float(v) for v in self.lidar_mount_error) + (0.0,) * (6 - len(self.lidar_mount_error))
+        lid = self.rig.lidar
+        lid = replace(lid, mounting=lid.mounting.turned(np.radians(err[:3]), err[3:6]),
+                      time_offset_s=lid.time_offset_s + self.lidar_time_offset_s)
+        return replace(self.rig, lidar=lid)
 
 
 @dataclass
@@ -70,7 +87,10 @@ def run(spec: SimulationSpec, out, progress: Callable[[float], None] | None = No
     start_unix = _start_unix(spec)
     start_gps = float(timebase.utc_to_gps(start_unix))
     origin = (np.radians(spec.origin_lat_deg), np.radians(spec.origin_lon_deg), spec.origin_h_m)
-    scene = survey_scene(spec.seed)
+    scene_name = spec.scene or ("calibration" if mission.name == "cross-survey" else "survey")
+    if scene_name not in SCENES:
+        raise ConfigError(f"--scene {scene_name!r}: one of {', '.join(SCENES)}")
+    scene = SCENES[scene_name](spec.seed)
     counts = {}
     imu = sensors.imu(truth, spec.rig.imu, rng, lat_rad=np.radians(spec.origin_lat_deg))
     _write_bytes(out / "raw/imu.mip", _mip_stream(imu, spec.rig, start_gps))
@@ -85,9 +105,13 @@ def run(spec: SimulationSpec, out, progress: Callable[[float], None] | None = No
     write_table(out / "truth/trajectory.parquet", _truth_table(truth, spec.rig.imu.rate_hz, start_gps, origin))
     with atomic_path(out / "truth/scene.json") as tmp:
         tmp.write_text(scene.to_json())
+    flown = spec.flown_rig()
+    _write_truth_rig(out / "truth/rig.toml", flown, spec)
     if spec.with_lidar:
-        counts.update(_write_lidar(out / "raw/lidar.pcap", truth, spec, scene, start_unix, origin, rng, progress))
-    meta = {"name": out.name, "simulated": True, "mission": mission.name, "duration_s": float(duration),
+        counts.update(_write_lidar(out / "raw/lidar.pcap", truth, flown.lidar, spec, scene, start_unix, rng,
+                                   progress))
+    meta = {"name": out.name, "simulated": True, "mission": mission.name, "scene_kind": scene_name,
+            "duration_s": float(duration),
             "seed": spec.seed, "start_utc": spec.start_utc + "Z", "start_gps": start_gps,
             "origin_lat_deg": spec.origin_lat_deg, "origin_lon_deg": spec.origin_lon_deg,
             "origin_h_m": spec.origin_h_m, "wind_mean_ned": list(spec.env.wind_mean_ned),
@@ -95,6 +119,17 @@ def run(spec: SimulationSpec, out, progress: Callable[[float], None] | None = No
     with atomic_path(out / "flight.toml") as tmp:
         tmp.write_text(dump_flight_toml(spec.rig, meta))
     return SimulationResult(out, truth, duration, counts)
+
+
+def _write_truth_rig(path: Path, flown: Rig, spec: SimulationSpec) -> None:
+    import tomli_w
+
+    err = list(map(float, spec.lidar_mount_error)) + [0.0] * (6 - len(spec.lidar_mount_error))
+    truth = {"about": "the rig as flown; flight.toml holds the rig file the flight was planned with",
+             "lidar_mount_error_deg": err[:3], "lidar_lever_error_m": err[3:6],
+             "lidar_time_offset_error_s": float(spec.lidar_time_offset_s)}
+    with atomic_path(path) as tmp:
+        tmp.write_text(tomli_w.dumps({"truth": truth, "rig": flown.to_dict()}))
 
 
 def _write_bytes(path: Path, data: bytes) -> int:
@@ -205,9 +240,8 @@ def _gnss_files(g: sensors.GnssSamples, start_gps: float, origin) -> tuple[bytes
     return nov, pos, n
 
 
-def _write_lidar(path: Path, truth: flight.FlightTruth, spec: SimulationSpec, scene: Scene, start_unix: float,
-                 origin, rng: np.random.Generator, progress) -> dict:
-    cfg = spec.rig.lidar
+def _write_lidar(path: Path, truth: flight.FlightTruth, cfg: LidarConfig, spec: SimulationSpec, scene: Scene,
+                 start_unix: float, rng: np.random.Generator, progress) -> dict:
     table = vlp16.MODELS[cfg.model]
     mode = lidar.MODES[cfg.return_mode]
     period_s = lidar.packet_period_us(table, cfg.return_mode) * 1e-6
@@ -226,7 +260,8 @@ def _write_lidar(path: Path, truth: flight.FlightTruth, spec: SimulationSpec, sc
             k1 = min(n_total, k0 + chunk_n)
             t_pkt = np.arange(k0, k1) * period_s
             az, dist, refl = lidar.simulate_packets(t_pkt, cfg, scene, truth.t, pos_truth, quat_truth, rng)
-            toh_us = np.round(((start_unix + t_pkt) % 3600.0) * 1e6).astype(np.int64)
+            clock = start_unix - cfg.time_offset_s  # the lidar's clock at flight start
+            toh_us = np.round(((clock + t_pkt) % 3600.0) * 1e6).astype(np.int64)
             data_rows = vlp16.serialize_data(az, dist, refl, toh_us, return_mode=mode, product_id=0x22)
             t_lo, t_hi = t_pkt[0], t_pkt[-1] + period_s
             j0, j1 = int(np.ceil(t_lo / pos_period)), int(np.ceil(t_hi / pos_period))
@@ -236,7 +271,8 @@ def _write_lidar(path: Path, truth: flight.FlightTruth, spec: SimulationSpec, sc
                 pps[(t_pos >= a) & (t_pos < b)] = 0
             utc_pos = start_unix + t_pos
             sentences = _rmc_for_seconds(np.floor(utc_pos), lat0, lon0)
-            pos_rows = vlp16.serialize_position(np.round((utc_pos % 3600.0) * 1e6).astype(np.int64), pps, sentences)
+            pos_rows = vlp16.serialize_position(np.round(((clock + t_pos) % 3600.0) * 1e6).astype(np.int64), pps,
+                                                sentences)
             # network: ~0.3 ms latency with jitter, a fraction delayed by 1-4 ms (reordered)
             send = np.concatenate([t_pkt, t_pos])
             delay = 3e-4 + rng.exponential(5e-5, len(send))

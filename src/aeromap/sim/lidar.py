@@ -29,7 +29,7 @@ def packet_period_us(table: vlp16.LaserTable, mode: str) -> float:
 
 
 @nb.njit(cache=True, inline="always")
-def _cast(o0, o1, o2, u0, u1, u2, ground, boxes, trees, plates, max_t):
+def _cast(o0, o1, o2, u0, u1, u2, ground, boxes, trees, plates, hulls, max_t):
     """Nearest opaque hit (t, surface) and nearest translucent hit before it (t, opacity)."""
     best_t = max_t
     best_s = 0
@@ -66,6 +66,32 @@ def _cast(o0, o1, o2, u0, u1, u2, ground, boxes, trees, plates, max_t):
         if ok and face >= 0 and t0 < best_t:
             best_t = t0
             best_s = 3 if face == 2 else 2
+    for i in range(hulls.shape[0]):  # convex polyhedra (Cyrus-Beck): enter through the last entering face
+        t0, t1 = 0.0, best_t
+        face_d = 0.0
+        ok = True
+        for j in range(hulls.shape[1]):
+            a0, a1, a2, c = hulls[i, j, 0], hulls[i, j, 1], hulls[i, j, 2], hulls[i, j, 3]
+            den = a0 * u0 + a1 * u1 + a2 * u2
+            num = c - (a0 * o0 + a1 * o1 + a2 * o2)
+            if abs(den) < 1e-12:
+                if num < 0.0:
+                    ok = False
+                    break
+                continue
+            tj = num / den
+            if den < 0.0:
+                if tj > t0:
+                    t0 = tj
+                    face_d = a2
+            elif tj < t1:
+                t1 = tj
+            if t0 > t1:
+                ok = False
+                break
+        if ok and t0 > 0.0 and t0 < best_t:
+            best_t = t0
+            best_s = 3 if abs(face_d) > 0.5 else 2
     if abs(u2) > 1e-12:
         for i in range(plates.shape[0]):
             t = (plates[i, 4] - o2) / u2
@@ -95,7 +121,7 @@ def _cast(o0, o1, o2, u0, u1, u2, ground, boxes, trees, plates, max_t):
 
 @nb.njit(cache=True, parallel=True)
 def _simulate_packets(t_packet, fire_us, az0_rad, rate_rad_us, t_truth0, dt_truth, pos, quat, R, lever,
-                      cos_el, sin_el, voff, lasers, ground, boxes, trees, plates, noise, uni, noise_sd, min_r,
+                      cos_el, sin_el, voff, lasers, ground, boxes, trees, plates, hulls, noise, uni, noise_sd, min_r,
                       max_r, res, dual, want_last, o_dist, o_refl, o_az):
     n_pkt = len(t_packet)
     n_truth = pos.shape[0]
@@ -143,7 +169,8 @@ def _simulate_packets(t_packet, fire_us, az0_rad, rate_rad_us, t_truth0, dt_trut
                 u0 = c00 * b0 + c01 * b1 + c02 * b2
                 u1 = c10 * b0 + c11 * b1 + c12 * b2
                 u2 = c20 * b0 + c21 * b1 + c22 * b2
-                t_hit, surf, t_tree, op = _cast(o0, o1, o2, u0, u1, u2, ground, boxes, trees, plates, max_r * 1.5)
+                t_hit, surf, t_tree, op = _cast(o0, o1, o2, u0, u1, u2, ground, boxes, trees, plates, hulls,
+                                                  max_r * 1.5)
                 near_t, near_s, far_t, far_s = t_hit, surf, t_hit, surf
                 e_near, e_far = 1.0, 1.0
                 if t_tree < t_hit:
@@ -200,12 +227,12 @@ def simulate_packets(t_packet: np.ndarray, cfg: LidarConfig, scene: Scene, truth
     dist = np.zeros((n, 12, 32), np.uint16)
     refl = np.zeros((n, 12, 32), np.uint8)
     az = np.zeros((n, 12), np.int64)
-    ground, boxes, trees, plates = scene.packed()
+    ground, boxes, trees, plates, hulls = scene.packed()
     _simulate_packets(np.asarray(t_packet, np.float64), fire, np.radians(az0_deg), np.radians(cfg.rpm * 6.0) * 1e-6,
                       float(truth_t[0]), float(truth_t[1] - truth_t[0]), np.ascontiguousarray(truth_pos),
                       np.ascontiguousarray(truth_quat), cfg.mounting.C_sensor_to_body,
                       np.asarray(cfg.mounting.lever_arm_m, np.float64), np.cos(el), np.sin(el),
-                      np.asarray(table.vertical_offset_m), table.lasers, ground, boxes, trees, plates, noise, uni,
+                      np.asarray(table.vertical_offset_m), table.lasers, ground, boxes, trees, plates, hulls, noise, uni,
                       cfg.range_noise_sd_m, cfg.min_range_m, cfg.max_range_m, table.distance_resolution_m, dual,
                       cfg.return_mode == "last", dist, refl, az)
     return az, dist, refl

@@ -3,7 +3,9 @@
 Each leg between waypoints is flown with a trapezoidal speed profile (accelerate,
 cruise, decelerate to a stop), so a survey's corners are turned from rest, as a survey
 autopilot does. Missions start in hover at the first waypoint; the circuit closes with a
-leg back to it, so a flight longer than one circuit repeats it without a jump.
+leg back to it, so a flight longer than one circuit repeats it without a jump. The heading
+is held for the whole mission, or given per waypoint (``waypoint_yaw``) and turned along
+each leg in proportion to the distance flown.
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ class Mission:
     accel: float = 1.0  # m/s²
     hold_s: float = 2.0  # hover before the first leg and after the last
     motors_off: bool = False
+    waypoint_yaw: tuple | None = None  # rad, one per waypoint (None: ``yaw`` throughout)
 
 
 def survey(width: float = 60.0, length: float = 80.0, spacing: float = 15.0, altitude: float = 30.0,
@@ -38,6 +41,25 @@ def survey(width: float = 60.0, length: float = 80.0, spacing: float = 15.0, alt
     return Mission("survey", np.asarray(pts), np.radians(yaw_deg), speed)
 
 
+def cross_survey(width: float = 60.0, length: float = 80.0, spacing: float = 20.0, altitudes=(30.0, 45.0),
+                 speed: float = 5.0) -> Mission:
+    """Boresight calibration flight: a lawnmower of lines along north at heading 0 (every other
+    line flown backwards, so the along-track direction of motion alternates in the body frame),
+    then a cross pass of lines along east at heading 90 deg at a second height. Cross headings
+    turn the boresight's along-track effects into across-track ones and the two heights separate
+    the lever arm from the angles (docs/calibration.md)."""
+    pts, yaw = [], []
+    for i, e in enumerate(np.arange(0.0, width + 1e-9, spacing) - width / 2):
+        n0, n1 = (-length / 2, length / 2) if i % 2 == 0 else (length / 2, -length / 2)
+        pts += [(n0, e, -altitudes[0]), (n1, e, -altitudes[0])]
+        yaw += [0.0, 0.0]
+    for i, n in enumerate(np.arange(0.0, width + 1e-9, spacing) - width / 2):
+        e0, e1 = (-length / 2, length / 2) if i % 2 == 0 else (length / 2, -length / 2)
+        pts += [(n, e0, -altitudes[-1]), (n, e1, -altitudes[-1])]
+        yaw += [np.pi / 2, np.pi / 2]
+    return Mission("cross-survey", np.asarray(pts), 0.0, speed, waypoint_yaw=tuple(yaw))
+
+
 def hover(altitude: float = 30.0) -> Mission:
     return Mission("hover", np.array([[0.0, 0.0, -altitude]]), 0.0)
 
@@ -48,7 +70,8 @@ def static() -> Mission:
 
 
 def from_file(path) -> Mission:
-    """Waypoints from a CSV (columns n, e, d in m; optional header; ``# yaw_deg=..``, ``# speed=..`` comments)."""
+    """Waypoints from a CSV (columns n, e, d in m and optionally the heading yaw_deg there; optional
+    header; ``# yaw_deg=..``, ``# speed=..`` comments)."""
     path = Path(path)
     yaw, speed, rows = 0.0, 5.0, []
     for line in path.read_text().splitlines():
@@ -63,31 +86,44 @@ def from_file(path) -> Mission:
                     speed = float(value)
             continue
         try:
-            rows.append([float(v) for v in line.replace(";", ",").split(",")[:3]])
+            rows.append([float(v) for v in line.replace(";", ",").split(",")[:4]])
         except ValueError:
             if rows:
-                raise ConfigError(f"{path}: waypoint line {line!r} is not three numbers n,e,d") from None
-    if not rows or any(len(r) != 3 for r in rows):
-        raise ConfigError(f"{path}: expected waypoint lines 'n,e,d' (m, NED)")
-    return Mission(path.stem, np.asarray(rows), yaw, speed)
+                raise ConfigError(f"{path}: waypoint line {line!r} is not numbers n,e,d[,yaw_deg]") from None
+    if not rows or any(len(r) not in (3, 4) for r in rows) or len({len(r) for r in rows}) > 1:
+        raise ConfigError(f"{path}: expected waypoint lines 'n,e,d' (m, NED) or 'n,e,d,yaw_deg', all alike")
+    wp = np.asarray(rows)
+    per_waypoint = tuple(np.radians(wp[:, 3]).tolist()) if wp.shape[1] == 4 else None
+    return Mission(path.stem, wp[:, :3], yaw, speed, waypoint_yaw=per_waypoint)
 
 
 def by_name(name: str) -> Mission:
     if name == "survey":
         return survey()
+    if name == "cross-survey":
+        return cross_survey()
     if name == "hover":
         return hover()
     if name == "static":
         return static()
     if Path(name).is_file():
         return from_file(name)
-    raise ConfigError(f"mission must be survey, hover, static or a waypoint file, got {name!r}")
+    raise ConfigError(f"mission must be survey, cross-survey, hover, static or a waypoint file, got {name!r}")
 
 
 def circuit(m: Mission) -> np.ndarray:
     """The waypoints flown, closed back to the first one."""
     wp = np.asarray(m.waypoints_ned, np.float64)
     return np.vstack([wp, wp[:1]]) if len(wp) > 1 else wp
+
+
+def circuit_yaw(m: Mission) -> np.ndarray:
+    """The heading at each waypoint of :func:`circuit` (rad, unwrapped so each leg turns the short way)."""
+    yaw = np.full(len(m.waypoints_ned), m.yaw) if m.waypoint_yaw is None else np.asarray(m.waypoint_yaw, np.float64)
+    if len(yaw) != len(m.waypoints_ned):
+        raise ConfigError(f"mission {m.name}: {len(yaw)} headings for {len(m.waypoints_ned)} waypoints")
+    yaw = np.append(yaw, yaw[:1]) if len(yaw) > 1 else yaw
+    return np.unwrap(yaw)
 
 
 def natural_duration(m: Mission) -> float:
@@ -120,14 +156,16 @@ def reference(m: Mission, t: np.ndarray):
     """(pos_ned (n, 3), vel_ned (n, 3), yaw (n,)) at times t (s from the mission start); the pattern repeats."""
     t = np.asarray(t, np.float64)
     wp = circuit(m)
+    wp_yaw = circuit_yaw(m)
     pos = np.repeat(wp[:1], len(t), axis=0).astype(np.float64)
     vel = np.zeros((len(t), 3))
+    yaw = np.full(len(t), wp_yaw[0])
     if len(wp) > 1:
         period = natural_duration(m)
         tau = np.mod(t, period) - m.hold_s
         last_leg_end = period - 2 * m.hold_s
         start = 0.0
-        for a, b in zip(wp[:-1], wp[1:]):
+        for k, (a, b) in enumerate(zip(wp[:-1], wp[1:])):
             length = float(np.linalg.norm(b - a))
             dur = _leg_time(length, m.speed, m.accel)
             sel = tau >= start
@@ -135,7 +173,9 @@ def reference(m: Mission, t: np.ndarray):
             u = (b - a) / max(length, 1e-9)
             pos[sel] = a + s[:, None] * u
             vel[sel] = sp[:, None] * u
+            yaw[sel] = wp_yaw[k] + (wp_yaw[k + 1] - wp_yaw[k]) * (s / length if length > 0 else 1.0)
             start += dur
         pos[tau >= last_leg_end] = wp[-1]
         vel[tau >= last_leg_end] = 0.0
-    return pos, vel, np.full(len(t), m.yaw)
+        yaw[tau >= last_leg_end] = wp_yaw[-1]
+    return pos, vel, yaw

@@ -1,0 +1,355 @@
+"""Boresight self-calibration: the lidar's mounting found from the planes that overlapping flight
+lines saw.
+
+A return measured at lidar time t as the vector s (sensor frame) lies at
+
+    p = pos(t + dt) + C_body_to_ned(t + dt) . (R(roll, pitch, yaw) . C_rig . s + lever_rig + dl)
+
+where C_rig and lever_rig are the rig file's mounting, R = euler_to_dcm (ZYX) the boresight
+error turned in the body frame (:meth:`aeromap.rig.Mounting.turned`), dl the lever-arm error
+(body frame, m) and dt the lidar-to-trajectory time offset (s). The seven parameters x = (roll,
+pitch, yaw, dx, dy, dz, dt) are estimated together with the planes by
+:func:`aeromap.cloud.plane_adjustment.adjust`; dp/dx is analytic for the angles (dR/droll =
+Rz Ry Rx [e_x]x, dR/dpitch = Rz Ry [e_y]x Rx, dR/dyaw = [e_z]x Rz Ry Rx) and the lever arm (C),
+and a central difference along the trajectory for dt.
+
+Coarse to fine: the first round finds planes with loose tolerances (before calibration the lines
+disagree by decimetres) and adjusts the angles only; each later round georeferences again with
+the current estimate, finds the planes with tolerances from the lidar's noise and adjusts every
+parameter asked for, until the estimate moves by less than a tenth of its standard deviation.
+
+Separability. From the reduced normal matrix (planes eliminated) each parameter's standard
+deviation is turned into the displacement it causes: sd_j times the RMS over the plane points of
+|dp/dx_j|. A parameter whose 1-sigma uncertainty moves the points by more than the lidar's own
+point noise is *not determined* by this flight's geometry (a vertical lever-arm error shifts every
+line alike; lever arm and angles trade off on parallel lines at one height): it is reported as
+such, held at the rig file's value and the rest adjusted again without it. Pairs of parameters
+correlated beyond 0.9 are reported as trading off.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numba as nb
+import numpy as np
+
+from aeromap import frames
+from aeromap.cloud.georef import georeference
+from aeromap.cloud.plane_adjustment import Adjustment, adjust
+from aeromap.cloud.planes import KINDS, Planes, find_planes
+
+PARAMETERS = ("roll", "pitch", "yaw", "lever_x", "lever_y", "lever_z", "time_offset")
+UNITS = ("rad", "rad", "rad", "m", "m", "m", "s")
+GROUPS = {"boresight": (0, 1, 2), "lever": (3, 4, 5), "time": (6,)}
+MAX_CORRELATION = 0.9
+
+
+def skew(v) -> np.ndarray:
+    """[v]x: skew(v) @ w = v x w."""
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+
+
+def euler_derivatives(rpy) -> np.ndarray:
+    """d euler_to_dcm / d(roll, pitch, yaw) at ``rpy`` (rad): (3, 3, 3), first index the angle."""
+    r, p, y = rpy
+    Rx = frames.euler_to_dcm(r, 0.0, 0.0)
+    Ry = frames.euler_to_dcm(0.0, p, 0.0)
+    Rz = frames.euler_to_dcm(0.0, 0.0, y)
+
+    ex, ey, ez = (skew(e) for e in np.eye(3))
+    return np.stack([Rz @ Ry @ Rx @ ex, Rz @ Ry @ ey @ Rx, ez @ Rz @ Ry @ Rx])
+
+
+@nb.njit(cache=True, parallel=True)
+def _mounted_points(origin, C, b_nominal, R_err, lever, D, normal, jacobian, p, J):
+    """p = origin + C (R_err b_nominal + lever); with ``jacobian`` J[:, k] = n . C D_k b_nominal (angles)
+    and J[:, 3 + k] = n . C e_k (lever arm), n the point's plane normal."""
+    for i in nb.prange(len(p)):
+        b0, b1, b2 = b_nominal[i, 0], b_nominal[i, 1], b_nominal[i, 2]
+        v0 = R_err[0, 0] * b0 + R_err[0, 1] * b1 + R_err[0, 2] * b2 + lever[0]
+        v1 = R_err[1, 0] * b0 + R_err[1, 1] * b1 + R_err[1, 2] * b2 + lever[1]
+        v2 = R_err[2, 0] * b0 + R_err[2, 1] * b1 + R_err[2, 2] * b2 + lever[2]
+        for r in range(3):
+            p[i, r] = origin[i, r] + C[i, r, 0] * v0 + C[i, r, 1] * v1 + C[i, r, 2] * v2
+        if jacobian:
+            # n^T C: the normal in the body frame
+            m0 = normal[i, 0] * C[i, 0, 0] + normal[i, 1] * C[i, 1, 0] + normal[i, 2] * C[i, 2, 0]
+            m1 = normal[i, 0] * C[i, 0, 1] + normal[i, 1] * C[i, 1, 1] + normal[i, 2] * C[i, 2, 1]
+            m2 = normal[i, 0] * C[i, 0, 2] + normal[i, 1] * C[i, 1, 2] + normal[i, 2] * C[i, 2, 2]
+            for k in range(3):
+                w0 = D[k, 0, 0] * b0 + D[k, 0, 1] * b1 + D[k, 0, 2] * b2
+                w1 = D[k, 1, 0] * b0 + D[k, 1, 1] * b1 + D[k, 1, 2] * b2
+                w2 = D[k, 2, 0] * b0 + D[k, 2, 1] * b1 + D[k, 2, 2] * b2
+                J[i, k] = m0 * w0 + m1 * w1 + m2 * w2
+            J[i, 3], J[i, 4], J[i, 5] = m0, m1, m2
+
+
+@dataclass
+class Trajectory:
+    """Body-origin trajectory: ``t_gps`` (s, sorted), ``pos_ned`` (m), ``rpy`` (rad) and, when the
+    filter gave them, their standard deviations ``pos_sd`` (m) and ``rpy_sd`` (rad), (n, 3) each."""
+
+    t_gps: np.ndarray
+    pos_ned: np.ndarray
+    rpy: np.ndarray
+    pos_sd: np.ndarray | None = None
+    rpy_sd: np.ndarray | None = None
+
+    def sd_at(self, t, default_pos_m: float, default_att_rad: float) -> tuple[np.ndarray, np.ndarray]:
+        """(position sd (n, 3) m NED, attitude sd (n, 3) rad: roll, pitch, yaw, i.e. about the body
+        axes) at times ``t``; the defaults where the trajectory has none."""
+        t = np.asarray(t, np.float64)
+        if self.pos_sd is None or self.rpy_sd is None:
+            return np.full((len(t), 3), default_pos_m), np.full((len(t), 3), default_att_rad)
+        pos = np.stack([np.interp(t, self.t_gps, self.pos_sd[:, k]) for k in range(3)], 1)
+        rpy = np.stack([np.interp(t, self.t_gps, self.rpy_sd[:, k]) for k in range(3)], 1)
+        return pos, rpy
+
+
+class MountingModel:
+    """Points ``xyz_sensor`` measured at lidar times ``t`` (the rig's time offset applied) as a function
+    of x (:data:`PARAMETERS`), and their derivatives: the model :func:`adjust` calls."""
+
+    def __init__(self, t, xyz_sensor, traj: Trajectory, C_rig, lever_rig, dt_step: float = 0.02):
+        self.t = np.asarray(t, np.float64)
+        self.s = np.ascontiguousarray(xyz_sensor, np.float64)
+        self.traj = traj
+        self.C_rig = np.asarray(C_rig, np.float64)
+        self.lever_rig = np.asarray(lever_rig, np.float64)
+        self.b_nominal = self.s @ self.C_rig.T  # body-frame vector from the lidar, nominal mounting
+        self.dt_step = dt_step
+        self.time_derivative = True
+        self._pose_key = None
+
+    def mounting(self, x) -> tuple[np.ndarray, np.ndarray]:
+        """(C_sensor_to_body, lever arm) for parameters x."""
+        return frames.euler_to_dcm(*x[:3]) @ self.C_rig, self.lever_rig + x[3:6]
+
+    def points(self, x, t_shift: float = 0.0) -> np.ndarray:
+        R, lever = self.mounting(x)
+        tr = self.traj
+        return georeference(self.t + x[6] + t_shift, self.s, tr.t_gps, tr.pos_ned, tr.rpy, R, lever)
+
+    def __call__(self, x, normal=None):
+        """Points (m, 3) for parameters x; given the points' plane normals (m, 3) also J (m, 7) =
+        normal . dp/dx (the time-offset column only when ``self.time_derivative``)."""
+        origin, C = self._pose_at(x[6])
+        p = np.empty_like(origin)
+        jacobian = normal is not None
+        J = np.zeros((len(p) if jacobian else 0, len(PARAMETERS)))
+        _mounted_points(origin, C, self.b_nominal, frames.euler_to_dcm(*x[:3]), self.lever_rig + x[3:6],
+                        euler_derivatives(x[:3]), np.ascontiguousarray(normal) if jacobian else np.zeros((0, 3)),
+                        jacobian, p, J)
+        if not jacobian:
+            return p
+        if self.time_derivative:
+            dp_dt = (self.points(x, self.dt_step) - self.points(x, -self.dt_step)) / (2 * self.dt_step)
+            J[:, 6] = np.einsum("ij,ij->i", normal, dp_dt)
+        return p, J
+
+    def _pose_at(self, dt):
+        """Body origin (n, 3) and C_body_to_ned (n, 3, 3) at every point time (cached per dt)."""
+        if self._pose_key != dt:
+            tr = self.traj
+            t = self.t + dt
+            zero = np.zeros_like(self.s)
+            origin = georeference(t, zero, tr.t_gps, tr.pos_ned, tr.rpy, np.zeros((3, 3)), np.zeros(3))
+            cols = [georeference(t, zero, tr.t_gps, tr.pos_ned, tr.rpy, np.zeros((3, 3)), e) - origin
+                    for e in np.eye(3)]
+            self._pose_cache = (origin, np.stack(cols, 2))
+            self._pose_key = dt
+        return self._pose_cache
+
+
+DROP_ORDER = ("lever_z", "lever_y", "lever_x", "time_offset", "yaw", "pitch", "roll")  # least wanted first
+
+
+@dataclass
+class MountingCalibration:
+    """What a calibration found: ``x`` (:data:`PARAMETERS`, relative to the rig file), its covariance,
+    which parameters were asked for, estimated, or found not determined (and why), the trade-offs,
+    each parameter's 1-sigma displacement of the points (m), the last adjustment and its planes,
+    and one summary per round."""
+
+    x: np.ndarray
+    cov: np.ndarray
+    requested: np.ndarray
+    estimated: np.ndarray
+    not_determined: dict
+    tradeoffs: list
+    displacement_sd_m: np.ndarray
+    adjustment: Adjustment
+    planes: Planes
+    rounds: list = field(default_factory=list)
+
+    @property
+    def sd(self) -> np.ndarray:
+        return np.sqrt(np.maximum(np.diag(self.cov), 0.0))
+
+
+def requested_mask(estimate) -> np.ndarray:
+    mask = np.zeros(len(PARAMETERS), bool)
+    for name in estimate:
+        mask[list(GROUPS[name])] = True
+    return mask
+
+
+def separability(adj: Adjustment, n_report: int):
+    """Per global parameter: its 1-sigma displacement of the points (m; inf when the geometry
+    leaves a direction free, NaN when not estimated), and the pairs among the first ``n_report``
+    parameters correlated beyond :data:`MAX_CORRELATION`.
+
+    The information (reduced normal matrix plus priors) is scaled to displacement units (each
+    parameter times how far it moves the points along their normals per unit) and decomposed;
+    directions without
+    information get infinite variance instead of the arbitrary finite number a numerical inverse
+    would give."""
+    est = np.flatnonzero(adj.estimated)
+    S = 1.0 / np.maximum(adj.jacobian_scale[est], 1e-30)
+    Ny = (adj.normal_matrix + np.diag(adj.prior_information)) * np.outer(S, S)
+    lam, V = np.linalg.eigh(0.5 * (Ny + Ny.T))
+    free = lam <= max(lam.max(), 1e-300) * 1e-12
+    inv_lam = np.where(free, np.inf, 1.0 / np.where(free, 1.0, lam))
+    with np.errstate(invalid="ignore"):
+        var = (V ** 2 * np.where(V ** 2 > 1e-20, inv_lam, 0.0)).sum(1)
+    disp_sd = np.full(len(adj.x), np.nan)
+    disp_sd[est] = adj.sigma0 * np.sqrt(var)
+    ridge = np.linalg.inv(Ny + np.eye(len(est)) * max(lam.max(), 1e-300) * 1e-9)
+    d = np.sqrt(np.diag(ridge))
+    corr = ridge / np.outer(d, d)
+    mine = np.flatnonzero(est < n_report)
+    pairs = [(PARAMETERS[est[i]], PARAMETERS[est[j]], float(corr[i, j]))
+             for i in mine for j in mine if j > i and abs(corr[i, j]) > MAX_CORRELATION]
+    return disp_sd, pairs
+
+
+def calibrate_mounting(t, xyz_sensor, line, traj: Trajectory, C_rig, lever_rig, *, estimate=("boresight",),
+                       point_noise_m: float = 0.03, default_pos_sd: float = 0.05,
+                       default_att_sd: float = np.radians(0.02), cell: float = 3.0,
+                       max_points_per_line: int = 30, max_horizontal_planes: int = 1000, max_rounds: int = 5,
+                       seed: int = 0) -> MountingCalibration:
+    """Boresight (and on request lever arm and time offset) of a lidar from its points (sensor frame,
+    lidar times with the rig's time offset applied, flight line per point) along ``traj``.
+
+    The trajectory's position error along each line is estimated alongside as an offset and a drift
+    (nuisance parameters; prior: the trajectory's own position sd, ``default_pos_sd`` m where it
+    has none): otherwise centimetres of error between lines pass for a boresight angle on walls
+    tens of metres away. Its attitude error is what limits the result: it is not modelled (a
+    per-line rotation is exactly a boresight, told apart only by a prior) but the covariance is
+    made honest about it: each parameter's standard deviation is the larger of the model's and the
+    flight-line cluster-robust one (:func:`aeromap.cloud.plane_adjustment.adjust`), which sees the
+    scatter a line-long attitude error leaves. ``point_noise_m``: the lidar's range noise (rig),
+    which sets the plane tolerances after the first round. ``x`` is relative to ``C_rig``/``lever_rig``.
+    """
+    from aeromap.cloud.strips import TrajectoryCorrections
+
+    t = np.asarray(t, np.float64)
+    xyz_sensor = np.asarray(xyz_sensor, np.float64)
+    line = np.asarray(line, np.int64)
+    pos_sd, att_sd = traj.sd_at(t, default_pos_sd, default_att_sd)
+    requested = requested_mask(estimate)
+    everything = MountingModel(t, xyz_sensor, traj, C_rig, lever_rig)
+    n_mount = len(PARAMETERS)
+    x = np.zeros(n_mount)
+    active = requested.copy()
+    not_determined, rounds = {}, []
+    limits = {"horizontal": max_horizontal_planes}
+    adj = planes = disp_sd = None
+    tradeoffs = []
+    for rnd in range(1, max_rounds + 1):
+        first = rnd == 1
+        tol = dict(max_thickness=max(0.25, 5 * point_noise_m), max_angle_deg=5.0, max_offset=1.5) if first else \
+            dict(max_thickness=max(0.05, 3 * point_noise_m), max_angle_deg=3.0, max_offset=max(0.15, 5 * point_noise_m))
+        planes = find_planes(everything.points(x), line, cell=cell, max_points_per_line=max_points_per_line,
+                             max_planes=limits, seed=seed + rnd, **tol)
+        if planes.count < 3:
+            raise ValueError(f"only {planes.count} planes seen by two or more flight lines: nothing to calibrate on")
+        sub = planes.point
+        line_ids = np.unique(planes.group_line)
+        mount = MountingModel(t[sub], xyz_sensor[sub], traj, C_rig, lever_rig)
+        mount.time_derivative = bool(active[6])
+        line_of = np.searchsorted(line_ids, line[sub])
+        mid = _unit_mean(np.repeat(t[sub, None], 3, 1), line_of, len(line_ids))[:, 0]
+        tau = t[sub] - mid[line_of]
+        model = TrajectoryCorrections(mount, n_mount, line_of, len(line_ids), tau=tau)
+        group_line = np.searchsorted(line_ids, planes.group_line)
+        columns = model.columns(group_line)
+        line_pos_sd = _unit_mean(pos_sd[sub], line_of, len(line_ids))
+        half = np.maximum(_unit_mean(np.repeat(np.abs(tau)[:, None], 3, 1), line_of, len(line_ids)), 1.0)
+        prior = model.prior_information(line_pos_sd, line_pos_sd / half)
+        wanted = np.concatenate([active & (requested_mask(("boresight",)) if first and active[:3].any() else True),
+                                 np.ones(model.n_global - n_mount, bool)])
+        x_full = np.concatenate([x, np.zeros(model.n_global - n_mount)])
+        shared = attitude_variance(mount, x, planes, att_sd[sub])
+        while True:
+            adj = adjust(planes, model, columns, x_full, wanted, prior_information=prior, clusters=group_line,
+                         group_variance=shared)
+            disp_sd, tradeoffs = separability(adj, n_mount)
+            bad = [name for name in DROP_ORDER if wanted[PARAMETERS.index(name)]
+                   and not disp_sd[PARAMETERS.index(name)] <= adj.sigma_point]
+            if not bad:
+                break
+            j = PARAMETERS.index(bad[0])
+            partners = [f"{a if b == bad[0] else b} (correlation {c:+.2f})" for a, b, c in tradeoffs if bad[0] in (a, b)]
+            not_determined[bad[0]] = (
+                f"not determined by this flight's geometry: its 1-sigma uncertainty moves the points by "
+                f"{_metres(disp_sd[j])}, more than their noise ({100 * adj.sigma_point:.1f} cm)"
+                + (f"; trades off with {', '.join(partners)}" if partners else "") + "; held at the rig file's value")
+            wanted[j] = active[j] = False
+            x_full[j] = x[j] = 0.0
+            if not wanted[:n_mount].any():
+                break
+        est = adj.estimated[:n_mount]
+        cov = honest_covariance(adj, n_mount)
+        sd_now = np.sqrt(np.diag(cov))[est]
+        moved = np.abs(adj.x[:n_mount] - x)[est]
+        x = adj.x[:n_mount].copy()
+        rounds.append({"round": rnd, "planes": int(planes.count), "points": int(len(sub)), "lines": int(len(line_ids)),
+                       "planes_by_kind": {k: int((planes.kind == i).sum()) for i, k in enumerate(KINDS)},
+                       "estimated": [PARAMETERS[j] for j in np.flatnonzero(est)],
+                       "x": x.tolist(), "sd": np.sqrt(np.diag(cov)).tolist(),
+                       "sd_model": adj.sd[:n_mount].tolist(),
+                       "sd_robust": np.sqrt(np.diag(adj.cov_robust))[:n_mount].tolist(),
+                       "sigma_point_m": adj.sigma_point, "sigma_group_m": adj.sigma_group, "sigma0": adj.sigma0,
+                       "iterations": adj.iterations, "converged": adj.converged})
+        if not first and (not wanted[:n_mount].any() or np.all(moved <= 0.1 * np.maximum(sd_now, 1e-15))):
+            break
+    return MountingCalibration(x=x, cov=cov, requested=requested, estimated=adj.estimated[:n_mount].copy(),
+                               not_determined=not_determined, tradeoffs=tradeoffs,
+                               displacement_sd_m=disp_sd[:n_mount], adjustment=adj, planes=planes, rounds=rounds)
+
+
+def attitude_variance(mount: MountingModel, x, planes: Planes, att_sd: np.ndarray) -> np.ndarray:
+    """Per (plane, line) group: the variance (m^2) of the offset along the plane normal that the
+    trajectory's attitude uncertainty (``att_sd`` (m, 3) rad about the body axes, at the plane
+    points) gives its points: sum_j sd_j^2 ((b x C^T n)_j)^2, b the body-frame vector from the lidar,
+    averaged over the group (the error is shared by a patch seen within a second or two)."""
+    origin, C = mount._pose_at(x[6])
+    b = np.einsum("nji,nj->ni", C, mount(x) - origin)  # body frame
+    n_body = np.einsum("nji,nj->ni", C, planes.normal[planes.plane_of_point])
+    var = np.sum((att_sd * np.cross(b, n_body)) ** 2, axis=1)
+    return np.add.reduceat(var, planes.group_start[:-1]) / np.diff(planes.group_start)
+
+
+def honest_covariance(adj: Adjustment, n: int) -> np.ndarray:
+    """Covariance of the first ``n`` parameters: standard deviations the larger of the model's and the
+    cluster-robust ones, correlations the robust ones (the model's without clusters)."""
+    model = adj.cov[:n, :n]
+    robust = model if adj.cov_robust is None else adj.cov_robust[:n, :n]
+    sd = np.sqrt(np.maximum(np.diag(model), np.diag(robust)))
+    d = np.sqrt(np.diag(robust))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        corr = np.where(np.outer(d, d) > 0, robust / np.outer(d, d), 0.0)
+    np.fill_diagonal(corr, 1.0)
+    return corr * np.outer(sd, sd)
+
+
+def _unit_mean(values: np.ndarray, unit: np.ndarray, n: int) -> np.ndarray:
+    """Mean of (m, 3) values per unit (n, 3)."""
+    count = np.maximum(np.bincount(unit, minlength=n), 1)[:, None]
+    return np.stack([np.bincount(unit, weights=values[:, k], minlength=n) for k in range(3)], 1) / count
+
+
+def _metres(v: float) -> str:
+    return "an unbounded distance" if not np.isfinite(v) else f"{100 * v:.1f} cm"

@@ -1,0 +1,264 @@
+"""``aeromap calibrate``: the lidar's mounting (boresight, on request lever arm and time offset) and
+per-line strip corrections from a flight's own overlapping lines.
+
+Reads a random subset of the capture's data packets (valid lidar time only, inside the
+trajectory), their returns in the sensor frame, the flight's trajectory (computed or reused as
+``aeromap cloud`` does) and flight lines, then runs :func:`aeromap.cloud.boresight.calibrate_mounting`
+and :func:`aeromap.cloud.strips.adjust_strips`. Writes the calibrated rig (a copy of the flight's
+rig with the new mounting, the date and the flight), ``products/strip_adjustment.json`` (read by
+``aeromap cloud --strip-adjust``) and a report folder (JSON, Markdown, figures).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import replace
+from datetime import datetime, timezone
+from pathlib import Path
+
+import numpy as np
+
+from aeromap.cloud.boresight import GROUPS, PARAMETERS, MountingModel, Trajectory, calibrate_mounting
+from aeromap.cloud.lines import flight_lines
+from aeromap.cloud.planes import KINDS, find_planes
+from aeromap.cloud.strips import (StripCorrections, adjust_strips, line_spans, offset_summary, plane_thickness,
+                                  strip_offsets)
+from aeromap.errors import ConfigError
+from aeromap.pipeline import trajectory as trajectories
+from aeromap.pipeline.calibration_report import write_report
+from aeromap.pipeline.cloud import load_trajectory
+from aeromap.pipeline.files import atomic_path
+from aeromap.pipeline.lidar import LidarCapture, capture_validity, decode_capture
+from aeromap.pipeline.navdata import load_gnss
+from aeromap.rig import Rig, load_flight_toml
+
+DEFAULT_PACKETS = 20_000  # data packets decoded (~3 M returns): planes enough, a few seconds
+ESTIMATES = tuple(GROUPS)
+STRIP_FILE = "strip_adjustment.json"
+
+
+def parse_estimate(text: str | None) -> tuple[str, ...]:
+    """``boresight,lever,time`` -> the parameter groups (boresight always included)."""
+    names = [w.strip() for w in (text or "boresight").split(",") if w.strip()]
+    bad = [w for w in names if w not in ESTIMATES]
+    if bad:
+        raise ConfigError(f"--estimate {text!r}: {', '.join(bad)} unknown; choose from {', '.join(ESTIMATES)}")
+    return tuple(dict.fromkeys(["boresight", *names]))
+
+
+def lidar_points(flight: Path, rig: Rig, traj, *, packets: int = DEFAULT_PACKETS, seed: int = 0, t_u: float = 0.05):
+    """Returns of a random subset of about ``packets`` valid data packets inside the trajectory:
+    (t: lidar time + the rig's time offset (GPS s), xyz_sensor (n, 3), packets decoded, packets valid)."""
+    capture = LidarCapture(flight / "raw/lidar.pcap", data_port=rig.lidar.data_port,
+                           position_port=rig.lidar.position_port)
+    validity = capture_validity(capture, t_u=t_u)
+    valid = validity.valid
+    rng = np.random.default_rng(seed)
+    chosen = valid & (rng.random(len(valid)) < packets / max(int(valid.sum()), 1))
+    t, xyz = [], []
+    for cols, _ in decode_capture(capture, time_ref="nmea", min_range=rig.lidar.min_range_m,
+                                  max_range=rig.lidar.max_range_m, select_packets=chosen):
+        tt = cols["t_gps"] + rig.lidar.time_offset_s
+        inside = (tt >= traj.t_gps[0] + 0.5) & (tt <= traj.t_gps[-1] - 0.5)
+        t.append(tt[inside])
+        xyz.append(np.stack([cols["x"], cols["y"], cols["z"]], 1)[inside].astype(np.float64))
+    if not t or not sum(len(v) for v in t):
+        raise ConfigError(f"{flight}: no valid lidar return inside the trajectory's time span")
+    return np.concatenate(t), np.concatenate(xyz), int(chosen.sum()), int(valid.sum())
+
+
+def _line_sd(traj: Trajectory, spans: dict, default: float) -> dict:
+    """{line: mean position sd (3,) m of the trajectory over the line}."""
+    out = {}
+    for lid, (a, b) in spans.items():
+        if traj.pos_sd is None:
+            out[lid] = np.full(3, default)
+        else:
+            sel = (traj.t_gps >= a) & (traj.t_gps <= b)
+            out[lid] = traj.pos_sd[sel].mean(0) if sel.any() else np.full(3, default)
+    return out
+
+
+def calibrated_rig(rig: Rig, x: np.ndarray, flight: Path) -> Rig:
+    """The rig with the lidar mounting turned and moved by ``x`` (boresight rad, lever m) and its
+    time offset advanced by x[6] s, stamped with the date and flight."""
+    lid = rig.lidar
+    lid = replace(lid, mounting=lid.mounting.turned(x[:3], x[3:6]), time_offset_s=lid.time_offset_s + float(x[6]),
+                  calibrated_utc=datetime.now(timezone.utc).isoformat(timespec="seconds"),
+                  calibrated_from=str(flight.resolve()))
+    return replace(rig, lidar=lid)
+
+
+def calibrate(flight, *, estimate=("boresight",), out=None, trajectory: str = "ins", drift: bool = False,
+              packets: int = DEFAULT_PACKETS, seed: int = 0, report_dir=None, figures: bool = True) -> dict:
+    """Calibrate the flight's lidar mounting and strips; write the calibrated rig (``out``, default
+    ``FLIGHT/products/rig_calibrated.toml``), ``products/strip_adjustment.json`` and the report
+    (``report_dir``, default ``FLIGHT/products/calibration/``). Returns the summary."""
+    started = time.perf_counter()
+    flight = Path(flight)
+    if not (flight / "flight.toml").exists():
+        raise ConfigError(f"{flight}: not a flight folder (no flight.toml)")
+    estimate = parse_estimate(",".join(estimate)) if not isinstance(estimate, str) else parse_estimate(estimate)
+    rig, meta = load_flight_toml(flight / "flight.toml")
+    origin = trajectories.flight_origin(meta, None if "origin_lat_deg" in meta else load_gnss(flight, rig))
+    tr = load_trajectory(flight, trajectory, origin)
+    traj = Trajectory(tr.t_gps, tr.pos_ned, tr.rpy, tr.pos_sd, tr.rpy_sd)
+    lines_traj = flight_lines(tr.t_gps, tr.pos_ned)
+    spans = line_spans(tr.t_gps, lines_traj)
+    if len(spans) < 2:
+        raise ConfigError(f"{flight}: {len(spans)} flight line(s): a calibration needs overlapping lines")
+    clock = {"trajectory": time.perf_counter() - started}
+    t, xyz, n_packets, n_valid = lidar_points(flight, rig, traj, packets=packets, seed=seed)
+    line = lines_traj[np.clip(np.searchsorted(tr.t_gps, t), 0, len(lines_traj) - 1)]
+    clock["points"] = time.perf_counter() - started - clock["trajectory"]
+    mounting = rig.lidar.mounting
+    C_rig, lever_rig = mounting.C_sensor_to_body, np.asarray(mounting.lever_arm_m, np.float64)
+    noise = rig.lidar.range_noise_sd_m
+    try:
+        cal = calibrate_mounting(t, xyz, line, traj, C_rig, lever_rig, estimate=estimate, point_noise_m=noise,
+                                 seed=seed)
+    except ValueError as e:
+        raise ConfigError(f"{flight}: {e}") from None
+    clock["mounting"] = time.perf_counter() - started - sum(clock.values())
+    model = MountingModel(t, xyz, traj, C_rig, lever_rig)
+    p_before, p_after = model.points(np.zeros(len(PARAMETERS))), model.points(cal.x)
+    planes = find_planes(p_after, line, max_thickness=max(0.05, 3 * noise), max_angle_deg=3.0,
+                         max_offset=max(0.15, 5 * noise), max_points_per_line=30, max_planes={"horizontal": 1000},
+                         seed=seed)
+    strips, strip_adj = adjust_strips(p_after, t, line, spans, planes, line_sd=_line_sd(traj, spans, 0.05), drift=drift)
+    p_strip = p_after + strips.at(t)
+    clock["strips"] = time.perf_counter() - started - sum(clock.values())
+    sub = planes.point
+    offsets = {name: strip_offsets(p[sub], planes) for name, p in
+               (("before", p_before), ("after", p_after), ("after_strip_adjust", p_strip))}
+    summaries = {k: offset_summary(v) for k, v in offsets.items()}
+    thickness = {k: plane_thickness(p[sub], planes) for k, p in
+                 (("before", p_before), ("after", p_after), ("after_strip_adjust", p_strip))}
+    new_rig = calibrated_rig(rig, cal.x, flight)
+    products = flight / "products"
+    out = Path(out) if out else products / "rig_calibrated.toml"
+    report_dir = Path(report_dir) if report_dir else products / "calibration"
+    summary = _summary(flight, tr.source, trajectory, estimate, cal, strips, summaries, thickness, planes,
+                       n_packets, n_valid, len(t), out, report_dir)
+    _write_rig(out, new_rig, summary)
+    _write_strips(products / STRIP_FILE, flight, trajectory, tr.source, new_rig, strips, drift)
+    summary["strip_adjustment"] = str(products / STRIP_FILE)
+    clock["write"] = time.perf_counter() - started - sum(clock.values())
+    summary["stage_seconds"] = {k: round(v, 3) for k, v in clock.items()}
+    summary["wall_time_s"] = round(time.perf_counter() - started, 3)
+    write_report(report_dir, summary, offsets, figures=figures)
+    return summary
+
+
+def _value(cal, j, scale=1.0):
+    return float(cal.x[j] * scale) if cal.estimated[j] else None
+
+
+def _summary(flight, source, which, estimate, cal, strips: StripCorrections, summaries, thickness, planes, n_packets,
+             n_valid, n_points, out, report_dir) -> dict:
+    deg = float(np.degrees(1.0))
+    sd = cal.sd
+    table = []
+    for j, name in enumerate(PARAMETERS):
+        if not cal.requested[j]:
+            continue
+        unit_scale, unit = (deg, "deg") if j < 3 else (1.0, "m" if j < 6 else "s")
+        table.append({"parameter": name, "unit": unit, "estimated": bool(cal.estimated[j]),
+                      "value": _value(cal, j, unit_scale), "sd": float(sd[j] * unit_scale) if cal.estimated[j] else None,
+                      "displacement_sd_m": float(cal.displacement_sd_m[j]) if cal.estimated[j] else None,
+                      "note": cal.not_determined.get(name, "")})
+    est = np.flatnonzero(cal.estimated)
+    d = np.sqrt(np.diag(cal.cov)[est])
+    corr = cal.cov[np.ix_(est, est)] / np.outer(d, d) if len(est) else np.zeros((0, 0))
+    s = {"flight": str(flight.resolve()), "trajectory": source, "trajectory_kind": which, "estimate": list(estimate),
+         "boresight_deg": [_value(cal, j, deg) for j in range(3)],
+         "boresight_sd_deg": [float(sd[j] * deg) if cal.estimated[j] else None for j in range(3)]}
+    if "lever" in estimate:
+        s["lever_arm_error_m"] = [_value(cal, j) for j in range(3, 6)]
+        s["lever_arm_sd_m"] = [float(sd[j]) if cal.estimated[j] else None for j in range(3, 6)]
+    if "time" in estimate:
+        s["time_offset_s"] = _value(cal, 6)
+        s["time_offset_sd_s"] = float(sd[6]) if cal.estimated[6] else None
+    s.update({
+        "strip_offset_rmse_before_m": summaries["before"]["rmse_m"],
+        "strip_offset_rmse_after_m": summaries["after"]["rmse_m"],
+        "strip_offset_rmse_after_strip_adjust_m": summaries["after_strip_adjust"]["rmse_m"],
+        "plane_thickness_rmse_before_m": thickness["before"], "plane_thickness_rmse_after_m": thickness["after"],
+        "plane_thickness_rmse_after_strip_adjust_m": thickness["after_strip_adjust"],
+        "not_determined": dict(cal.not_determined),
+        "tradeoffs": [{"a": a, "b": b, "correlation": c} for a, b, c in cal.tradeoffs],
+        "parameters": table,
+        "correlation": {"parameters": [PARAMETERS[j] for j in est], "matrix": corr.round(4).tolist()},
+        "strip_offsets": summaries,
+        "planes": {"count": int(planes.count), **{k: int((planes.kind == i).sum()) for i, k in enumerate(KINDS)}},
+        "points": {"packets_decoded": n_packets, "packets_valid": n_valid, "returns": int(n_points),
+                   "on_planes": int(len(cal.planes.point))},
+        "noise": {"point_sd_m": cal.adjustment.sigma_point, "patch_offset_sd_m": cal.adjustment.sigma_group,
+                  "sigma0": cal.adjustment.sigma0},
+        "rounds": cal.rounds,
+        "strip_lines": _strip_table(strips, summaries),
+        "rig": str(out), "report": str(report_dir)})
+    return s
+
+
+def _strip_table(strips: StripCorrections, summaries) -> list:
+    rows = []
+    for k, lid in enumerate(strips.line):
+        def rms_with(which):
+            pairs = summaries[which]["per_line_pair"]
+            v = [p["rms_m"] ** 2 * p["planes"] for key, p in pairs.items() if str(lid) in key.split("-")]
+            n = [p["planes"] for key, p in pairs.items() if str(lid) in key.split("-")]
+            return float(np.sqrt(sum(v) / sum(n))) if n and sum(n) else None
+
+        rows.append({"line": int(lid), "t_start_gps": float(strips.t_start[k]), "t_end_gps": float(strips.t_end[k]),
+                     "offset_ned_m": strips.offset_ned[k].tolist(), "offset_sd_m": strips.offset_sd[k].tolist(),
+                     "drift_ned_m_per_s": strips.drift_ned[k].tolist(),
+                     "strip_offset_rms_after_m": rms_with("after"),
+                     "strip_offset_rms_after_strip_adjust_m": rms_with("after_strip_adjust")})
+    return rows
+
+
+def _write_rig(path: Path, rig: Rig, summary: dict) -> None:
+    import tomli_w
+
+    calibration = {"flight": summary["flight"], "date_utc": rig.lidar.calibrated_utc, "trajectory": summary["trajectory"],
+                   "estimate": summary["estimate"],
+                   "parameters": [{k: v for k, v in row.items() if v is not None} for row in summary["parameters"]]}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with atomic_path(path) as tmp:
+        tmp.write_text("# The flight's rig with the lidar mounting found by aeromap calibrate ([calibration]: how).\n"
+                       + tomli_w.dumps({"rig": rig.to_dict(), "calibration": calibration}))
+
+
+def _write_strips(path: Path, flight: Path, which: str, source: str, rig: Rig, strips: StripCorrections,
+                  drift: bool) -> None:
+    m = rig.lidar.mounting
+    doc = {"flight": str(flight.resolve()), "trajectory_kind": which, "trajectory": source, "drift": drift,
+           "mounting": {"rotation": [list(r) for r in m.rotation], "lever_arm_m": list(m.lever_arm_m),
+                        "time_offset_s": rig.lidar.time_offset_s},
+           "about": "per flight line: NED correction added to the cloud's points (aeromap cloud --strip-adjust)",
+           **strips.to_dict()}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with atomic_path(path) as tmp:
+        tmp.write_text(json.dumps(doc, indent=1))
+
+
+def load_strip_adjustment(flight: Path, rig: Rig, which: str) -> StripCorrections:
+    """The flight's strip corrections, checked against the trajectory kind and the lidar mounting the
+    cloud is built with (a strip adjustment is only valid for the mounting it was computed with)."""
+    path = Path(flight) / "products" / STRIP_FILE
+    if not path.is_file():
+        raise ConfigError(f"--strip-adjust: {path} does not exist; run aeromap calibrate {flight} first")
+    doc = json.loads(path.read_text())
+    if doc.get("trajectory_kind") != which:
+        raise ConfigError(f"--strip-adjust: {path} was computed along the {doc.get('trajectory_kind')!r} trajectory, "
+                          f"the cloud uses {which!r}")
+    m = rig.lidar.mounting
+    same = np.allclose(doc["mounting"]["rotation"], m.rotation, atol=1e-9) and \
+        np.allclose(doc["mounting"]["lever_arm_m"], m.lever_arm_m, atol=1e-9) and \
+        abs(doc["mounting"]["time_offset_s"] - rig.lidar.time_offset_s) < 1e-9
+    if not same:
+        raise ConfigError(f"--strip-adjust: {path} was computed with the calibrated lidar mounting, not the one this "
+                          f"cloud uses; build it with --rig {Path(flight) / 'products/rig_calibrated.toml'}")
+    return StripCorrections.from_dict(doc)
