@@ -42,7 +42,8 @@ from aeromap.cloud.planes import KINDS, Planes, find_planes
 PARAMETERS = ("roll", "pitch", "yaw", "lever_x", "lever_y", "lever_z", "time_offset")
 UNITS = ("rad", "rad", "rad", "m", "m", "m", "s")
 GROUPS = {"boresight": (0, 1, 2), "lever": (3, 4, 5), "time": (6,)}
-MAX_CORRELATION = 0.9
+MAX_CORRELATION = 0.9  # reported as trading off
+TIED = 0.5  # dropped with an undetermined parameter it correlates with, when it is the less wanted one
 
 
 def skew(v) -> np.ndarray:
@@ -196,37 +197,51 @@ def requested_mask(estimate) -> np.ndarray:
 
 
 def separability(adj: Adjustment, n_report: int):
-    """Per global parameter: its 1-sigma displacement of the points (m; inf when the geometry
-    leaves a direction free, NaN when not estimated), and the pairs among the first ``n_report``
-    parameters correlated beyond :data:`MAX_CORRELATION`.
+    """Per global parameter: its 1-sigma displacement of the points (m): the honest standard
+    deviation (:func:`honest_covariance`) times how far the parameter moves the points along their
+    plane normals per unit; inf when the information leaves a direction free that involves it; NaN
+    when not estimated. Also the pairs among the first ``n_report`` parameters correlated beyond
+    :data:`MAX_CORRELATION`.
 
-    The information (reduced normal matrix plus priors) is scaled to displacement units (each
-    parameter times how far it moves the points along their normals per unit) and decomposed;
-    directions without
-    information get infinite variance instead of the arbitrary finite number a numerical inverse
-    would give."""
+    Free directions are found on the information (reduced normal matrix plus priors) scaled to
+    displacement units and decomposed: an exactly free direction gets infinite variance instead of
+    the arbitrary finite number a numerical inverse would give."""
     est = np.flatnonzero(adj.estimated)
     S = 1.0 / np.maximum(adj.jacobian_scale[est], 1e-30)
     Ny = (adj.normal_matrix + np.diag(adj.prior_information)) * np.outer(S, S)
     lam, V = np.linalg.eigh(0.5 * (Ny + Ny.T))
     free = lam <= max(lam.max(), 1e-300) * 1e-12
-    inv_lam = np.where(free, np.inf, 1.0 / np.where(free, 1.0, lam))
-    with np.errstate(invalid="ignore"):
-        var = (V ** 2 * np.where(V ** 2 > 1e-20, inv_lam, 0.0)).sum(1)
+    touches_free = (np.abs(V[:, free]) > 1e-6).any(axis=1)
+    sd = np.sqrt(np.diag(honest_covariance(adj, len(adj.x))))
     disp_sd = np.full(len(adj.x), np.nan)
-    disp_sd[est] = adj.sigma0 * np.sqrt(var)
+    disp_sd[est] = np.where(touches_free, np.inf, sd[est] * adj.jacobian_scale[est])
     ridge = np.linalg.inv(Ny + np.eye(len(est)) * max(lam.max(), 1e-300) * 1e-9)
     d = np.sqrt(np.diag(ridge))
     corr = ridge / np.outer(d, d)
     mine = np.flatnonzero(est < n_report)
     pairs = [(PARAMETERS[est[i]], PARAMETERS[est[j]], float(corr[i, j]))
              for i in mine for j in mine if j > i and abs(corr[i, j]) > MAX_CORRELATION]
-    return disp_sd, pairs
+    full = np.zeros((n_report, n_report))
+    full[np.ix_(est[mine], est[mine])] = corr[np.ix_(mine, mine)]
+    return disp_sd, pairs, full
+
+
+def segments(t, line, seconds: float) -> np.ndarray:
+    """Per point: its segment (1, 2, ...; 0 for line 0), consecutive ``seconds`` of its flight line."""
+    t, line = np.asarray(t, np.float64), np.asarray(line, np.int64)
+    seg = np.zeros(len(t), np.int64)
+    on = line > 0
+    start = np.full(int(line.max()) + 1 if len(line) else 1, np.inf)
+    np.minimum.at(start, line[on], t[on])
+    key = line[on] * 1_000_000_000 + np.floor((t[on] - start[line[on]]) / seconds).astype(np.int64)
+    _, inv = np.unique(key, return_inverse=True)
+    seg[on] = inv + 1
+    return seg
 
 
 def calibrate_mounting(t, xyz_sensor, line, traj: Trajectory, C_rig, lever_rig, *, estimate=("boresight",),
                        point_noise_m: float = 0.03, default_pos_sd: float = 0.05,
-                       default_att_sd: float = np.radians(0.02), cell: float = 3.0,
+                       default_att_sd: float = np.radians(0.02), cell: float = 3.0, glimpse_s: float = 1.0,
                        max_points_per_line: int = 30, max_horizontal_planes: int = 1000, max_rounds: int = 5,
                        seed: int = 0) -> MountingCalibration:
     """Boresight (and on request lever arm and time offset) of a lidar from its points (sensor frame,
@@ -235,11 +250,15 @@ def calibrate_mounting(t, xyz_sensor, line, traj: Trajectory, C_rig, lever_rig, 
     The trajectory's position error along each line is estimated alongside as an offset and a drift
     (nuisance parameters; prior: the trajectory's own position sd, ``default_pos_sd`` m where it
     has none): otherwise centimetres of error between lines pass for a boresight angle on walls
-    tens of metres away. Its attitude error is what limits the result: it is not modelled (a
-    per-line rotation is exactly a boresight, told apart only by a prior) but the covariance is
-    made honest about it: each parameter's standard deviation is the larger of the model's and the
-    flight-line cluster-robust one (:func:`aeromap.cloud.plane_adjustment.adjust`), which sees the
-    scatter a line-long attitude error leaves. ``point_noise_m``: the lidar's range noise (rig),
+    tens of metres away. Its attitude error is what limits the result; it is not estimated (a
+    per-line rotation is exactly a boresight, told apart only by a prior) but propagated: the
+    points are grouped by plane, line and *glimpse* (``glimpse_s`` seconds: the attitude error is
+    shared within about a second and changes after), each group sharing an offset whose variance is
+    the trajectory's attitude sd times the lever of its points. Without that, a line's view of a
+    wall from the front and from the back of the scan fan, seconds apart, would tell the attitude
+    noise between the two instants as a boresight. The standard deviations are the larger of the
+    model's and the flight-line cluster-robust ones (:func:`aeromap.cloud.plane_adjustment.adjust`),
+    which see what the model still misses. ``point_noise_m``: the lidar's range noise (rig),
     which sets the plane tolerances after the first round. ``x`` is relative to ``C_rig``/``lever_rig``.
     """
     from aeromap.cloud.strips import TrajectoryCorrections
@@ -247,6 +266,7 @@ def calibrate_mounting(t, xyz_sensor, line, traj: Trajectory, C_rig, lever_rig, 
     t = np.asarray(t, np.float64)
     xyz_sensor = np.asarray(xyz_sensor, np.float64)
     line = np.asarray(line, np.int64)
+    glimpse = segments(t, line, glimpse_s)
     pos_sd, att_sd = traj.sd_at(t, default_pos_sd, default_att_sd)
     requested = requested_mask(estimate)
     everything = MountingModel(t, xyz_sensor, traj, C_rig, lever_rig)
@@ -257,12 +277,13 @@ def calibrate_mounting(t, xyz_sensor, line, traj: Trajectory, C_rig, lever_rig, 
     limits = {"horizontal": max_horizontal_planes}
     adj = planes = disp_sd = None
     tradeoffs = []
+    settled = False
     for rnd in range(1, max_rounds + 1):
         first = rnd == 1
         tol = dict(max_thickness=max(0.25, 5 * point_noise_m), max_angle_deg=5.0, max_offset=1.5) if first else \
             dict(max_thickness=max(0.05, 3 * point_noise_m), max_angle_deg=3.0, max_offset=max(0.15, 5 * point_noise_m))
         planes = find_planes(everything.points(x), line, cell=cell, max_points_per_line=max_points_per_line,
-                             max_planes=limits, seed=seed + rnd, **tol)
+                             max_planes=limits, split_by=glimpse, seed=seed, **tol)
         if planes.count < 3:
             raise ValueError(f"only {planes.count} planes seen by two or more flight lines: nothing to calibrate on")
         sub = planes.point
@@ -284,21 +305,38 @@ def calibrate_mounting(t, xyz_sensor, line, traj: Trajectory, C_rig, lever_rig, 
         shared = attitude_variance(mount, x, planes, att_sd[sub])
         while True:
             adj = adjust(planes, model, columns, x_full, wanted, prior_information=prior, clusters=group_line,
-                         group_variance=shared)
-            disp_sd, tradeoffs = separability(adj, n_mount)
-            bad = [name for name in DROP_ORDER if wanted[PARAMETERS.index(name)]
-                   and not disp_sd[PARAMETERS.index(name)] <= adj.sigma_point]
-            if not bad:
+                         group_variance=shared, max_iterations=10 if first else 30)
+            disp_sd, tradeoffs, corr = separability(adj, n_mount)
+            bad = [j for j in range(n_mount) if wanted[j] and not disp_sd[j] <= adj.sigma_point]
+            if not bad or first or settled:  # the first round only aligns coarsely: too early to judge
                 break
-            j = PARAMETERS.index(bad[0])
-            partners = [f"{a if b == bad[0] else b} (correlation {c:+.2f})" for a, b, c in tradeoffs if bad[0] in (a, b)]
-            not_determined[bad[0]] = (
-                f"not determined by this flight's geometry: its 1-sigma uncertainty moves the points by "
-                f"{_metres(disp_sd[j])}, more than their noise ({100 * adj.sigma_point:.1f} cm)"
-                + (f"; trades off with {', '.join(partners)}" if partners else "") + "; held at the rig file's value")
-            wanted[j] = active[j] = False
-            x_full[j] = x[j] = 0.0
-            if not wanted[:n_mount].any():
+            # the lever arm and time offset go first: those undetermined and those trading off with an
+            # undetermined angle; angles still undetermined then go together, once (held at the rig's
+            # value, each would otherwise spoil the fit the others are judged on)
+            extras = [k for k in range(3, n_mount) if wanted[k] and
+                      (k in bad or any(abs(corr[b, k]) > TIED for b in bad if b < 3))]
+            drop = extras or [b for b in bad if b < 3]
+            for j in drop:
+                name = PARAMETERS[j]
+                partners = [f"{a if b == name else b} (correlation {c:+.2f})" for a, b, c in tradeoffs if name in (a, b)]
+                if j in bad:
+                    not_determined[name] = (
+                        f"not determined by this flight's geometry: its 1-sigma uncertainty moves the points by "
+                        f"{_metres(disp_sd[j])}, more than their noise ({100 * adj.sigma_point:.1f} cm)"
+                        + (f"; trades off with {', '.join(partners)}" if partners else "")
+                        + "; held at the rig file's value")
+                else:
+                    others = ", ".join(f"{PARAMETERS[b]} (correlation {corr[b, j]:+.2f})" for b in bad
+                                       if abs(corr[b, j]) > TIED)
+                    not_determined[name] = (f"not determined together with {others}, which this flight's geometry "
+                                            f"pins down only without it; held at the rig file's value")
+                wanted[j] = active[j] = False
+                x_full[j] = x[j] = 0.0
+            if not extras:
+                settled = True
+                adj = adjust(planes, model, columns, x_full, wanted, prior_information=prior, clusters=group_line,
+                             group_variance=shared)
+                disp_sd, tradeoffs, corr = separability(adj, n_mount)
                 break
         est = adj.estimated[:n_mount]
         cov = honest_covariance(adj, n_mount)
@@ -313,7 +351,7 @@ def calibrate_mounting(t, xyz_sensor, line, traj: Trajectory, C_rig, lever_rig, 
                        "sd_robust": np.sqrt(np.diag(adj.cov_robust))[:n_mount].tolist(),
                        "sigma_point_m": adj.sigma_point, "sigma_group_m": adj.sigma_group, "sigma0": adj.sigma0,
                        "iterations": adj.iterations, "converged": adj.converged})
-        if not first and (not wanted[:n_mount].any() or np.all(moved <= 0.1 * np.maximum(sd_now, 1e-15))):
+        if not first and (not wanted[:n_mount].any() or np.all(moved <= 0.2 * np.maximum(sd_now, 1e-15))):
             break
     return MountingCalibration(x=x, cov=cov, requested=requested, estimated=adj.estimated[:n_mount].copy(),
                                not_determined=not_determined, tradeoffs=tradeoffs,
@@ -334,7 +372,9 @@ def attitude_variance(mount: MountingModel, x, planes: Planes, att_sd: np.ndarra
 
 def honest_covariance(adj: Adjustment, n: int) -> np.ndarray:
     """Covariance of the first ``n`` parameters: standard deviations the larger of the model's and the
-    cluster-robust ones, correlations the robust ones (the model's without clusters)."""
+    cluster-robust ones, correlations the robust ones (the model's without clusters). The robust one
+    sees the errors the model treats as independent but a flight line shares (its attitude error);
+    the model's stays the floor where few lines make the robust one itself uncertain."""
     model = adj.cov[:n, :n]
     robust = model if adj.cov_robust is None else adj.cov_robust[:n, :n]
     sd = np.sqrt(np.maximum(np.diag(model), np.diag(robust)))
@@ -352,4 +392,6 @@ def _unit_mean(values: np.ndarray, unit: np.ndarray, n: int) -> np.ndarray:
 
 
 def _metres(v: float) -> str:
-    return "an unbounded distance" if not np.isfinite(v) else f"{100 * v:.1f} cm"
+    if not np.isfinite(v):
+        return "an unbounded distance (the geometry leaves it free)"
+    return f"{100 * v:.1f} cm" if v < 1.0 else f"{v:.1f} m"

@@ -27,8 +27,10 @@ Solution: Gauss-Newton with Levenberg-Marquardt damping on the global parameters
 parameters are eliminated plane by plane (3x3 blocks, Schur complement), so the reduced normal
 matrix N of the global parameters is what the flight's geometry determines about them once every
 plane may move. Optional Gaussian priors P on global parameters (the strip adjustment's trajectory
-uncertainty; diagonal) are added after the elimination: Cov(x) = sigma_0^2 (N + P)^-1 with the
-a-posteriori variance factor sigma_0^2 = r^T Sigma^-1 r / (observations - unknowns).
+uncertainty; diagonal) are added after the elimination: Cov(x) = k (N + P)^-1, k the Cauchy
+M-estimator's factor E[psi^2] E[w] / E[psi']^2 from the standardized residuals (sigma_p is
+estimated robustly, so k is about 1 for Gaussian noise; sigma_0^2 = r^T Sigma^-1 r / dof is
+reported but not used: the robust weights shrink it below 1 even for Gaussian noise).
 """
 
 from __future__ import annotations
@@ -260,15 +262,36 @@ def _sandwich(prob: _Problem, blocks, inv, est, clusters, H_inv) -> np.ndarray:
     """Cluster-robust covariance H^-1 (sum_c s_c s_c^T) H^-1 of the estimated parameters, s_c the
     clusters' scores. Clusters are what shares an error the model treats as independent (the
     flight lines: one trajectory error while each was flown). Scaled by C / (C - 1) for the number
-    of clusters and by L / (L - 1) for the part of each cluster's error the planes absorb (L: mean
-    clusters per plane)."""
+    of clusters, by L / (L - 1) for the part of each cluster's error the planes absorb (L: mean
+    clusters per plane), and by (t_0.975,C-1 / z_0.975)^2 since C clusters estimate a variance only
+    so well (a flight of four lines: 1.6x in standard deviation, of forty: 1.01x)."""
     scores = prob.cluster_scores(blocks, inv, est, clusters)
     n_clusters = len(scores)
     pairs = np.unique(np.stack([prob.planes.group_plane, clusters]), axis=1)
     per_plane = np.bincount(pairs[0], minlength=prob.planes.count)
     L = float(np.mean(per_plane[prob.planes.group_plane]))
-    factor = n_clusters / max(n_clusters - 1, 1) * L / max(L - 1.0, 1.0)
+    factor = n_clusters / max(n_clusters - 1, 1) * L / max(L - 1.0, 1.0) * _few_clusters(n_clusters) ** 2
     return factor * H_inv @ (scores.T @ scores) @ H_inv
+
+
+def _few_clusters(n_clusters: int) -> float:
+    """How much wider a 95 % interval is with a variance estimated from ``n_clusters`` clusters
+    (Student t, n - 1 degrees of freedom) than with a known one."""
+    from scipy.stats import norm, t
+
+    return float(t.ppf(0.975, max(n_clusters - 1, 1)) / norm.ppf(0.975))
+
+
+def _m_estimator_factor(u: np.ndarray) -> float:
+    """Covariance factor of the Cauchy M-estimator relative to the weighted normal matrix, from the
+    standardized residuals u: E[psi^2] E[w] / E[psi']^2 (about 1 for Gaussian residuals; larger with
+    heavy tails). The a-posteriori variance factor r^T W r / dof would be wrong here: the robust
+    weights shrink it even for perfectly Gaussian residuals."""
+    z = (u / CAUCHY_C) ** 2
+    w = 1.0 / (1.0 + z)
+    psi = u * w
+    dpsi = (1.0 - z) * w ** 2
+    return float(np.mean(psi ** 2) * np.mean(w) / max(np.mean(dpsi), 1e-3) ** 2)
 
 
 def _ridge(N: np.ndarray) -> np.ndarray:
@@ -342,11 +365,12 @@ def _adjust(planes, model, columns, x0, estimate, prior_information, clusters, g
     N, _, inv, _ = _reduce(blocks, est)
     dof = max(len(r) - 3 * planes.count - len(est), 1)
     sigma0 = float(np.sqrt(cost / dof))
+    factor = _m_estimator_factor(d / sigma_p)
     cov = np.zeros((len(x), len(x)))
     cov_robust = None
     if len(est):
         H_inv = np.linalg.pinv(N + np.diag(prior_info))
-        cov[np.ix_(est, est)] = sigma0 ** 2 * H_inv
+        cov[np.ix_(est, est)] = factor * H_inv
         if clusters is not None:
             cov_robust = np.zeros_like(cov)
             cov_robust[np.ix_(est, est)] = _sandwich(prob, blocks, inv, est, np.asarray(clusters), H_inv)

@@ -12,8 +12,9 @@ orientation (normals within ``max_angle_deg``) and position (along its normal wi
 leaves and stray echoes drop out), at most ``max_points_per_line`` of them (seeded random choice:
 beyond a hundred points a patch's offset is known better than the trajectory that placed it).
 
-The result is grouped by plane, then by line: the (plane, line) groups are what the adjustments
-treat as sharing one trajectory error (:mod:`aeromap.cloud.plane_adjustment`).
+The result is grouped by plane, then by line (and optionally by a finer label, such as the second
+of the line): the groups are what the adjustments treat as sharing one trajectory error
+(:mod:`aeromap.cloud.plane_adjustment`).
 """
 
 from __future__ import annotations
@@ -68,9 +69,12 @@ def cell_keys(xyz: np.ndarray, cell: float) -> np.ndarray:
 
 def find_planes(xyz, line, *, cell: float = 3.0, max_thickness: float = 0.1, min_spread: float = 0.15,
                 max_angle_deg: float = 3.0, max_offset: float = 0.2, min_points: int = 20,
-                max_points_per_line: int = 100, max_planes: dict | None = None, seed: int = 0) -> Planes:
+                max_points_per_line: int = 100, max_planes: dict | None = None, split_by=None,
+                seed: int = 0) -> Planes:
     """Planes seen by at least two flight lines (``line`` > 0; 0 = turns, ignored) in points ``xyz`` (m).
 
+    ``split_by`` (per point, e.g. the second of the line it was measured in) splits each (plane,
+    line) group of the result further: the groups are then (plane, line, split).
     ``max_planes``: at most this many planes of a kind (``{"horizontal": 2000}``), chosen at random
     (seeded), so that the countless ground cells do not drown the walls and roofs in computing time.
     """
@@ -146,8 +150,13 @@ def find_planes(xyz, line, *, cell: float = 3.0, max_thickness: float = 0.1, min
     alive = np.unique(plane_of_group[survive])
     renumber = np.full(int(keep.sum()), -1, np.int64)
     renumber[alive] = np.arange(len(alive))
-    gstart = np.flatnonzero(np.concatenate([[True], cg[1:] != cg[:-1]])) if len(cg) else np.zeros(0, np.int64)
+    point = used[cand]
+    split = np.zeros(len(cand), np.int64) if split_by is None else np.asarray(split_by, np.int64)[point]
+    order = np.lexsort((split, cg))  # cg already runs by plane, then line
+    point, cg, split = point[order], cg[order], split[order]
+    new = np.concatenate([[True], (cg[1:] != cg[:-1]) | (split[1:] != split[:-1])]) if len(cg) else np.zeros(0, bool)
+    gstart = np.flatnonzero(new)
     groups = cg[gstart]
-    return Planes(point=used[cand], group_start=np.append(gstart, len(cg)).astype(np.int64),
+    return Planes(point=point, group_start=np.append(gstart, len(cg)).astype(np.int64),
                   group_plane=renumber[plane_of_group[groups]], group_line=gkey[g[groups]] % n_lines,
                   normal=p_normal[keep][alive], centroid=p_centroid[keep][alive], kind=kind[keep][alive])

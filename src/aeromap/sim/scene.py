@@ -97,7 +97,7 @@ def gable_house(n0, n1, e0, e1, d_bottom, d_eave, d_ridge, ridge_along_north: bo
     return out
 
 
-def calibration_scene(seed: int = 0, half_n: float = 60.0, half_e: float = 60.0) -> Scene:
+def calibration_scene(seed: int = 0, half_n: float = 60.0, half_e: float = 60.0, spacing: float = 24.0) -> Scene:
     """A calibration site: the survey scene's buildings, trees and plates, plus a grid of gable-roofed
     houses with ridges along north and along east (roof faces tilted four ways: what makes a
     boresight's along-track effects visible from every line), seeded sizes."""
@@ -105,8 +105,8 @@ def calibration_scene(seed: int = 0, half_n: float = 60.0, half_e: float = 60.0)
     scene = survey_scene(seed, half_n, half_e)
     taken = [(b[0], b[1], b[2], b[3]) for b in scene.boxes]
     hulls = []
-    for cn in np.arange(-half_n + 15, half_n - 10, 24.0):
-        for ce in np.arange(-half_e + 15, half_e - 10, 24.0):
+    for cn in np.arange(-half_n + 15, half_n - 10, spacing):
+        for ce in np.arange(-half_e + 15, half_e - 10, spacing):
             n, e = cn + rng.uniform(-3, 3), ce + rng.uniform(-3, 3)
             ln, le = rng.uniform(8, 13), rng.uniform(7, 11)
             if any(a - 3 < n + ln / 2 and n - ln / 2 < b + 3 and c - 3 < e + le / 2 and e - le / 2 < d + 3

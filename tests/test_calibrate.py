@@ -1,0 +1,266 @@
+"""Boresight self-calibration and strip adjustment: the math on known answers (synthetic points on
+known planes, exact trajectories), separability of what a geometry cannot tell, and the command
+end to end on a short simulated flight with cross lines."""
+
+import json
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+import synthetic_lidar as S
+from aeromap import frames
+from aeromap.cli.main import app
+from aeromap.cloud import plane_adjustment
+from aeromap.cloud.boresight import MountingModel, Trajectory, calibrate_mounting, euler_derivatives
+from aeromap.cloud.planes import find_planes
+from aeromap.cloud.strips import StripCorrections, adjust_strips, offset_summary, strip_offsets
+from aeromap.rig import SIDE_SCAN, Mounting, load_flight_toml
+from aeromap.sim import missions
+from aeromap.sim.scene import Scene, distance_to_scene, gable_house
+
+runner = CliRunner()
+
+
+def _calibrate(lines, err=(0.0,) * 6, time_offset=0.0, estimate=("boresight",), **kw):
+    t, s, line, traj, spans, rig = S.points(lines, mount_error=err, time_offset=time_offset, **kw)
+    cal = calibrate_mounting(t, s, line, traj, rig.C_sensor_to_body, np.asarray(rig.lever_arm_m), point_noise_m=0.02,
+                             estimate=estimate, max_horizontal_planes=300, max_rounds=3)
+    return cal, np.r_[np.radians(err[:3]), err[3:], time_offset]
+
+
+def test_euler_derivatives_and_mounting_jacobian_match_finite_differences():
+    rpy = np.array([0.1, -0.2, 0.3])
+    D = euler_derivatives(rpy)
+    for k in range(3):
+        e = np.zeros(3)
+        e[k] = 1e-6
+        num = (frames.euler_to_dcm(*(rpy + e)) - frames.euler_to_dcm(*(rpy - e))) / 2e-6
+        assert np.abs(num - D[k]).max() < 1e-8
+    t, s, line, traj, spans, rig = S.points(S.CROSS[:2], per_m2=0.5)
+    model = MountingModel(t, s, traj, rig.C_sensor_to_body, np.asarray(rig.lever_arm_m), dt_step=1e-3)
+    x = np.array([0.01, -0.02, 0.03, 0.05, -0.02, 0.1, 0.004])
+    normal = np.random.default_rng(0).normal(size=(len(t), 3))
+    normal /= np.linalg.norm(normal, axis=1, keepdims=True)
+    p, J = model(x, normal)
+    assert np.allclose(p, model.points(x), atol=1e-9)
+    for j, h in enumerate([1e-6] * 3 + [1e-4] * 3 + [1e-4]):
+        e = np.zeros(7)
+        e[j] = h
+        num = np.einsum("ij,ij->i", normal, model.points(x + e) - model.points(x - e)) / (2 * h)
+        tol = 1e-2 if j == 6 else 1e-6  # time: a central difference along a linearly interpolated trajectory
+        assert np.abs(num - J[:, j]).max() < tol * max(1.0, np.abs(num).max()), j
+
+
+def test_mounting_error_convention_is_the_simulators():
+    """turned(): a body-frame rotation applied to the rig's mounting; the simulator's flown rig is that."""
+    from aeromap.pipeline.simulate import SimulationSpec
+
+    m = Mounting(SIDE_SCAN, (0.15, 0.0, 0.1))
+    rpy = np.radians([0.5, -0.3, 1.0])
+    turned = m.turned(rpy, (0.01, 0.02, 0.03))
+    assert np.allclose(turned.C_sensor_to_body, frames.euler_to_dcm(*rpy) @ m.C_sensor_to_body)
+    assert np.allclose(turned.lever_arm_m, (0.16, 0.02, 0.13))
+    flown = SimulationSpec(lidar_mount_error=(0.5, -0.3, 1.0, 0.01, 0.02, 0.03), lidar_time_offset_s=0.004).flown_rig()
+    assert np.allclose(flown.lidar.mounting.C_sensor_to_body, turned.C_sensor_to_body)
+    assert flown.lidar.time_offset_s == pytest.approx(0.004)
+
+
+def test_boresight_recovered_from_cross_lines():
+    """A 1-degree class error is found to better than 0.01 degree, inside 3 standard deviations."""
+    cal, truth = _calibrate(S.CROSS, (0.5, -0.3, 1.0, 0, 0, 0))
+    err = cal.x[:3] - truth[:3]
+    assert cal.estimated[:3].all() and not cal.not_determined
+    assert np.all(np.abs(np.degrees(err)) < 0.01)
+    assert np.all(np.abs(err) <= 3 * cal.sd[:3])
+    assert np.all(cal.sd[:3] > 0)
+
+
+def test_no_error_changes_nothing_beyond_its_sd():
+    cal, _ = _calibrate(S.CROSS, seed=3, traj_seed=4)
+    assert np.all(np.abs(cal.x[:3]) <= 3 * cal.sd[:3])
+
+
+def test_lever_arm_and_time_offset_from_cross_lines_at_two_heights():
+    """Cross headings separate the horizontal lever arm from the angles, lines flown both ways the time
+    offset from the lever arm. The vertical lever arm shifts level lines alike: only the aircraft's tilt
+    tells it, so it may come out or be reported as not determined, never wrong beyond its sd."""
+    cal, truth = _calibrate(S.CROSS, (0.5, -0.3, 1.0, 0.05, -0.03, 0.08), 0.01, ("boresight", "lever", "time"))
+    assert cal.estimated[[0, 1, 2, 3, 4, 6]].all(), cal.not_determined
+    assert set(cal.not_determined) <= {"lever_z"}
+    err = np.where(cal.estimated, cal.x - truth, 0.0)
+    assert np.all(np.abs(err) <= 3 * cal.sd + 1e-12)
+    assert np.all(np.abs(err[3:5]) < 0.01) and abs(err[6]) < 1e-3
+
+
+def test_parallel_level_lines_cannot_tell_the_lever_arm():
+    """Lines of one heading at one height, flown level: a lever-arm error moves every point alike, so
+    the planes absorb it. The calibration says so instead of returning a number."""
+    cal, _ = _calibrate(S.PARALLEL, (0.5, -0.3, 1.0, 0.05, -0.03, 0.08), estimate=("boresight", "lever"),
+                        wobble_deg=0.0)
+    for name in ("lever_x", "lever_y", "lever_z"):
+        assert name in cal.not_determined and "not determined" in cal.not_determined[name]
+    assert not cal.estimated[3:6].any() and np.all(cal.x[3:6] == 0.0)
+    assert cal.estimated[1:3].all()  # pitch and yaw still come out
+
+
+def test_plane_adjustment_weights_are_the_closed_form_inverse():
+    """Per group Sigma = diag(s^2 / w) + g^2 11^T: the kernel's Sherman-Morrison terms equal the
+    explicit inverse (one plane, two groups, one global parameter)."""
+    rng = np.random.default_rng(0)
+    n = 12
+    Jp, Jg, r = rng.normal(size=(n, 3)), rng.normal(size=(n, 1)), rng.normal(size=n)
+    a = rng.uniform(0.5, 2.0, n)
+    starts = np.array([0, 5, n])
+    g2 = np.array([0.3, 0.7])
+    Npp, Npg, bp = np.zeros((1, 3, 3)), np.zeros((1, 3, 1)), np.zeros((1, 3))
+    Ngg, bg, gb = np.zeros((1, 1)), np.zeros(1), np.zeros((2, 4))
+    cost = plane_adjustment._normal_equations(starts, np.zeros(2, np.int64), np.zeros((2, 1), np.int64), r, a, Jp,
+                                              Jg, np.ones(2), g2, Npp, Npg, bp, Ngg, bg, gb)
+    J = np.hstack([Jp, Jg])
+    W = np.zeros((n, n))
+    for k in range(2):
+        sl = slice(starts[k], starts[k + 1])
+        W[sl, sl] = np.linalg.inv(np.diag(1 / a[sl]) + g2[k])
+    N = J.T @ W @ J
+    assert np.allclose(Npp[0], N[:3, :3]) and np.allclose(Npg[0][:, 0], N[:3, 3]) and np.allclose(Ngg, N[3:, 3:])
+    assert np.allclose(np.r_[bp[0], bg], J.T @ W @ r) and cost == pytest.approx(r @ W @ r)
+
+
+def test_planes_found_per_line_and_matched():
+    """Two lines see a plane 20 cm apart: before calibration that is one plane, two groups."""
+    rng = np.random.default_rng(1)
+    n = 4000
+    xy = rng.uniform(0, 6, (n, 2))
+    line = np.where(rng.random(n) < 0.5, 1, 2)
+    z = 0.1 * xy[:, 0] + rng.normal(0, 0.01, n) + np.where(line == 2, 0.2, 0.0)
+    planes = find_planes(np.column_stack([xy, z]), line, max_offset=0.5, max_thickness=0.05)
+    assert planes.count >= 2 and set(planes.group_line) == {1, 2}
+    normal = planes.normal[0]
+    assert abs(abs(normal[2]) - 1 / np.sqrt(1.01)) < 0.01
+    # the same with the tolerance below the disagreement: no plane
+    assert find_planes(np.column_stack([xy, z]), line, max_offset=0.1, max_thickness=0.05).count == 0
+
+
+def test_strip_adjustment_recovers_line_offsets_and_ramps_between_lines():
+    t, s, line, traj, spans, rig = S.points(S.CROSS, per_m2=6.0)
+    model = MountingModel(t, s, traj, rig.C_sensor_to_body, np.asarray(rig.lever_arm_m))
+    p = model.points(np.zeros(7))
+    truth = {1: (0.05, -0.03, 0.02), 2: (-0.02, 0.04, -0.03), 3: (0.0, 0.0, 0.04), 4: (0.03, 0.0, 0.0),
+             5: (-0.04, 0.02, 0.01), 6: (0.0, -0.05, -0.02)}
+    shifted = p + np.array([truth[k] for k in line])
+    planes = find_planes(shifted, line, max_thickness=0.06, max_offset=0.3, max_points_per_line=30)
+    corr, adj = adjust_strips(shifted, t, line, spans, planes, line_sd={k: np.full(3, 0.05) for k in spans})
+    found = corr.offset_ned - corr.offset_ned.mean(0)  # a common shift of every line is no strip offset
+    want = np.array([truth[k] for k in corr.line])
+    want = -(want - want.mean(0))
+    assert np.abs(found - want).max() < 0.01
+    before = offset_summary(strip_offsets(shifted[planes.point], planes))["rmse_m"]
+    after = offset_summary(strip_offsets(shifted[planes.point] + corr.at(t[planes.point]), planes))["rmse_m"]
+    assert after < 0.2 * before
+    # between two lines the correction ramps from one line's end to the next line's start
+    gap = 0.5 * (corr.t_end[0] + corr.t_start[1])
+    mid = corr.at(np.array([gap]))[0]
+    assert np.allclose(mid, 0.5 * (corr.offset_ned[0] + corr.offset_ned[1]), atol=1e-9)
+    again = StripCorrections.from_dict(json.loads(json.dumps(corr.to_dict())))
+    assert np.allclose(again.at(t[:100]), corr.at(t[:100]))
+
+
+def test_cross_survey_mission_turns_heading_between_passes():
+    m = missions.cross_survey()
+    t = np.linspace(0, missions.natural_duration(m), 4000)
+    pos, vel, yaw = missions.reference(m, t)
+    along_n = (np.abs(vel[:, 0]) > 4.5) & (np.abs(vel[:, 1]) < 0.01)
+    along_e = (np.abs(vel[:, 1]) > 4.5) & (np.abs(vel[:, 0]) < 0.01)
+    assert np.allclose(yaw[along_n], 0.0, atol=1e-9) and np.allclose(yaw[along_e], np.pi / 2, atol=1e-9)
+    assert set(np.round(-pos[along_n, 2])) == {30.0} and set(np.round(-pos[along_e, 2])) == {45.0}
+    assert np.all(np.abs(np.diff(yaw)) < 0.05)  # turned along a leg, not stepped
+
+
+def test_waypoint_file_with_headings(tmp_path):
+    f = tmp_path / "m.csv"
+    f.write_text("n,e,d,yaw_deg\n0,0,-20,0\n30,0,-20,0\n30,30,-20,90\n")
+    m = missions.from_file(f)
+    assert np.allclose(np.degrees(m.waypoint_yaw), (0, 0, 90))
+    f.write_text("0,0,-20,0\n30,0,-20\n")
+    with pytest.raises(Exception, match="all alike"):
+        missions.from_file(f)
+
+
+def test_gable_roof_is_hit_where_it_is():
+    house = gable_house(-5, 5, -4, 4, 3.0, -4.0, -7.0, ridge_along_north=True)
+    scene = Scene(hulls=house[None])
+    from aeromap.sim.lidar import _cast
+
+    # straight down onto the ridge line and halfway down the east face
+    ground, boxes, trees, plates, hulls = scene.packed()
+    t_ridge, s_ridge, _, _ = _cast(0.0, 0.0, -30.0, 0.0, 0.0, 1.0, ground, boxes, trees, plates, hulls, 100.0)
+    t_face, s_face, _, _ = _cast(0.0, 2.0, -30.0, 0.0, 0.0, 1.0, ground, boxes, trees, plates, hulls, 100.0)
+    assert t_ridge == pytest.approx(23.0) and s_ridge == 3
+    assert t_face == pytest.approx(30 - 5.5) and s_face == 3
+    t_wall, s_wall, _, _ = _cast(0.0, 20.0, -2.0, 0.0, -1.0, 0.0, ground, boxes, trees, plates, hulls, 100.0)
+    assert t_wall == pytest.approx(16.0) and s_wall == 2
+    d, surf = distance_to_scene(scene, np.array([[0.0, 2.0, -5.5], [0.0, 4.0, -2.0]]))
+    assert np.allclose(d[:1], 0.0, atol=1e-9) and surf[0] == 3 and surf[1] == 2
+
+
+# --- end to end on a short simulated flight -------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def cross_flight(tmp_path_factory):
+    """A short calibration flight: one line along north, one along east higher up, one back."""
+    root = tmp_path_factory.mktemp("calib")
+    wp = root / "cross.csv"
+    wp.write_text("# speed=5\n-15,-10,-30,0\n15,-10,-30,0\n15,10,-30,0\n-15,10,-30,0\n-10,-15,-42,90\n"
+                  "-10,15,-42,90\n10,15,-42,90\n10,-15,-42,90\n")
+    out = root / "flight"
+    r = runner.invoke(app, ["simulate", str(out), "--mission", str(wp), "--scene", "calibration", "--seed", "3",
+                            "--lidar-mount-error", "0.5,-0.3,1.0"])
+    assert r.exit_code == 0, r.output
+    return out
+
+
+def test_calibrate_command_end_to_end(cross_flight, tmp_path):
+    rig_out = tmp_path / "rig.toml"
+    r = runner.invoke(app, ["calibrate", str(cross_flight), "--out", str(rig_out), "--packets", "6000", "--json"])
+    assert r.exit_code == 0, r.output
+    s = json.loads(r.output)
+    truth = load_flight_toml(cross_flight / "truth/rig.toml")
+    err = np.array(s["boresight_deg"]) - np.array([0.5, -0.3, 1.0])
+    # a 76-s flight of four lines along an INS trajectory: a few hundredths of a degree (the 10-minute
+    # goals, within 0.01 deg and 3 sd, are measured by bench/calibrate.py)
+    assert np.all(np.abs(err) < 0.05), err
+    assert np.all(np.array(s["boresight_sd_deg"]) > 0)
+    assert s["strip_offset_rmse_after_m"] < 0.2 * s["strip_offset_rmse_before_m"]
+    assert s["strip_offset_rmse_after_strip_adjust_m"] <= 1.5 * 0.03
+    # the calibrated rig: the flight's rig with the mounting turned by what was found, dated, named
+    rig, _ = load_flight_toml(rig_out)
+    found = load_flight_toml(cross_flight / "flight.toml")[0].lidar.mounting.turned(np.radians(s["boresight_deg"]))
+    assert np.allclose(rig.lidar.mounting.C_sensor_to_body, found.C_sensor_to_body)
+    assert rig.lidar.calibrated_utc and str(cross_flight.resolve()) == rig.lidar.calibrated_from
+    true_R = truth[0].lidar.mounting.C_sensor_to_body
+    angle = np.degrees(np.arccos((np.trace(rig.lidar.mounting.C_sensor_to_body.T @ true_R) - 1) / 2))
+    assert angle < 0.05
+    report = cross_flight / "products/calibration"
+    assert (report / "report.md").is_file() and (report / "strip_offsets.png").is_file()
+    assert "| roll |" in (report / "report.md").read_text()
+    # the cloud with the calibrated rig and the strip adjustment; the strip file refuses another mounting
+    cloud = tmp_path / "cal.las"
+    r = runner.invoke(app, ["cloud", str(cross_flight), "--out", str(cloud), "--rig", str(rig_out),
+                            "--strip-adjust"])
+    assert r.exit_code == 0, r.output
+    meta = json.loads((tmp_path / "cal.las.json").read_text())
+    assert meta["strip_adjust"] and meta["lidar_mounting"]["from"] == str(rig_out)
+    r = runner.invoke(app, ["cloud", str(cross_flight), "--out", str(tmp_path / "x.las"), "--strip-adjust"])
+    assert r.exit_code == 2 and "--rig" in " ".join(r.output.split())
+    r = runner.invoke(app, ["evaluate", "cloud", str(cloud), "--scene", str(cross_flight / "truth/scene.json"),
+                            "--json"])
+    assert r.exit_code == 0, r.output
+    assert json.loads(r.output)["dist_rmse_m"] < 1.5 * 0.03
+
+
+def test_calibrate_rejects_bad_options(cross_flight, tmp_path):
+    r = runner.invoke(app, ["calibrate", str(cross_flight), "--estimate", "boresight,scale"])
+    assert r.exit_code == 2 and "scale" in r.output
+    r = runner.invoke(app, ["calibrate", str(tmp_path)])
+    assert r.exit_code == 2 and "flight.toml" in r.output
