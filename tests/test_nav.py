@@ -11,6 +11,8 @@ from typer.testing import CliRunner
 from aeromap import frames
 from aeromap.cli.main import app
 from aeromap.nav import gating, ins, linear_kf
+from aeromap.nav.config import InsConfig, build_config
+from aeromap.nav.states import N_ERR
 from aeromap.nav.strapdown import apply_position_correction, mechanize, rodrigues
 from aeromap.pipeline import evaluate, trajectory
 from aeromap.pipeline.navdata import load_gnss, load_imu
@@ -35,7 +37,8 @@ def test_error_transition_matches_perturbed_mechanization():
     acc = np.array([1.0, -0.5, -9.8]) + rng.normal(0, 1, (n + 1, 3))
     pos0, vel0, C0 = np.array([0.87, 0.25, 200.0]), np.array([5.0, 2.0, -0.5]), rodrigues(np.array([0.1, -0.05, 1.0]))
     dx = np.concatenate([[0.5, -0.3, 0.2], [0.05, 0.02, -0.03], [1e-3, -2e-3, 3e-3], [1e-4, -2e-4, 1e-4],
-                         [0.01, -0.02, 0.01]])
+                         [0.01, -0.02, 0.01], [0.0, 0.0]])
+    assert len(dx) == N_ERR
     true_pos = pos0.copy()
     apply_position_correction(true_pos, dx[:3])
     pe, ve, Ce = _propagate(pos0, vel0, C0, gyro, acc, np.zeros(3), np.zeros(3), dt)
@@ -44,11 +47,12 @@ def test_error_transition_matches_perturbed_mechanization():
     actual = np.concatenate([ins.ned_offset(pt, pe), vt - ve,
                              -0.5 * np.array([M[2, 1] - M[1, 2], M[0, 2] - M[2, 0], M[1, 0] - M[0, 1]])])
     pos, vel, C, x = pos0.copy(), vel0.copy(), C0.copy(), dx.copy()
+    kcfg = InsConfig().kernel(0, 0.01)
     for block in range(10):
         f_sum = np.zeros(3)
         for i in range(block * 25, (block + 1) * 25):
             f_sum += mechanize(pos, vel, C, gyro[i], gyro[i + 1], acc[i], acc[i + 1], np.zeros(3), np.zeros(3), dt) * dt
-        Phi, _ = ins.transition(C, f_sum / 0.1, pos, vel, 0.1, np.zeros(4))
+        Phi, _ = ins.transition(C, f_sum / 0.1, pos, vel, 0.1, kcfg)
         x = Phi @ x
     assert np.allclose(x[:9], actual, rtol=0.02, atol=2e-5)
     assert not np.allclose(dx[:9], actual, rtol=0.02, atol=2e-5)  # the errors did grow
@@ -182,21 +186,26 @@ def test_kf18_beats_kf12(survey):
 def test_streaming_equals_batch(survey):
     rig, _ = load_flight_toml(survey / "flight.toml")
     imu, gnss = load_imu(survey, rig), load_gnss(survey, rig)
-    opt = trajectory.ins_options(rig, attitude="off", gnss_velocity=False, node_interval_s=10.0)
-    res, meas, init = trajectory.run_ins(imu, gnss, opt, smooth=False)
-    stream = ins.StreamingIns(init, imu.t[init.i0], imu.gyro_body[init.i0], imu.accel_body[init.i0], opt,
-                              gnss.lever_body - imu.lever_body)
-    j = int(np.searchsorted(gnss.t, imu.t[init.i0]))
-    end = init.i0 + 2500
-    for i in range(init.i0 + 1, end):
+    cfg = build_config(rig, attitude="off", time_offset="off", zupt=False, gnss_velocity=False, node_interval_s=10.0)
+    meas, flags, _ = trajectory.gnss_measurements(gnss, cfg, np.zeros(len(gnss.t), bool))
+    rest = np.zeros(len(imu.t), bool)
+    start = trajectory.with_heading(trajectory.level_start(imu, meas, rest, cfg, 250.0), 0.0, cfg.yaw_sd0,
+                                    cfg.lever_gnss_body)
+    kcfg = cfg.kernel(0, 0.01)
+    arrays = ins.ImuArrays(imu.t, imu.gyro_body, imu.accel_body, rest, np.zeros((0, 3)))
+    end = start.i0 + 2500
+    batch = ins.ForwardPass(kcfg, arrays, meas, start, flags)
+    batch.advance(end)
+    stream = ins.StreamingIns(start, imu.gyro_body[start.i0], imu.accel_body[start.i0], kcfg, imu.t[start.i0])
+    j = int(np.searchsorted(gnss.t, imu.t[start.i0]))
+    for i in range(start.i0 + 1, end):
         stream.push_imu(imu.t[i], imu.gyro_body[i], imu.accel_body[i])
         while j < len(gnss.t) and gnss.t[j] <= imu.t[i]:
-            stream.push_gnss(gnss.t[j], gnss.llh[j], meas["var_ned"][j], gnss.quality[j])
+            stream.push_gnss(gnss.t[j], gnss.llh[j], meas.var[j], gnss.quality[j])
             j += 1
     est = stream.estimate()
-    k = end - 1 - init.i0
-    assert np.allclose(est["llh"][:2], res.llh[k, :2], atol=1e-9) and abs(est["llh"][2] - res.llh[k, 2]) < 1e-3
-    assert np.allclose(est["vel_ned"], res.vel_ned[k], atol=1e-3)
+    assert np.allclose(est["llh"][:2], batch.state.pos[:2], atol=1e-9) and abs(est["llh"][2] - batch.state.pos[2]) < 1e-3
+    assert np.allclose(est["vel_ned"], batch.state.vel, atol=1e-3)
 
 
 def test_outliers_rejected_and_no_jumps_at_fixed_float_switches(faulty):
@@ -258,21 +267,26 @@ def test_trajectory_needs_gnss(tmp_path, survey):
 
 @pytest.fixture(scope="module")
 def drive(tmp_path_factory):
+    """The real car drive imported without any time offset (the filter finds it)."""
     from aeromap.rigs import shipped
 
     src = __import__("pathlib").Path(__file__).parent / "data/gnss_imu"
     out = tmp_path_factory.mktemp("drive") / "drive"
     r = runner.invoke(app, ["import", "imu-csv", str(src / "drive_0708_imu_1934.csv"), "--tag",
                             str(src / "drive_0708_imu_1934.csv.tag"), "--gnss", str(src / "drive_0708_gnss_1934_sf.pos"),
-                            "--rig", str(shipped("drive_0708")), "--out", str(out), "--time-offset", "-0.125"])
+                            "--rig", str(shipped("drive_0708")), "--out", str(out)])
     assert r.exit_code == 0, r.output
     return out
 
 
-@pytest.mark.parametrize("smooth,limit_rms", [(False, 2.4), (True, 0.2)])
-def test_real_drive_with_outages_beats_the_peers(drive, smooth, limit_rms):
+@pytest.mark.parametrize("smooth,limit_rms", [(False, 1.2), (True, 0.2)])
+def test_real_drive_with_defaults_only(drive, smooth, limit_rms):
+    """Given the drive (no time offset at import) and nothing but the shipped rig (a ground vehicle),
+    when the trajectory runs with its defaults and GNSS withheld 15 s in every 45, then the held-out
+    RTK fixes are met within 1.2 m RMS forward and 0.2 m smoothed, and the IMU-GNSS time offset
+    found is the logging delay known for this data (-0.125 s) within 10 ms."""
     out = drive / "products" / f"outages_{smooth}.parquet"
-    args = ["trajectory", str(drive), "--heading", "gnss", "--zupt", "--nhc", "--outages", "40:45:15", "--out", str(out)]
+    args = ["trajectory", str(drive), "--outages", "40:45:15", "--out", str(out)]
     r = runner.invoke(app, args + ([] if smooth else ["--no-smooth"]))
     assert r.exit_code == 0, r.output
     r = runner.invoke(app, ["evaluate", "trajectory", str(out), "--truth", str(drive / "raw/gnss.pos"), "--outages",
@@ -280,11 +294,15 @@ def test_real_drive_with_outages_beats_the_peers(drive, smooth, limit_rms):
     assert r.exit_code == 0, r.output
     s = json.loads(r.output)
     assert s["held_out_epochs"] == 652 and len(s["windows"]) == 11
-    for key in ("outage_h_rmse_m", "outage_h_p95_m", "outage_h_max_m", "outage_v_rmse_m"):
-        assert s[key] is not None
+    for key in ("outage_h_rmse_m", "outage_h_p95_m", "outage_h_max_m", "outage_v_rmse_m", "outage_nees_mean"):
+        assert s[key] is not None and np.isfinite(s[key])
     assert s["outage_h_rmse_m"] <= limit_rms
     meta = json.loads(out.with_suffix(".parquet.json").read_text())
     assert meta["epoch_counts"]["withheld"] == 660
+    assert meta["platform"]["kind"] == "ground_vehicle" and meta["constraints"]["nhc"]["used"]
+    assert abs(meta["time_offset_s"] + 0.125) <= 0.010 and meta["time_offset_sd_s"] < 0.010
+    assert meta["gnss_velocity_lag"]["applied"] and abs(meta["gnss_velocity_lag"]["lag"] - 0.125) < 0.01
+    assert meta["heading_init"]["method"] == "align" and meta["health"]["status"] == "ok"
 
 
 def test_evaluate_plots(survey, tmp_path):

@@ -28,7 +28,7 @@ def _windows(text: list[str], what: str) -> list[tuple[float, float]]:
     return out
 
 
-def _numbers(text: str | None, what: str, counts: tuple[int, ...]) -> tuple[float, ...]:
+def _numbers(text: str | None, what: str, counts: tuple[int, ...], meaning: str) -> tuple[float, ...]:
     if text is None:
         return ()
     try:
@@ -36,14 +36,15 @@ def _numbers(text: str | None, what: str, counts: tuple[int, ...]) -> tuple[floa
     except ValueError:
         values = ()
     if len(values) not in counts:
-        raise ConfigError(f"--{what} {text!r}: expected {' or '.join(map(str, counts))} comma-separated numbers")
+        raise ConfigError(f"--{what} {text!r}: {meaning} ({' or '.join(map(str, counts))} comma-separated numbers)")
     return values
 
 
 def simulate_cmd(outdir: Path = typer.Argument(..., help="Flight folder to write."),
                  mission: str = typer.Option("survey", help="survey, cross-survey (boresight calibration: cross "
-                                                            "lines at two heights), hover, static or a waypoint CSV "
-                                                            "file (n,e,d[,yaw_deg])."),
+                                                            "lines at two heights), hover, static, crab (the survey "
+                                                            "flown sideways), walk (hand-held), vehicle (a car that "
+                                                            "reverses) or a waypoint CSV file (n,e,d[,yaw_deg])."),
                  duration: float = typer.Option(None, help="Seconds to fly (default: one circuit of the mission)."),
                  seed: int = typer.Option(0, help="Seed of every random process."),
                  no_lidar: bool = typer.Option(False, "--no-lidar", help="Skip the lidar (fast)."),
@@ -57,6 +58,13 @@ def simulate_cmd(outdir: Path = typer.Argument(..., help="Flight folder to write
                  pps_lost: list[str] = typer.Option(None, help="Lidar PPS lost START:END (s), repeatable."),
                  heading_offset: float = typer.Option(None, help="Constant yaw error of the IMU's filter (deg)."),
                  reorder_fraction: float = typer.Option(None, help="Fraction of UDP packets delayed 1-4 ms."),
+                 imu_mounting: str = typer.Option(None, help="IMU mounted rotated: ROLL,PITCH,YAW (deg, sensor to "
+                                                             "body; the rig file says so)."),
+                 imu_noise_factor: float = typer.Option(1.0, help="The IMU's noise is this many times the rig's "
+                                                                  "(flight.toml keeps the rig's: a datasheet-only "
+                                                                  "rig)."),
+                 no_imu_attitude: bool = typer.Option(False, "--no-imu-attitude",
+                                                      help="The IMU outputs no attitude of its own (no MIP 0x82)."),
                  lidar_mount_error: str = typer.Option(None, help="R,P,Y[,DX,DY,DZ]: the lidar's true mounting is the "
                                                                   "rig file's turned by R,P,Y (deg, body frame) and "
                                                                   "moved by DX,DY,DZ (m); truth/rig.toml has it."),
@@ -71,14 +79,18 @@ def simulate_cmd(outdir: Path = typer.Argument(..., help="Flight folder to write
         rig = with_faults(rig, gnss_float_per_min=gnss_float_per_min, gnss_outlier_rate=gnss_outlier_rate,
                           gnss_outages=_windows(gnss_outage or [], "gnss-outage") or None, gnss_latency=gnss_latency,
                           pps_lost=_windows(pps_lost or [], "pps-lost") or None, return_mode=return_mode,
-                          heading_offset_deg=heading_offset, reorder_fraction=reorder_fraction)
+                          heading_offset_deg=heading_offset, reorder_fraction=reorder_fraction,
+                          imu_mounting_rpy_deg=_numbers(imu_mounting, "imu-mounting", (3,),
+                                                        "ROLL,PITCH,YAW in degrees") if imu_mounting else None)
+        if not imu_noise_factor > 0:
+            raise ConfigError(f"--imu-noise-factor {imu_noise_factor}: must be > 0")
         if rig.lidar.return_mode not in ("strongest", "last", "dual"):
             raise ConfigError(f"return mode must be strongest, last or dual, got {rig.lidar.return_mode!r}")
-        mount_error = _numbers(lidar_mount_error, "lidar-mount-error", (3, 6))
+        mount_error = _numbers(lidar_mount_error, "lidar-mount-error", (3, 6), "ROLL,PITCH,YAW[,DX,DY,DZ] in deg, m")
         spec = SimulationSpec(mission=mission, duration_s=duration, seed=seed, with_lidar=not no_lidar, rig=rig,
-                              env=CALM if calm else Environment(),
-                              lidar_mount_error=mount_error or (0.0,) * 6, lidar_time_offset_s=lidar_time_offset,
-                              scene=scene)
+                              env=CALM if calm else Environment(), imu_noise_factor=imu_noise_factor,
+                              imu_attitude=not no_imu_attitude, lidar_mount_error=mount_error or (0.0,) * 6,
+                              lidar_time_offset_s=lidar_time_offset, scene=scene)
         con = Console(stderr=True)
         with Progress(TextColumn("simulating lidar"), BarColumn(), TimeRemainingColumn(), console=con,
                       transient=True, disable=not con.is_terminal) as bar:

@@ -15,10 +15,9 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-WGS84_A = 6378137.0
-WGS84_E2 = 6.69437999014e-3
-OMEGA_IE = 7.292115e-5  # rad/s
-GM = 3.986004418e14
+from aeromap.frames import NORMAL_GRAVITY_EQUATOR, NORMAL_GRAVITY_K, OMEGA_EARTH, WGS84_A, WGS84_E2, WGS84_F, WGS84_M
+
+OMEGA_IE = OMEGA_EARTH  # rad/s (the strapdown literature's name)
 
 
 @njit(cache=True)
@@ -33,9 +32,8 @@ def radii(lat):
 def gravity(lat, h):
     """Normal gravity magnitude (m/s², positive down) at geodetic latitude and height."""
     s2 = np.sin(lat) ** 2
-    g0 = 9.7803253359 * (1.0 + 0.00193185265241 * s2) / np.sqrt(1.0 - WGS84_E2 * s2)
-    return g0 * (1.0 - 2.0 * h / WGS84_A * (1.0 + 1.0 / 298.257223563 + 0.00344978600308
-                                             - 2.0 * 1.0 / 298.257223563 * s2) + 3.0 * h * h / WGS84_A ** 2)
+    g0 = NORMAL_GRAVITY_EQUATOR * (1.0 + NORMAL_GRAVITY_K * s2) / np.sqrt(1.0 - WGS84_E2 * s2)
+    return g0 * (1.0 - 2.0 * h / WGS84_A * (1.0 + WGS84_F + WGS84_M - 2.0 * WGS84_F * s2) + 3.0 * h * h / WGS84_A ** 2)
 
 
 @njit(cache=True)
@@ -51,25 +49,27 @@ def skew(v):
 
 
 @njit(cache=True)
-def rodrigues(rv):
-    """Rotation matrix exp([rv×]) of a rotation vector (rad)."""
-    x, y, z = rv[0], rv[1], rv[2]
+def rotation_terms(x, y, z):
+    """The nine entries (row-major) of exp([(x, y, z)×]), a rotation vector in rad, as scalars."""
     angle2 = x * x + y * y + z * z
     if angle2 < 1e-18:
         a, b = 1.0, 0.5
     else:
         angle = np.sqrt(angle2)
         a, b = np.sin(angle) / angle, (1.0 - np.cos(angle)) / angle2
+    return (1.0 - b * (y * y + z * z), -a * z + b * x * y, a * y + b * x * z,
+            a * z + b * x * y, 1.0 - b * (x * x + z * z), -a * x + b * y * z,
+            -a * y + b * x * z, a * x + b * y * z, 1.0 - b * (x * x + y * y))
+
+
+@njit(cache=True)
+def rodrigues(rv):
+    """Rotation matrix exp([rv×]) of a rotation vector (rad)."""
+    r = rotation_terms(rv[0], rv[1], rv[2])
     R = np.empty((3, 3))
-    R[0, 0] = 1.0 - b * (y * y + z * z)
-    R[1, 1] = 1.0 - b * (x * x + z * z)
-    R[2, 2] = 1.0 - b * (x * x + y * y)
-    R[0, 1] = -a * z + b * x * y
-    R[1, 0] = a * z + b * x * y
-    R[0, 2] = a * y + b * x * z
-    R[2, 0] = -a * y + b * x * z
-    R[1, 2] = -a * x + b * y * z
-    R[2, 1] = a * x + b * y * z
+    R[0, 0], R[0, 1], R[0, 2] = r[0], r[1], r[2]
+    R[1, 0], R[1, 1], R[1, 2] = r[3], r[4], r[5]
+    R[2, 0], R[2, 1], R[2, 2] = r[6], r[7], r[8]
     return R
 
 

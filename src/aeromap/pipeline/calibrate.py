@@ -25,13 +25,13 @@ from aeromap.cloud.planes import KINDS, find_planes
 from aeromap.cloud.strips import (StripCorrections, adjust_strips, line_spans, offset_summary, plane_thickness,
                                   strip_offsets)
 from aeromap.errors import ConfigError
-from aeromap.pipeline import trajectory as trajectories
+from aeromap.pipeline import products
 from aeromap.pipeline.calibration_report import write_report
-from aeromap.pipeline.cloud import load_trajectory
+from aeromap.pipeline.config import load_config
 from aeromap.pipeline.files import atomic_path
-from aeromap.pipeline.lidar import LidarCapture, capture_validity, decode_capture
-from aeromap.pipeline.navdata import load_gnss
-from aeromap.rig import Rig, load_flight_toml
+from aeromap.pipeline.flight import Flight
+from aeromap.pipeline.lidar import LidarCapture, decode_capture
+from aeromap.rig import Rig
 
 DEFAULT_PACKETS = 20_000  # data packets decoded (~3 M returns): planes enough, a few seconds
 ESTIMATES = tuple(GROUPS)
@@ -47,24 +47,25 @@ def parse_estimate(text: str | None) -> tuple[str, ...]:
     return tuple(dict.fromkeys(["boresight", *names]))
 
 
-def lidar_points(flight: Path, rig: Rig, traj, *, packets: int = DEFAULT_PACKETS, seed: int = 0, t_u: float = 0.05):
+def lidar_points(flight: Flight, rig: Rig, traj, *, packets: int = DEFAULT_PACKETS, seed: int = 0,
+                 t_u: float = 0.05):
     """Returns of a random subset of about ``packets`` valid data packets inside the trajectory:
     (t: lidar time + the rig's time offset (GPS s), xyz_sensor (n, 3), packets decoded, packets valid)."""
-    capture = LidarCapture(flight / "raw/lidar.pcap", data_port=rig.lidar.data_port,
+    capture = LidarCapture(flight.raw("lidar.pcap"), data_port=rig.lidar.data_port,
                            position_port=rig.lidar.position_port)
-    validity = capture_validity(capture, t_u=t_u)
-    valid = validity.valid
+    lidar_time = products.lidar_time(flight, t_u)
+    valid = lidar_time.validity.valid
     rng = np.random.default_rng(seed)
     chosen = valid & (rng.random(len(valid)) < packets / max(int(valid.sum()), 1))
     t, xyz = [], []
     for cols, _ in decode_capture(capture, time_ref="nmea", min_range=rig.lidar.min_range_m,
-                                  max_range=rig.lidar.max_range_m, select_packets=chosen):
+                                  max_range=rig.lidar.max_range_m, select_packets=chosen, ref=lidar_time.ref):
         tt = cols["t_gps"] + rig.lidar.time_offset_s
         inside = (tt >= traj.t_gps[0] + 0.5) & (tt <= traj.t_gps[-1] - 0.5)
         t.append(tt[inside])
         xyz.append(np.stack([cols["x"], cols["y"], cols["z"]], 1)[inside].astype(np.float64))
     if not t or not sum(len(v) for v in t):
-        raise ConfigError(f"{flight}: no valid lidar return inside the trajectory's time span")
+        raise ConfigError(f"{flight.path}: no valid lidar return inside the trajectory's time span")
     return np.concatenate(t), np.concatenate(xyz), int(chosen.sum()), int(valid.sum())
 
 
@@ -96,20 +97,19 @@ def calibrate(flight, *, estimate=("boresight",), out=None, trajectory: str = "i
     ``FLIGHT/products/rig_calibrated.toml``), ``products/strip_adjustment.json`` and the report
     (``report_dir``, default ``FLIGHT/products/calibration/``). Returns the summary."""
     started = time.perf_counter()
-    flight = Path(flight)
-    if not (flight / "flight.toml").exists():
+    if not (Path(flight) / "flight.toml").exists():
         raise ConfigError(f"{flight}: not a flight folder (no flight.toml)")
-    estimate = parse_estimate(",".join(estimate)) if not isinstance(estimate, str) else parse_estimate(estimate)
-    rig, meta = load_flight_toml(flight / "flight.toml")
-    origin = trajectories.flight_origin(meta, None if "origin_lat_deg" in meta else load_gnss(flight, rig))
-    tr = load_trajectory(flight, trajectory, origin)
+    estimate = parse_estimate(estimate if isinstance(estimate, str) else ",".join(estimate))
+    fl = Flight.open(flight)
+    flight, rig = fl.path, fl.rig
+    tr = products.resolve_trajectory(fl, trajectory, load_config(flight))
     traj = Trajectory(tr.t_gps, tr.pos_ned, tr.rpy, tr.pos_sd, tr.rpy_sd)
     lines_traj = flight_lines(tr.t_gps, tr.pos_ned)
     spans = line_spans(tr.t_gps, lines_traj)
     if len(spans) < 2:
         raise ConfigError(f"{flight}: {len(spans)} flight line(s): a calibration needs overlapping lines")
     clock = {"trajectory": time.perf_counter() - started}
-    t, xyz, n_packets, n_valid = lidar_points(flight, rig, traj, packets=packets, seed=seed)
+    t, xyz, n_packets, n_valid = lidar_points(fl, rig, traj, packets=packets, seed=seed)
     line = lines_traj[np.clip(np.searchsorted(tr.t_gps, t), 0, len(lines_traj) - 1)]
     clock["points"] = time.perf_counter() - started - clock["trajectory"]
     mounting = rig.lidar.mounting
@@ -136,14 +136,14 @@ def calibrate(flight, *, estimate=("boresight",), out=None, trajectory: str = "i
     thickness = {k: plane_thickness(p[sub], planes) for k, p in
                  (("before", p_before), ("after", p_after), ("after_strip_adjust", p_strip))}
     new_rig = calibrated_rig(rig, cal.x, flight)
-    products = flight / "products"
-    out = Path(out) if out else products / "rig_calibrated.toml"
-    report_dir = Path(report_dir) if report_dir else products / "calibration"
-    summary = _summary(flight, tr.source, trajectory, estimate, cal, strips, summaries, thickness, planes,
+    folder = fl.products
+    out = Path(out) if out else folder / "rig_calibrated.toml"
+    report_dir = Path(report_dir) if report_dir else folder / "calibration"
+    summary = _summary(flight, tr.label, trajectory, estimate, cal, strips, summaries, thickness, planes,
                        n_packets, n_valid, len(t), out, report_dir)
     _write_rig(out, new_rig, summary)
-    _write_strips(products / STRIP_FILE, flight, trajectory, tr.source, new_rig, strips, drift)
-    summary["strip_adjustment"] = str(products / STRIP_FILE)
+    _write_strips(folder / STRIP_FILE, flight, tr, new_rig, strips, drift)
+    summary["strip_adjustment"] = str(folder / STRIP_FILE)
     clock["write"] = time.perf_counter() - started - sum(clock.values())
     summary["stage_seconds"] = {k: round(v, 3) for k, v in clock.items()}
     summary["wall_time_s"] = round(time.perf_counter() - started, 3)
@@ -231,10 +231,9 @@ def _write_rig(path: Path, rig: Rig, summary: dict) -> None:
                        + tomli_w.dumps({"rig": rig.to_dict(), "calibration": calibration}))
 
 
-def _write_strips(path: Path, flight: Path, which: str, source: str, rig: Rig, strips: StripCorrections,
-                  drift: bool) -> None:
+def _write_strips(path: Path, flight: Path, traj, rig: Rig, strips: StripCorrections, drift: bool) -> None:
     m = rig.lidar.mounting
-    doc = {"flight": str(flight.resolve()), "trajectory_kind": which, "trajectory": source, "drift": drift,
+    doc = {"flight": str(flight.resolve()), "trajectory": traj.label, "trajectory_key": traj.key, "drift": drift,
            "mounting": {"rotation": [list(r) for r in m.rotation], "lever_arm_m": list(m.lever_arm_m),
                         "time_offset_s": rig.lidar.time_offset_s},
            "about": "per flight line: NED correction added to the cloud's points (aeromap cloud --strip-adjust)",
@@ -244,16 +243,16 @@ def _write_strips(path: Path, flight: Path, which: str, source: str, rig: Rig, s
         tmp.write_text(json.dumps(doc, indent=1))
 
 
-def load_strip_adjustment(flight: Path, rig: Rig, which: str) -> StripCorrections:
-    """The flight's strip corrections, checked against the trajectory kind and the lidar mounting the
-    cloud is built with (a strip adjustment is only valid for the mounting it was computed with)."""
+def load_strip_adjustment(flight: Path, rig: Rig, traj) -> StripCorrections:
+    """The flight's strip corrections, checked against the trajectory (its content key) and the lidar
+    mounting the cloud is built with: a strip adjustment is only valid for those it was computed with."""
     path = Path(flight) / "products" / STRIP_FILE
     if not path.is_file():
         raise ConfigError(f"--strip-adjust: {path} does not exist; run aeromap calibrate {flight} first")
     doc = json.loads(path.read_text())
-    if doc.get("trajectory_kind") != which:
-        raise ConfigError(f"--strip-adjust: {path} was computed along the {doc.get('trajectory_kind')!r} trajectory, "
-                          f"the cloud uses {which!r}")
+    if doc.get("trajectory_key") != traj.key:
+        raise ConfigError(f"--strip-adjust: {path} was computed along {doc.get('trajectory')}, not along this "
+                          f"cloud's trajectory {traj.label}; run aeromap calibrate again")
     m = rig.lidar.mounting
     same = np.allclose(doc["mounting"]["rotation"], m.rotation, atol=1e-9) and \
         np.allclose(doc["mounting"]["lever_arm_m"], m.lever_arm_m, atol=1e-9) and \

@@ -1,18 +1,20 @@
 """``aeromap cloud``: georeferenced point clouds from a flight folder (or a bare pcap), as LAS/LAZ.
 
 Streams the capture in chunks: decode, time validity (thesis 3.2.3), georeference each
-return at its firing time along a trajectory, project to the output CRS, write LAS 1.4
-(point format 6, mm scale, adjusted standard GPS time, return number/count, scan angle,
-point source id = flight line, ring and laser id as extra bytes, CRS as WKT) atomically,
-plus a JSON summary beside it. Writing a chunk (LAZ: compressed on both cores by lazrs)
-overlaps the decoding and georeferencing of the next.
+return at its firing time along a trajectory, project to the output CRS (horizontal +
+vertical: ellipsoidal heights or a geoid through PROJ's grids), write LAS 1.4 point format 6
+(or 1.2 point format 3; see :mod:`aeromap.pipeline.las_writer`: CRS as WKT1/WKT2 or GeoTIFF
+keys, scales from the CRS's units, adjusted standard GPS time, the pulse's return number and
+count, the LAS scan angle, point source id = flight line (0 outside the flight lines), ring
+and laser id as extra bytes) atomically, plus a JSON summary beside it. Writing a chunk
+(LAZ: compressed on both cores by lazrs) overlaps the decoding and georeferencing of the next.
 """
 
 from __future__ import annotations
 
 import json
 import time
-from dataclasses import dataclass, replace
+from dataclasses import replace
 from pathlib import Path
 
 import numba as nb
@@ -22,13 +24,14 @@ from aeromap import frames
 from aeromap.cloud.georef import georeference
 from aeromap.cloud.lines import flight_lines
 from aeromap.errors import ConfigError
-from aeromap.formats import las, mip, vlp16
-from aeromap.nav.raw_trajectory import raw_trajectory
-from aeromap.pipeline import trajectory as trajectories
-from aeromap.pipeline.files import atomic_path, map_file
-from aeromap.pipeline.navdata import load_gnss
-from aeromap.pipeline.lidar import DEFAULT_CHUNK_PACKETS, LidarCapture, capture_validity, decode_capture
-from aeromap.pipeline.tables import read_table
+from aeromap.formats import las, vlp16
+from aeromap.pipeline import products
+from aeromap.pipeline.config import ProcessingConfig, load_config
+from aeromap.pipeline.files import atomic_path
+from aeromap.pipeline.flight import Flight
+from aeromap.pipeline.las_writer import (NED_AXES, SENSOR_AXES, CloudWriter, bounds, crs_target, local_target,
+                                         return_columns, sensor_frame_records)
+from aeromap.pipeline.lidar import DEFAULT_CHUNK_PACKETS, LidarCapture, decode_capture
 from aeromap.rig import load_flight_toml
 
 
@@ -38,87 +41,30 @@ def utm_epsg(lat_deg: float, lon_deg: float) -> int:
     return (32600 if lat_deg >= 0 else 32700) + zone
 
 
-@dataclass
-class Trajectory:
-    t_gps: np.ndarray
-    pos_ned: np.ndarray
-    rpy: np.ndarray
-    source: str
-    pos_sd: np.ndarray | None = None  # (n, 3) m, N E D, when the filter gave them
-    rpy_sd: np.ndarray | None = None  # (n, 3) rad
-
-
-TRAJECTORIES = ("raw", "truth", "kf12", "kf18", "ins")
 RETURNS = ("all", "strongest", "last")
 
 
-def filtered_trajectory(flight: Path, which: str) -> tuple[Path, bool]:
-    """The flight's ``products/trajectory_<which>.parquet``: reused when newer than the raw
-    files and flight.toml (and smoothed, for ins), else computed and written. (path, reused)."""
-    path = trajectories.default_path(flight, which)
-    inputs = [flight / "flight.toml"] + sorted((flight / "raw").glob("imu.*")) + sorted((flight / "raw").glob("gnss.*"))
-    meta_path = trajectories.sidecars(path)[1]
-    if path.exists() and meta_path.exists():
-        newest = max(p.stat().st_mtime for p in inputs if p.exists())
-        meta = json.loads(meta_path.read_text())
-        if path.stat().st_mtime >= newest and (which != "ins" or meta.get("smoothed")) and not meta.get("outages"):
-            return path, True
-    trajectories.write(trajectories.compute(flight, filter=which), path)
-    return path, False
-
-
-def load_trajectory(flight: Path, which: str, origin) -> Trajectory:
-    """``raw`` (GNSS + the IMU's attitude), ``truth`` (simulated flights), ``kf12``/``kf18``/``ins``
-    (the flight's filtered trajectory, computed if needed) or a trajectory table file."""
-    if which == "raw":
-        rig, _ = load_flight_toml(flight / "flight.toml")
-        ef = mip.parse(map_file(flight / "raw/imu.mip")).tables.get("filter")
-        if ef is None or "roll" not in ef:
-            raise ConfigError(f"{flight}: the raw trajectory needs the IMU's attitude output (MIP 0x82 Euler)")
-        g = load_gnss(flight, rig)  # the same solution the filters read (.pos, NovAtel or NMEA)
-        ant = frames.geodetic_to_ned(g.llh[:, 0], g.llh[:, 1], g.llh[:, 2], *origin)
-        ok = np.isfinite(ef["t_gps"])
-        rpy = np.stack([ef["roll"], ef["pitch"], ef["yaw"]], 1)[ok]
-        cols = raw_trajectory(ef["t_gps"][ok], np.unwrap(rpy, axis=0), g.t, ant, g.lever_body)
-        return Trajectory(cols["t_gps"], np.stack([cols["n"], cols["e"], cols["d"]], 1),
-                          np.stack([cols["roll"], cols["pitch"], cols["yaw"]], 1), "raw")
-    if which in ("kf12", "kf18", "ins"):
-        path, reused = filtered_trajectory(flight, which)
-        label = f"{which} ({'reused' if reused else 'computed'} {path})"
-    else:
-        path = flight / "truth/trajectory.parquet" if which == "truth" else Path(which)
-        label = str(path)
-        if not path.is_file():
-            raise ConfigError(f"--trajectory {which}: one of {', '.join(TRAJECTORIES)} or a trajectory file "
-                              f"({path} does not exist)")
-    t = read_table(path)
-    if {"n", "e", "d"} <= set(t):
-        pos = np.stack([t["n"], t["e"], t["d"]], 1)
-    else:
-        pos = frames.geodetic_to_ned(t["lat"], t["lon"], t["h"], *origin)
-    sd = {"sd_n", "sd_e", "sd_d", "sd_roll", "sd_pitch", "sd_yaw"} <= set(t)
-    return Trajectory(t["t_gps"], pos, np.stack([t["roll"], t["pitch"], t["yaw"]], 1), label,
-                      np.stack([t["sd_n"], t["sd_e"], t["sd_d"]], 1) if sd else None,
-                      np.stack([t["sd_roll"], t["sd_pitch"], t["sd_yaw"]], 1) if sd else None)
-
-
 class NedToCrs:
-    """NED (m, at the flight origin) -> a projected CRS, fast and exact to well under a millimetre.
+    """NED (m, at the flight origin) -> a 3-D CRS, fast and exact to a fraction of the LAS quantum.
 
     Per chunk, a cubic polynomial in (n, e, d) is fitted to pyproj's exact transform on a grid
-    spanning the chunk's points and checked on other points; if its worst error exceeds
-    ``tolerance_m`` the exact transform is used for that chunk. (Map projections are smooth
-    over a survey site: the fit's error is typically microns, and it is 10-20x faster.)
+    spanning the chunk's points and checked on other points; if its worst error on any axis
+    exceeds ``tolerance`` (CRS units per axis) the exact transform is used for that chunk.
+    (Map projections and geoid grids are smooth over a survey site: the fit's error is typically
+    microns, and it is 10-20x faster.) The exact transform is PROJ's most accurate one; a
+    missing grid raises :class:`aeromap.errors.GeoidError` rather than a ballpark result.
     """
 
-    def __init__(self, crs, origin, tolerance_m: float = 2e-4):
-        from pyproj import Transformer
+    def __init__(self, crs, origin, tolerance):
+        from aeromap.geoid import best_transformer
 
         self.origin = origin
-        self.tolerance_m = tolerance_m
-        self._to = Transformer.from_crs("EPSG:4979", crs.to_3d(), always_xy=True)
+        self.tolerance = np.broadcast_to(np.asarray(tolerance, np.float64), (3,))
+        self._to = best_transformer("EPSG:4979", crs, f"--crs {crs.name!r}")
+        self.transformation = {"description": self._to.description,
+                               "accuracy_m": self._to.accuracy if self._to.accuracy >= 0 else None}
         self.exact_chunks = self.fitted_chunks = 0
-        self.worst_fit_error_m = 0.0
+        self.worst_fit_error = 0.0  # in units of the tolerance
 
     def exact(self, pts: np.ndarray) -> np.ndarray:
         lat, lon, h = frames.ned_to_geodetic(pts, *self.origin)
@@ -143,30 +89,15 @@ class NedToCrs:
         A = self._basis(grid)
         coef, *_ = np.linalg.lstsq(A, self.exact(centre + grid * half), rcond=None)
         check = pts[np.random.default_rng(len(pts)).choice(len(pts), 64, replace=False)]
-        err = np.abs(self._basis((check - centre) / half) @ coef - self.exact(check)).max()
-        self.worst_fit_error_m = max(self.worst_fit_error_m, float(err))
-        if err > self.tolerance_m:
+        err = (np.abs(self._basis((check - centre) / half) @ coef - self.exact(check)) / self.tolerance).max()
+        self.worst_fit_error = max(self.worst_fit_error, float(err))
+        if err > 1.0:
             self.exact_chunks += 1
             return self.exact(pts)
         self.fitted_chunks += 1
         out = np.empty_like(pts)
         evaluate_cubic(np.ascontiguousarray(pts, np.float64), centre, half, np.ascontiguousarray(coef), out)
         return out
-
-
-@nb.njit(cache=True)
-def bounds(pts):
-    """(min, max) per column of an (n, 3) array in one pass."""
-    lo = pts[0].copy()
-    hi = pts[0].copy()
-    for i in range(1, len(pts)):
-        for c in range(3):
-            v = pts[i, c]
-            if v < lo[c]:
-                lo[c] = v
-            elif v > hi[c]:
-                hi[c] = v
-    return lo, hi
 
 
 @nb.njit(cache=True, parallel=True)
@@ -185,58 +116,8 @@ def evaluate_cubic(pts, centre, half, coef, out):
             out[i, c] = acc
 
 
-class CloudWriter:
-    """LAS/LAZ 1.4 written chunk by chunk (atomically, by the caller's temp path); records the
-    bounds; the writing of one chunk overlaps the computing of the next (a second thread)."""
-
-    def __init__(self, tmp: Path, compress: bool, wkt: str | None, time_standard: bool = True):
-        from concurrent.futures import ThreadPoolExecutor
-
-        self.tmp, self.compress, self.wkt, self.time_standard = tmp, compress, wkt, time_standard
-        self.header = self._writer = None
-        self._pool = ThreadPoolExecutor(max_workers=1)
-        self._pending = None
-        self.points = 0
-        self.lo, self.hi = np.full(3, np.inf), np.full(3, -np.inf)
-
-    def write(self, xyz, **columns) -> None:
-        import laspy
-
-        if not len(xyz):
-            return
-        if self._writer is None:
-            self.header = las.make_header(np.floor(xyz[0] / 1000) * 1000, wkt=self.wkt,
-                                          gps_time_standard=self.time_standard)
-            self._writer = laspy.open(self.tmp, mode="w", header=self.header, do_compress=self.compress,
-                                      laz_backend=laspy.LazBackend.LazrsParallel if self.compress else None)
-        if self._pending is not None:
-            self._pending.result()
-        self._pending = self._pool.submit(self._build_and_write, xyz, columns)
-        lo, hi = bounds(np.ascontiguousarray(xyz))
-        self.lo, self.hi = np.minimum(self.lo, lo), np.maximum(self.hi, hi)
-        self.points += len(xyz)
-
-    def _build_and_write(self, xyz, columns) -> None:
-        self._writer.write_points(las.points(self.header, xyz[:, 0], xyz[:, 1], xyz[:, 2], **columns))
-
-    def close(self) -> None:
-        try:
-            if self._pending is not None:
-                self._pending.result()
-        finally:
-            self._pool.shutdown()
-            if self._writer is not None:
-                self._writer.close()
-
-
-_WRITTEN = ("t_gps", "x", "y", "z", "intensity", "return_type", "elevation", "ring", "laser_id")
-
-
-def _return_columns(sel: dict) -> dict:
-    rt = sel["return_type"]
-    return {"intensity": sel["intensity"], "return_number": np.where(rt == vlp16.RETURN_LAST, 2, 1),
-            "number_of_returns": np.where(rt == vlp16.RETURN_STRONGEST, 1, 2),
-            "scan_angle_deg": np.degrees(sel["elevation"]), "extra": {"ring": sel["ring"], "laser_id": sel["laser_id"]}}
+_WRITTEN = ("t_gps", "x", "y", "z", "intensity", "return_type", "return_number", "number_of_returns", "elevation",
+            "ring", "laser_id")
 
 
 def _keep_returns(cols: dict, returns: str) -> np.ndarray:
@@ -257,71 +138,76 @@ def chunk_packets_for(chunk_seconds: float | None) -> int:
     return max(100, int(chunk_seconds * 1650))
 
 
-def build_cloud(source, out, *, trajectory: str = "ins", crs: str | None = None, t_u: float = 0.05,
+def build_cloud(source, out, *, trajectory="ins", crs: str | None = None, t_u: float = 0.05,
                 min_range: float = 0.5, max_range: float = 130.0, returns: str = "all",
-                chunk_seconds: float | None = None, pose=None, rig=None, strip_adjust: bool = False,
-                progress=None) -> dict:
+                chunk_seconds: float | None = None, pose=None, vertical: str = "ellipsoidal",
+                las_version: str = "1.4", wkt: str = "WKT1", progress=None,
+                config: ProcessingConfig | None = None, threads: int | None = None,
+                preview: Path | None = None, preview_points: int = 200_000, rig=None,
+                strip_adjust: bool = False) -> dict:
     """Write the cloud of a flight folder (or of a bare pcap, see :func:`build_sensor_cloud`) to
-    ``out`` (.las/.laz) and ``out``.json; returns the summary. ``rig``: a rig file (or Rig) whose
-    lidar mounting and time offset replace the flight's (e.g. the one ``aeromap calibrate`` wrote);
-    ``strip_adjust``: add the flight's per-line strip corrections (``products/strip_adjustment.json``)."""
-    from pyproj import CRS
+    ``out`` (.las/.laz) and ``out``.json; returns the summary.
 
-    source, out = Path(source), Path(out)
+    ``trajectory``: a name for :func:`products.resolve_trajectory` (a filtered trajectory is the
+    flight's product for ``config``'s ``[trajectory]`` section, made if needed) or a resolved
+    :class:`products.Trajectory`. ``threads`` 1: compress on this thread only (batch workers).
+    ``preview``: also write a uniform subsample of at most ``preview_points`` points there
+    (:func:`read_preview`). ``crs``: utm (default: the flight's zone), ned (local frame at the
+    flight origin), or any CRS pyproj reads (projected or geographic; a compound CRS brings its
+    own vertical); ``vertical``: ellipsoidal, EGM2008, EGM96 or EPSG:XXXX (heights above that
+    geoid, through PROJ's grid); ``las_version``: 1.4 (point format 6) or 1.2 (point format 3,
+    GeoTIFF keys); ``wkt``: WKT1 (LAS 1.4 R15, as PDAL writes) or WKT2. ``rig``: a rig file (or
+    :class:`Rig`) whose lidar mounting and time offset replace the flight's (the one ``aeromap
+    calibrate`` wrote); ``strip_adjust``: add the flight's per-line strip corrections
+    (``products/strip_adjustment.json``, :func:`aeromap.pipeline.calibrate.load_strip_adjustment`)."""
+    source, out = Path(source) if not isinstance(source, Flight) else source, Path(out)
     if out.suffix.lower() not in (".las", ".laz"):
         raise ConfigError(f"{out}: the cloud is written as .las or .laz")
     if returns not in RETURNS:
         raise ConfigError(f"--returns {returns!r}: one of {', '.join(RETURNS)} (the VLP-16 has no first return)")
-    if source.is_file():
+    if isinstance(source, Path) and source.is_file():
+        if vertical not in (None, "ellipsoidal") or crs not in (None, "ned"):
+            raise ConfigError(f"{source}: a bare capture is written in its sensor (or --pose) frame; --crs and "
+                              "--vertical need a flight folder")
         return build_sensor_cloud(source, out, min_range=min_range, max_range=max_range, returns=returns,
-                                  chunk_seconds=chunk_seconds, pose=pose, progress=progress)
-    flight = source
-    if not (flight / "flight.toml").exists():
-        raise ConfigError(f"{flight}: neither a flight folder (flight.toml) nor a capture file")
-    lidar_rig, mounting_from = rig, "flight.toml"
-    rig, meta = load_flight_toml(flight / "flight.toml")
-    if lidar_rig is not None:
-        if isinstance(lidar_rig, (str, Path)):
-            lidar_rig, mounting_from = load_flight_toml(lidar_rig)[0], str(lidar_rig)
-        else:
-            mounting_from = "the rig given"
-        rig = replace(rig, lidar=lidar_rig.lidar)
-    origin = trajectories.flight_origin(meta, None if "origin_lat_deg" in meta else load_gnss(flight, rig))
-    traj = load_trajectory(flight, trajectory, origin)
+                                  chunk_seconds=chunk_seconds, pose=pose, las_version=las_version, wkt=wkt,
+                                  progress=progress)
+    if isinstance(source, Path) and not (source / "flight.toml").exists():
+        raise ConfigError(f"{source}: neither a flight folder (flight.toml) nor a capture file")
+    flight = Flight.open(source)
+    rig, mounting_from = lidar_rig(flight, rig)
+    traj = trajectory if isinstance(trajectory, products.Trajectory) else \
+        products.resolve_trajectory(flight, trajectory, config or load_config(flight.path))
     corrections = None
     if strip_adjust:
         from aeromap.pipeline.calibrate import load_strip_adjustment
 
-        corrections = load_strip_adjustment(flight, rig, trajectory)
+        corrections = load_strip_adjustment(flight.path, rig, traj)
+    origin = traj.origin
+    target = output_target(crs, origin, vertical=vertical, wkt=wkt, las_version=las_version)
+    to_crs = NedToCrs(target.crs, origin, 0.2 * target.scales) if target.crs is not None else None
     lines = flight_lines(traj.t_gps, traj.pos_ned)
     change = np.flatnonzero(np.diff(lines.astype(np.int32))) + 1  # line ids by the few times they change
     change_t, line_after = traj.t_gps[change - 1], np.concatenate([lines[:1], lines[change]])
-    lat0_deg, lon0_deg = np.degrees(origin[0]), np.degrees(origin[1])
-    if crs in (None, "utm"):
-        crs_obj = CRS.from_epsg(utm_epsg(lat0_deg, lon0_deg))
-    elif crs == "ned":
-        crs_obj = None
-    else:
-        try:
-            crs_obj = CRS.from_user_input(crs)
-        except Exception as e:  # pyproj's CRSError
-            raise ConfigError(f"--crs {crs!r}: {e}") from None
-    to_crs = NedToCrs(crs_obj, origin) if crs_obj is not None else None
-    capture = LidarCapture(flight / "raw/lidar.pcap", data_port=rig.lidar.data_port,
+    capture = LidarCapture(flight.raw("lidar.pcap"), data_port=rig.lidar.data_port,
                            position_port=rig.lidar.position_port)
     chunk = chunk_packets_for(chunk_seconds)
-    validity = capture_validity(capture, t_u=t_u, chunk_packets=chunk)
+    lidar_time = products.lidar_time(flight, t_u)
+    validity = lidar_time.validity
     n_in = n_invalid = n_outside = n_filtered = 0
     R, lever = rig.lidar.mounting.C_sensor_to_body, rig.lidar.mounting.lever_arm_m
     timing = {"decode": 0.0, "georeference": 0.0, "project": 0.0, "write": 0.0}
+    sample = PreviewSampler(capture.size, preview_points) if preview is not None else None
     with atomic_path(out) as tmp:
-        writer = CloudWriter(tmp, out.suffix.lower() == ".laz", crs_obj.to_wkt() if crs_obj else None)
+        writer = CloudWriter(tmp, out.suffix.lower() == ".laz", target,
+                             system_identifier=f"{rig.name}: {rig.lidar.model}", threads=threads)
         try:
             clock = time.perf_counter()
             for cols, _ in decode_capture(capture, time_ref="nmea", min_range=min_range, max_range=max_range,
-                                          with_packet=True, chunk_packets=chunk, progress=progress):
+                                          with_packet=True, chunk_packets=chunk, progress=progress,
+                                          ref=lidar_time.ref):
                 n_in += len(cols["x"])
-                cols["t_gps"] = cols["t_gps"] + rig.lidar.time_offset_s  # the trajectory's time
+                cols["t_gps"] = cols["t_gps"] + rig.lidar.time_offset_s  # the trajectory's time scale
                 valid = validity.valid[cols["packet"]]
                 inside = (cols["t_gps"] >= traj.t_gps[0]) & (cols["t_gps"] <= traj.t_gps[-1])
                 wanted = _keep_returns(cols, returns)
@@ -332,8 +218,8 @@ def build_cloud(source, out, *, trajectory: str = "ins", crs: str | None = None,
                 sel = {k: cols[k][keep] for k in _WRITTEN}
                 now = time.perf_counter()
                 timing["decode"] += now - clock
-                pts = georeference(sel["t_gps"], np.stack([sel["x"], sel["y"], sel["z"]], 1), traj.t_gps,
-                                   traj.pos_ned, traj.rpy, R, lever)
+                pts, scan = georeference(sel["t_gps"], np.stack([sel["x"], sel["y"], sel["z"]], 1), traj.t_gps,
+                                         traj.pos_ned, traj.rpy, R, lever, elevation=sel["elevation"])
                 if corrections is not None:
                     pts += corrections.at(sel["t_gps"])
                 clock = time.perf_counter()
@@ -343,18 +229,24 @@ def build_cloud(source, out, *, trajectory: str = "ins", crs: str | None = None,
                 timing["project"] += now - clock
                 line = line_after[np.searchsorted(change_t, sel["t_gps"], side="left")]
                 writer.write(xyz, gps_time=sel["t_gps"] - las.ADJUSTED_GPS_OFFSET, point_source_id=line,
-                             **_return_columns(sel))
+                             **return_columns(sel, scan))
+                if sample is not None:
+                    sample.add(xyz=xyz, ned=pts.astype(np.float32), gps_time=sel["t_gps"],
+                               intensity=sel["intensity"], line=line)
                 clock = time.perf_counter()
                 timing["write"] += clock - now
         finally:
             writer.close()
         if writer.points == 0:
-            raise ConfigError(f"{flight}: no valid lidar return inside the trajectory's time span")
-    result = {"cloud": str(out), "flight": str(flight.resolve()), "trajectory": traj.source,
+            raise ConfigError(f"{flight.path}: no valid lidar return inside the trajectory's time span")
+    result = {"cloud": str(out), "flight": str(flight.path.resolve()), "trajectory": traj.label,
               "lidar_mounting": {**rig.lidar.mounting.to_dict(), "time_offset_s": rig.lidar.time_offset_s,
                                  "from": mounting_from},
               "strip_adjust": corrections is not None,
-              "crs": crs_obj.to_string() if crs_obj else "local NED", "origin_lat_lon_rad_h_m": list(map(float, origin)),
+              "crs": _crs_label(target), "crs_name": target.name, "vertical": target.vertical,
+              "las_version": target.las_version, "point_format": las.POINT_FORMATS[target.las_version],
+              "crs_record": wkt if target.wkt else ("GeoTIFF keys" if target.geokeys else None),
+              "scales": target.scales.tolist(), "origin_lat_lon_rad_h_m": list(map(float, origin)),
               "points_in": n_in, "points_out": writer.points, "dropped_invalid_time": n_invalid,
               "dropped_outside_trajectory": n_outside, "dropped_by_return_filter": n_filtered,
               "packets_dropped": validity.dropped, "valid_intervals": validity.intervals.tolist(),
@@ -363,9 +255,94 @@ def build_cloud(source, out, *, trajectory: str = "ins", crs: str | None = None,
               "stage_seconds": {k: round(v, 3) for k, v in timing.items()}}
     if to_crs is not None:
         result["projection"] = {"fitted_chunks": to_crs.fitted_chunks, "exact_chunks": to_crs.exact_chunks,
-                                "worst_fit_error_m": to_crs.worst_fit_error_m}
+                                "worst_fit_error_of_tolerance": to_crs.worst_fit_error,
+                                "tolerance": to_crs.tolerance.tolist(), **to_crs.transformation}
+    if sample is not None:
+        result["preview_points"] = sample.save(preview, crs=result["crs"], origin=origin)
     _write_summary(out, result)
     return result
+
+
+def lidar_rig(flight: Flight, rig=None):
+    """(the flight's rig with the lidar of ``rig`` (a rig file or :class:`Rig`) when given, where that
+    lidar came from)."""
+    if rig is None:
+        return flight.rig, "flight.toml"
+    other, where = (load_flight_toml(rig)[0], str(rig)) if isinstance(rig, (str, Path)) else (rig, "the rig given")
+    return replace(flight.rig, lidar=other.lidar), where
+
+
+def output_target(crs: str | None, origin, *, vertical: str, wkt: str, las_version: str):
+    """The :class:`~aeromap.pipeline.las_writer.LasTarget` of ``--crs`` at the flight origin."""
+    from pyproj import CRS
+    from pyproj.exceptions import CRSError
+
+    lat0_deg, lon0_deg, h0 = np.degrees(origin[0]), np.degrees(origin[1]), origin[2]
+    if crs == "ned":
+        if vertical not in (None, "ellipsoidal"):
+            raise ConfigError(f"--vertical {vertical!r}: the ned frame is local; use a map CRS (utm, EPSG:...)")
+        return local_target(f"aeromap local NED at {lat0_deg:.9f} N {lon0_deg:.9f} E {h0:.3f} m WGS84",
+                            NED_AXES, wkt=wkt, las_version=las_version)
+    try:
+        crs_obj = CRS.from_epsg(utm_epsg(lat0_deg, lon0_deg)) if crs in (None, "utm") else CRS.from_user_input(crs)
+    except CRSError as e:
+        raise ConfigError(f"--crs {crs!r}: {e}") from None
+    return crs_target(crs_obj, vertical=vertical, wkt=wkt, las_version=las_version)
+
+
+def _crs_label(target) -> str:
+    """A CRS string pyproj reads back: ``EPSG:32633`` (heights ellipsoidal, see ``vertical``),
+    ``EPSG:32633+3855`` (compound), or "local NED"."""
+    if target.crs is None:
+        return "local NED"
+    return target.crs.to_string() if target.crs.is_compound or target.crs.is_geocentric else \
+        target.crs.to_2d().to_string()
+
+
+class PreviewSampler:
+    """A uniform subsample of a cloud while it streams: every k-th point, k from an upper bound of
+    the returns in the capture, thinned again at the end to at most ``points``. Saved compact:
+    coordinates as float32 offsets from ``xyz_offset`` / ``t0_gps`` (sub-millimetre over a survey)."""
+
+    def __init__(self, capture_bytes: int, points: int):
+        upper = capture_bytes / 1248 * vlp16.BLOCKS * vlp16.CHANNELS  # data packets x slots
+        self.points = int(points)
+        self.stride = max(1, int(np.ceil(upper / max(self.points, 1))))
+        self.parts: dict[str, list] = {}
+
+    def add(self, **cols) -> None:
+        for k, v in cols.items():
+            self.parts.setdefault(k, []).append(np.asarray(v)[:: self.stride])
+
+    def save(self, path: Path, *, crs: str, origin) -> int:
+        cols = {k: np.concatenate(v) for k, v in self.parts.items()} if self.parts else {}
+        n = len(cols.get("xyz", ()))
+        if n > self.points:
+            pick = np.linspace(0, n - 1, self.points).astype(np.int64)
+            cols = {k: v[pick] for k, v in cols.items()}
+            n = self.points
+        offset = np.floor(cols["xyz"].min(0)) if n else np.zeros(3)
+        t0 = float(cols["gps_time"].min()) if n else 0.0
+        if n:
+            cols["xyz"] = (cols["xyz"] - offset).astype(np.float32)
+            cols["gps_time"] = (cols["gps_time"] - t0).astype(np.float32)
+        with open(path, "wb") as f:
+            np.savez_compressed(f, crs=np.array(crs), origin=np.asarray(origin, np.float64), xyz_offset=offset,
+                                t0_gps=np.float64(t0), **cols)
+        return n
+
+
+def read_preview(path) -> dict:
+    """A cloud's preview (:class:`PreviewSampler`) with ``xyz`` (float64, output CRS), ``ned``
+    (float64, m at ``origin``), ``t_gps``, ``intensity``, ``line``, ``crs``, ``origin``."""
+    with np.load(path) as z:
+        out = {k: z[k] for k in z.files}
+    if "xyz" in out:
+        out["xyz"] = out["xyz"].astype(np.float64) + out.pop("xyz_offset")
+        out["ned"] = out["ned"].astype(np.float64)
+        out["t_gps"] = out.pop("gps_time").astype(np.float64) + float(out.pop("t0_gps"))
+    out["crs"] = str(out["crs"])
+    return out
 
 
 def _write_summary(out: Path, result: dict) -> None:
@@ -387,10 +364,12 @@ def parse_pose(text: str | None) -> tuple[np.ndarray, np.ndarray]:
 
 
 def build_sensor_cloud(pcap_path: Path, out: Path, *, min_range: float, max_range: float, returns: str,
-                       chunk_seconds: float | None, pose: str | None, progress=None) -> dict:
+                       chunk_seconds: float | None, pose: str | None, las_version: str = "1.4", wkt: str = "WKT1",
+                       progress=None) -> dict:
     """A bare capture without a trajectory: points in the sensor frame (x, y, z as decoded), or
-    placed by one static pose into a local frame. No CRS. GPS time when the position packets
-    date the lidar clock, else the lidar's time past the hour (LAS week-time encoding)."""
+    placed by one static pose into a local NED frame; a local engineering CRS names the frame.
+    Adjusted standard GPS time, dated by the position packets' GPRMC, else by the capture clock
+    (the lidar's time past the hour placed in the capture clock's hour)."""
     capture = LidarCapture(pcap_path)
     ref = capture.time_reference()
     pos = ref.position
@@ -398,39 +377,46 @@ def build_sensor_cloud(pcap_path: Path, out: Path, *, min_range: float, max_rang
     pps_locked = float(np.mean(pos["pps"] == 2)) if n_pos else 0.0
     rmc_valid = float(np.mean(pos["rmc_valid"].astype(bool))) if n_pos else 0.0
     offset, C = parse_pose(pose)
+    target = local_target("sensor frame" if pose is None else f"local NED frame of --pose {pose}",
+                          SENSOR_AXES if pose is None else NED_AXES, wkt=wkt, las_version=las_version)
     chunk = chunk_packets_for(chunk_seconds)
     n_in = n_filtered = 0
-    dated = None
+    summary = None
     with atomic_path(out) as tmp:
         writer = None
         try:
-            for cols, summary in decode_capture(capture, time_ref="auto", min_range=min_range, max_range=max_range,
-                                                chunk_packets=chunk, progress=progress):
+            for cols, summary in decode_capture(capture, time_ref="nmea" if ref.dated else "host", min_range=min_range,
+                                                max_range=max_range, chunk_packets=chunk, progress=progress):
                 if writer is None:
-                    dated = summary.time_column == "t_gps"
-                    writer = CloudWriter(tmp, out.suffix.lower() == ".laz", None, time_standard=dated)
+                    writer = CloudWriter(tmp, out.suffix.lower() == ".laz", target,
+                                         system_identifier=f"{summary.model} capture")
                 n_in += len(cols["x"])
                 wanted = _keep_returns(cols, returns)
                 n_filtered += int((~wanted).sum())
                 sel = {k: v[wanted] for k, v in cols.items()}
-                xyz = np.stack([sel["x"], sel["y"], sel["z"]], 1) @ C.T + offset
-                t = sel["t_gps"] - las.ADJUSTED_GPS_OFFSET if dated else sel["t_toh"]
-                writer.write(xyz, gps_time=t, point_source_id=np.ones(len(xyz), np.uint16), **_return_columns(sel))
+                if pose is None:
+                    xyz, columns = sensor_frame_records(sel)
+                else:
+                    xyz, columns = sensor_frame_records(sel, C, offset, down=(0.0, 0.0, 1.0))
+                writer.write(xyz, point_source_id=np.ones(len(xyz), np.uint16), **columns)
         finally:
             if writer is not None:
                 writer.close()
         if writer is None or writer.points == 0:
             raise ConfigError(f"{pcap_path}: no lidar return to write")
     warnings = []
-    if n_pos == 0:
-        warnings.append("no position packets: lidar times are the sensor's own clock (time past the hour)")
+    if not ref.dated:
+        warnings.append("no dated GPRMC in the position packets: times are the lidar clock placed in the capture "
+                        "clock's hour (GPS time only as good as both clocks)")
     elif pps_locked < 1.0:
         warnings.append(f"PPS locked in {100 * pps_locked:.0f} % of the position packets: the lidar clock is not "
                         "disciplined by GNSS, so these times cannot be matched to a trajectory")
     result = {"cloud": str(out), "capture": str(pcap_path), "frame": "sensor" if pose is None else f"local (pose {pose})",
-              "crs": None, "time": "adjusted GPS time" if dated else "lidar time past the hour (s)",
-              "position_packets": n_pos, "pps_locked_fraction": pps_locked, "gprmc_valid_fraction": rmc_valid,
-              "points_in": n_in, "points_out": writer.points, "dropped_by_return_filter": n_filtered,
-              "bounds_min": writer.lo.tolist(), "bounds_max": writer.hi.tolist(), "warnings": warnings}
+              "crs": None, "crs_name": target.name, "las_version": las_version,
+              "time": f"adjusted standard GPS time, dated by {summary.time_source}",
+              "time_source": summary.time_source, "position_packets": n_pos, "pps_locked_fraction": pps_locked,
+              "gprmc_valid_fraction": rmc_valid, "points_in": n_in, "points_out": writer.points,
+              "dropped_by_return_filter": n_filtered, "bounds_min": writer.lo.tolist(),
+              "bounds_max": writer.hi.tolist(), "warnings": warnings}
     _write_summary(out, result)
     return result

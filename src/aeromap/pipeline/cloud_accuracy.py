@@ -16,7 +16,7 @@ import numpy as np
 from aeromap import frames
 from aeromap.cloud.accuracy import plane_thickness, strip_offsets
 from aeromap.errors import ConfigError, LasError
-from aeromap.rig import load_flight_toml
+from aeromap.pipeline.flight import Flight
 from aeromap.sim.scene import SURFACES, Scene, distance_to_scene
 
 
@@ -46,11 +46,12 @@ def read_cloud(path: Path) -> tuple[np.ndarray, np.ndarray, object]:
 
 
 def to_ned(xyz: np.ndarray, crs, origin) -> np.ndarray:
-    if crs is None:
+    """File coordinates -> NED at ``origin``; a local (engineering) frame is taken as that NED."""
+    if crs is None or crs.is_engineering:
         return xyz
-    from pyproj import Transformer
+    from aeromap.geoid import best_transformer
 
-    back = Transformer.from_crs(crs.to_3d() if not crs.is_geographic else crs, "EPSG:4979", always_xy=True)
+    back = best_transformer(crs.to_3d(), "EPSG:4979", f"the cloud's CRS {crs.name!r}")
     lon, lat, h = back.transform(xyz[:, 0], xyz[:, 1], xyz[:, 2])
     return frames.geodetic_to_ned(np.radians(lat), np.radians(lon), h, *origin)
 
@@ -74,8 +75,7 @@ def evaluate_cloud(cloud, scene=None, *, flight=None, max_points: int | None = N
             f = Path(flight or meta.get("flight", ""))
             if not (f / "flight.toml").exists():
                 raise ConfigError("the cloud's flight is unknown: give --flight (its origin places the scene)")
-            m = load_flight_toml(f / "flight.toml")[1]
-            origin = (np.radians(m["origin_lat_deg"]), np.radians(m["origin_lon_deg"]), m["origin_h_m"])
+            origin = Flight(f).origin()
         ned = to_ned(xyz, crs, origin)
         dist, surface = distance_to_scene(Scene.from_json(Path(scene).read_text()), ned)
         s = _summary(dist)
