@@ -44,12 +44,13 @@ def simulate(out: Path, duration: float, error, seed: int) -> None:
 
 
 def trajectory(flight: Path) -> None:
-    from aeromap.pipeline.cloud import filtered_trajectory
+    from aeromap.pipeline import products
+    from aeromap.pipeline.config import load_config
+    from aeromap.pipeline.flight import Flight
 
     t0 = time.perf_counter()
-    path, reused = filtered_trajectory(flight, "ins")
-    print(f"[trajectory] ins {'reused' if reused else 'computed'} in {time.perf_counter() - t0:.1f} s (not in the "
-          f"calibration's time)")
+    traj = products.resolve_trajectory(Flight.open(flight), "ins", load_config(flight))
+    print(f"[trajectory] {traj.label} in {time.perf_counter() - t0:.1f} s (not in the calibration's time)")
 
 
 def angles(s: dict, truth) -> None:

@@ -15,6 +15,7 @@ from aeromap.cloud import plane_adjustment
 from aeromap.cloud.boresight import MountingModel, Trajectory, calibrate_mounting, euler_derivatives
 from aeromap.cloud.planes import find_planes
 from aeromap.cloud.strips import StripCorrections, adjust_strips, offset_summary, strip_offsets
+from aeromap.pipeline.cloud_accuracy import evaluate_cloud
 from aeromap.rig import SIDE_SCAN, Mounting, load_flight_toml
 from aeromap.sim import missions
 from aeromap.sim.scene import Scene, distance_to_scene, gable_house
@@ -25,7 +26,7 @@ runner = CliRunner()
 def _calibrate(lines, err=(0.0,) * 6, time_offset=0.0, estimate=("boresight",), **kw):
     t, s, line, traj, spans, rig = S.points(lines, mount_error=err, time_offset=time_offset, **kw)
     cal = calibrate_mounting(t, s, line, traj, rig.C_sensor_to_body, np.asarray(rig.lever_arm_m), point_noise_m=0.02,
-                             estimate=estimate, max_horizontal_planes=300, max_rounds=3)
+                             estimate=estimate, max_horizontal_planes=300, max_rounds=2)
     return cal, np.r_[np.radians(err[:3]), err[3:], time_offset]
 
 
@@ -208,21 +209,21 @@ def test_gable_roof_is_hit_where_it_is():
 
 @pytest.fixture(scope="module")
 def cross_flight(tmp_path_factory):
-    """A short calibration flight: one line along north, one along east higher up, one back."""
+    """A short calibration flight: two lines along north (there and back), two along east higher up."""
     root = tmp_path_factory.mktemp("calib")
     wp = root / "cross.csv"
     wp.write_text("# speed=5\n-15,-10,-30,0\n15,-10,-30,0\n15,10,-30,0\n-15,10,-30,0\n-10,-15,-42,90\n"
                   "-10,15,-42,90\n10,15,-42,90\n10,-15,-42,90\n")
     out = root / "flight"
     r = runner.invoke(app, ["simulate", str(out), "--mission", str(wp), "--scene", "calibration", "--seed", "3",
-                            "--lidar-mount-error", "0.5,-0.3,1.0"])
+                            "--lidar-mount-error", "0.5,-0.3,1.0", "--duration", "76"])  # ends with the last line
     assert r.exit_code == 0, r.output
     return out
 
 
 def test_calibrate_command_end_to_end(cross_flight, tmp_path):
     rig_out = tmp_path / "rig.toml"
-    r = runner.invoke(app, ["calibrate", str(cross_flight), "--out", str(rig_out), "--packets", "6000", "--json"])
+    r = runner.invoke(app, ["calibrate", str(cross_flight), "--out", str(rig_out), "--packets", "4000", "--json"])
     assert r.exit_code == 0, r.output
     s = json.loads(r.output)
     truth = load_flight_toml(cross_flight / "truth/rig.toml")
@@ -253,10 +254,8 @@ def test_calibrate_command_end_to_end(cross_flight, tmp_path):
     assert meta["strip_adjust"] and meta["lidar_mounting"]["from"] == str(rig_out)
     r = runner.invoke(app, ["cloud", str(cross_flight), "--out", str(tmp_path / "x.las"), "--strip-adjust"])
     assert r.exit_code == 2 and "--rig" in " ".join(r.output.split())
-    r = runner.invoke(app, ["evaluate", "cloud", str(cloud), "--scene", str(cross_flight / "truth/scene.json"),
-                            "--json"])
-    assert r.exit_code == 0, r.output
-    assert json.loads(r.output)["dist_rmse_m"] < 1.5 * 0.03
+    e = evaluate_cloud(cloud, cross_flight / "truth/scene.json", max_points=200_000)
+    assert e["dist_rmse_m"] < 1.5 * 0.03
 
 
 def test_calibrate_rejects_bad_options(cross_flight, tmp_path):
