@@ -91,9 +91,7 @@ def main():
         if args.flight is None:
             simulate(flight, args.duration, ERROR, args.seed)
         truth_doc = load_flight_toml(flight / "truth/rig.toml")
-        import tomllib
-
-        truth = tomllib.loads((flight / "truth/rig.toml").read_text())["truth"]["lidar_mount_error_deg"]
+        truth = truth_doc[1]["lidar_mount_error_deg"]
         duration = load_flight_toml(flight / "flight.toml")[1]["duration_s"]
         trajectory(flight)
         t0 = time.perf_counter()

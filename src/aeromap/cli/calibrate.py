@@ -8,7 +8,7 @@ from pathlib import Path
 import typer
 from rich.console import Console
 
-from aeromap.cli.common import reported_errors
+from aeromap.cli.common import number
 from aeromap.pipeline.calibrate import DEFAULT_PACKETS, calibrate, parse_estimate
 
 
@@ -22,14 +22,14 @@ def calibrate_cmd(flight: Path = typer.Argument(..., help="Flight folder with ra
                                                              "(simulated) or a trajectory file."),
                   drift: bool = typer.Option(False, "--drift", help="Strip adjustment with a drift per line "
                                                                    "(default: an offset per line)."),
-                  packets: int = typer.Option(DEFAULT_PACKETS, help="Lidar data packets to sample (random, valid)."),
+                  packets: int = typer.Option(DEFAULT_PACKETS, parser=number(integer=True, gt=0),
+                                              help="Lidar data packets to sample (random, valid)."),
                   report: Path = typer.Option(None, help="Report folder (default: FLIGHT/products/calibration)."),
                   as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON.")):
     """Boresight self-calibration (and on request lever arm and time offset) from planes seen by
     several flight lines, and a per-line strip adjustment; writes the calibrated rig and a report."""
-    with reported_errors():
-        s = calibrate(flight, estimate=parse_estimate(estimate), out=out, trajectory=trajectory, drift=drift,
-                      packets=packets, report_dir=report)
+    s = calibrate(flight, estimate=parse_estimate(estimate), out=out, trajectory=trajectory, drift=drift,
+                  packets=packets, report_dir=report)
     if as_json:
         typer.echo(json.dumps(s, indent=1))
         return

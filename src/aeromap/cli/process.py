@@ -11,7 +11,8 @@ from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from rich.table import Table
 
-from aeromap.cli.common import reported_errors
+from aeromap.cli.common import number, reported_errors
+from aeromap.errors import ConfigError
 
 config_app = typer.Typer(no_args_is_help=True, help="The processing configuration.")
 
@@ -80,11 +81,26 @@ def process_cmd(flight: Path = typer.Argument(..., help="Flight folder."),
                                                                      "tables, trajectory, cloud, report."),
                 until: str = typer.Option(None, "--until", help="Stop after this stage: tables, trajectory, cloud, "
                                                                 "report."),
-                as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON.")):
+                as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON."),
+                dry_run: bool = typer.Option(False, "--dry-run", help="Only say which products are current, out of "
+                                                                      "date or missing (what a run would make).")):
     """Raw flight -> tables -> trajectory -> cloud -> report: runs only what is missing or out of date
     (products keyed by their inputs' content, configuration and code), with progress and a summary."""
-    from aeromap.pipeline.process import process_flight
+    from aeromap.pipeline.process import process_flight, status
 
+    if dry_run:
+        with reported_errors():
+            states = status(flight, config)
+        if as_json:
+            typer.echo(json.dumps(states, indent=1))
+            return
+        t = Table(title=f"{flight}: what `aeromap process` would do", title_justify="left")
+        for col in ("stage", "product", "state", "a run would"):
+            t.add_column(col)
+        for stage, st in states.items():
+            t.add_row(stage, st["product"], st["state"], "reuse it" if st["state"] == "current" else "make it")
+        Console().print(t)
+        return
     con = Console(stderr=True)
     with reported_errors(), StageBars(con, con.is_terminal and not as_json) as bars:
         s = process_flight(flight, config=config, force=True if force else (from_stage or False), until=until,
@@ -96,8 +112,9 @@ def process_cmd(flight: Path = typer.Argument(..., help="Flight folder."),
 
 
 def process_day_cmd(day: Path = typer.Argument(..., help="Folder holding flight folders (at any depth)."),
-                    workers: int = typer.Option(None, "--workers", help="Worker processes of the local Dask "
-                                                                        "cluster (default: one per core)."),
+                    workers: int = typer.Option(None, "--workers", parser=number(integer=True, ge=1, le=1024),
+                                                help="Worker processes of the local Dask cluster (default: one "
+                                                     "per core)."),
                     scheduler: str = typer.Option(None, "--scheduler", help="Address of an existing Dask scheduler "
                                                                             "(e.g. tcp://10.0.0.5:8786) instead of a "
                                                                             "local cluster."),
@@ -150,12 +167,12 @@ def report_cmd(flight: Path = typer.Argument(..., help="Flight folder."),
     from aeromap.pipeline.files import atomic_path
     from aeromap.pipeline.process import process_flight
 
+    if out is not None and (out.is_dir() or out.suffix.lower() != ".html"):
+        raise ConfigError(f"--out {out}: allowed: the path of an .html file")
     con = Console(stderr=True)
     with reported_errors(), StageBars(con, con.is_terminal) as bars:
         s = process_flight(flight, config=config, on_progress=bars)
         if "report" not in s["stages"]:
-            from aeromap.errors import ConfigError
-
             raise ConfigError("[report] enabled = false in the configuration: no report written")
         path = Path(s["stages"]["report"]["files"][0])
         if out is not None:

@@ -7,13 +7,15 @@ from pathlib import Path
 import typer
 from rich.console import Console
 
+from aeromap.cli.common import port as tcp_port
 from aeromap.cli.common import reported_errors
 
 
 def serve_cmd(root: Path = typer.Option(Path("."), "--root", help="Folder of flights to serve (nothing outside it)."),
               host: str = typer.Option("127.0.0.1", help="Address to listen on; beyond loopback a token is required."),
-              port: int = typer.Option(8080, help="TCP port."),
-              status_port: int = typer.Option(None, help="The recorder's --status-port on this machine (Live page)."),
+              port: int = typer.Option(8080, parser=tcp_port(), help="TCP port."),
+              status_port: int = typer.Option(None, parser=tcp_port(),
+                                              help="The recorder's --status-port on this machine (Live page)."),
               token: str = typer.Option(None, help="Token to require (default: a new one when not on loopback).")):
     """Flights, configurations, processing, plots, the point cloud and the live recorder in a browser."""
     import uvicorn

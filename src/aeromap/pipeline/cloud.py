@@ -169,6 +169,9 @@ def build_cloud(source, out, *, trajectory="ins", crs: str | None = None, t_u: f
         if vertical not in (None, "ellipsoidal") or crs not in (None, "ned"):
             raise ConfigError(f"{source}: a bare capture is written in its sensor (or --pose) frame; --crs and "
                               "--vertical need a flight folder")
+        if rig is not None or strip_adjust:
+            raise ConfigError(f"{source}: a bare capture has no trajectory; --rig and --strip-adjust need a flight "
+                              "folder")
         return build_sensor_cloud(source, out, min_range=min_range, max_range=max_range, returns=returns,
                                   chunk_seconds=chunk_seconds, pose=pose, las_version=las_version, wkt=wkt,
                                   progress=progress)
@@ -176,6 +179,13 @@ def build_cloud(source, out, *, trajectory="ins", crs: str | None = None, t_u: f
         raise ConfigError(f"{source}: neither a flight folder (flight.toml) nor a capture file")
     flight = Flight.open(source)
     rig, mounting_from = lidar_rig(flight, rig)
+    if crs not in (None, "utm", "ned"):  # checked before a trajectory may be computed
+        from pyproj import CRS
+
+        try:
+            CRS.from_user_input(crs)
+        except Exception as e:  # pyproj's CRSError
+            raise ConfigError(f"--crs {crs!r}: {e}") from None
     traj = trajectory if isinstance(trajectory, products.Trajectory) else \
         products.resolve_trajectory(flight, trajectory, config or load_config(flight.path))
     corrections = None

@@ -165,6 +165,8 @@ class Manifest:
         """Replace product ``name`` by the files ``staged`` (final path -> temp path) as one."""
         with self.updating() as data:
             data["products"].pop(name, None)
+        for final in staged:  # no old file left beside new ones if this is cut short
+            Path(final).unlink(missing_ok=True)
         for final, tmp in staged.items():
             os.replace(tmp, final)
         digests = self.digests(staged)
@@ -199,31 +201,3 @@ def processing_lock(products: Path):
     finally:
         fcntl.flock(fd, fcntl.LOCK_UN)
         os.close(fd)
-
-
-def remove_stale_partials(folder: Path) -> list[Path]:
-    """Delete the temporary files (``.NAME.partial-PID...``) left under ``folder`` by processes
-    that no longer run (killed mid-write); returns what was removed."""
-    removed = []
-    for p in Path(folder).rglob(".*.partial-*"):
-        try:
-            pid = int(p.name.split(".partial-", 1)[1].split(".", 1)[0])
-        except ValueError:
-            continue
-        try:
-            os.kill(pid, 0)
-            continue  # still running: its file
-        except ProcessLookupError:
-            pass
-        except PermissionError:
-            continue  # another user's live process
-        with contextlib.suppress(FileNotFoundError):
-            p.unlink()
-            removed.append(p)
-    return removed
-
-
-def staged_path(final: Path) -> Path:
-    """A temporary name beside ``final`` with its extension (the naming of ``files.atomic_path``)."""
-    final = Path(final)
-    return final.with_name(f".{final.stem}.partial-{os.getpid()}{final.suffix}")

@@ -27,10 +27,11 @@ import numpy as np
 from aeromap import frames, timebase
 from aeromap.errors import ConfigError
 from aeromap.formats import mip, nmea, novatel, pcap, rtklib_pos, vlp16
-from aeromap.pipeline.files import atomic_path
+from aeromap import schema
+from aeromap.pipeline.files import atomic_path, staged_folder
 from aeromap.pipeline.tables import origin_metadata, write_table
-from aeromap.rig import LidarConfig, Mounting, PlatformConfig, Rig, dump_flight_toml
-from aeromap.sim import flight, lidar, missions, sensors
+from aeromap.rig import LidarConfig, Mounting, PlatformConfig, Rig, check_rig, dump_flight_toml
+from aeromap.sim import MAX_DURATION_S, MAX_SEED, flight, lidar, missions, sensors
 from aeromap.sim.environment import Environment
 from aeromap.sim.scene import SCENES, Scene
 
@@ -40,8 +41,9 @@ GEOID_UNDULATION_M = 45.0  # constant separation used to write BESTPOS heights a
 @dataclass
 class SimulationSpec:
     mission: str = "survey"
-    duration_s: float | None = None  # None: one circuit of the mission
-    seed: int = 0
+    # None: one circuit of the mission
+    duration_s: float | None = field(default=None, metadata={"gt": 0, "le": MAX_DURATION_S, "unit": "s"})
+    seed: int = field(default=0, metadata={"ge": 0, "le": MAX_SEED})
     with_lidar: bool = True
     rig: Rig = field(default_factory=Rig)
     env: Environment = field(default_factory=Environment)
@@ -52,9 +54,17 @@ class SimulationSpec:
     lidar_chunk_s: float = 2.0
     imu_noise_factor: float = 1.0  # the simulated IMU's noise is this times the rig's (which flight.toml keeps)
     imu_attitude: bool = True  # the IMU outputs its own filter's attitude (MIP 0x82)
-    lidar_mount_error: tuple = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)  # roll, pitch, yaw (deg), dx, dy, dz (m), body frame
-    lidar_time_offset_s: float = 0.0  # true time = lidar timestamp + this (on top of the rig's time_offset_s)
-    scene: str | None = None  # survey or calibration (None: calibration for the cross-survey, else survey)
+    # roll, pitch, yaw (deg) then optionally dx, dy, dz (m), body frame
+    lidar_mount_error: tuple[float, ...] = field(default=(0.0,) * 6, metadata={"ge": -360, "le": 360})
+    # true time = lidar timestamp + this (on top of the rig's time_offset_s)
+    lidar_time_offset_s: float = field(default=0.0, metadata={"ge": -1, "le": 1, "unit": "s"})
+    # None: calibration for the cross-survey, else survey
+    scene: str | None = field(default=None, metadata={"choices": tuple(SCENES)})
+
+    def check(self, where: str) -> None:
+        if len(self.lidar_mount_error) not in (3, 6):
+            raise ConfigError(f"{where}.lidar_mount_error = {list(self.lidar_mount_error)}: allowed: roll, pitch, yaw "
+                              "(deg) and optionally dx, dy, dz (m)")
 
     def flown_rig(self) -> Rig:
         """The rig as flown: the rig file's, with the lidar mounting and clock errors applied."""
@@ -77,9 +87,20 @@ def _start_unix(spec: SimulationSpec) -> float:
     return float(np.datetime64(spec.start_utc, "ms").astype(np.int64)) / 1e3
 
 
-def run(spec: SimulationSpec, out, progress: Callable[[float], None] | None = None) -> SimulationResult:
-    """Simulate and write the flight folder ``out``; returns the truth and what was written."""
+def run(spec: SimulationSpec, out, progress: Callable[[float], None] | None = None, *,
+        force: bool = False) -> SimulationResult:
+    """Simulate and write the flight folder ``out`` (which must be absent or empty unless ``force``:
+    then it is replaced whole); nothing is left of a failed or interrupted run. Returns the truth
+    and what was written."""
     out = Path(out)
+    check_rig(spec.rig)
+    schema.check(spec, "simulation")
+    with staged_folder(out, force=force) as folder:
+        truth, duration, counts = _write_flight(spec, folder, out.name, progress)
+    return SimulationResult(out, truth, duration, counts)
+
+
+def _write_flight(spec: SimulationSpec, out: Path, name: str, progress) -> tuple:
     (out / "raw").mkdir(parents=True, exist_ok=True)
     (out / "truth").mkdir(parents=True, exist_ok=True)
     mission = missions.by_name(spec.mission)
@@ -92,8 +113,6 @@ def run(spec: SimulationSpec, out, progress: Callable[[float], None] | None = No
     start_gps = float(timebase.utc_to_gps(start_unix))
     origin = (np.radians(spec.origin_lat_deg), np.radians(spec.origin_lon_deg), spec.origin_h_m)
     scene_name = spec.scene or ("calibration" if mission.name == "cross-survey" else "survey")
-    if scene_name not in SCENES:
-        raise ConfigError(f"--scene {scene_name!r}: one of {', '.join(SCENES)}")
     scene = SCENES[scene_name](spec.seed)
     counts = {}
     k = spec.imu_noise_factor
@@ -119,7 +138,7 @@ def run(spec: SimulationSpec, out, progress: Callable[[float], None] | None = No
     if spec.with_lidar:
         counts.update(_write_lidar(out / "raw/lidar.pcap", truth, flown.lidar, spec, scene, start_unix, rng,
                                    progress))
-    meta = {"name": out.name, "simulated": True, "mission": mission.name, "scene_kind": scene_name,
+    meta = {"name": name, "simulated": True, "mission": mission.name, "scene_kind": scene_name,
             "duration_s": float(duration),
             "seed": spec.seed, "start_utc": spec.start_utc + "Z", "start_gps": start_gps,
             "origin_lat_deg": spec.origin_lat_deg, "origin_lon_deg": spec.origin_lon_deg,
@@ -128,7 +147,7 @@ def run(spec: SimulationSpec, out, progress: Callable[[float], None] | None = No
             "truth": "truth/trajectory.parquet", "scene": "truth/scene.json"}
     with atomic_path(out / "flight.toml") as tmp:
         tmp.write_text(dump_flight_toml(spec.rig, meta))
-    return SimulationResult(out, truth, duration, counts)
+    return truth, duration, counts
 
 
 def _write_truth_rig(path: Path, flown: Rig, spec: SimulationSpec) -> None:
@@ -138,8 +157,8 @@ def _write_truth_rig(path: Path, flown: Rig, spec: SimulationSpec) -> None:
     truth = {"about": "the rig as flown; flight.toml holds the rig file the flight was planned with",
              "lidar_mount_error_deg": err[:3], "lidar_lever_error_m": err[3:6],
              "lidar_time_offset_error_s": float(spec.lidar_time_offset_s)}
-    with atomic_path(path) as tmp:
-        tmp.write_text(tomli_w.dumps({"truth": truth, "rig": flown.to_dict()}))
+    with atomic_path(path) as tmp:  # a rig file (load_flight_toml): the errors in its [flight] table
+        tmp.write_text(tomli_w.dumps({"flight": truth, "rig": flown.to_dict()}))
 
 
 def _write_bytes(path: Path, data: bytes) -> int:

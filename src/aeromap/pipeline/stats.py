@@ -18,6 +18,7 @@ from aeromap.formats import mip, novatel, rtklib_pos, vlp16
 from aeromap.pipeline.files import map_file
 from aeromap.pipeline.lidar import LidarCapture, TimeReference, ValidityResult, capture_validity
 from aeromap.pipeline.navdata import pos_table
+from aeromap.rig import Rig, load_flight_toml
 
 GAP_FACTOR = 5.0  # a sensor is invalid across a step longer than this many nominal periods
 
@@ -43,10 +44,12 @@ def _lo_mean_hi(x) -> dict:
     return {"min": float(x.min()), "mean": float(x.mean()), "max": float(x.max())}
 
 
-def lidar_stats(path: Path, ref: TimeReference | None = None, validity: ValidityResult | None = None
-                ) -> tuple[dict, np.ndarray, tuple]:
-    """``ref`` and ``validity``: the capture's time reference and packet validity when already known."""
-    cap = LidarCapture(path)
+def lidar_stats(path: Path, ref: TimeReference | None = None, validity: ValidityResult | None = None, *,
+                rig: Rig | None = None) -> tuple[dict, np.ndarray, tuple]:
+    """``ref`` and ``validity``: the capture's time reference and packet validity when already known;
+    ``rig``: the flight's (its lidar ports), else the VLP-16's default ports."""
+    ports = {} if rig is None else {"data_port": rig.lidar.data_port, "position_port": rig.lidar.position_port}
+    cap = LidarCapture(path, **ports)
     ref = cap.time_reference() if ref is None else ref
     pos = ref.position
     validity = capture_validity(cap, ref=ref) if validity is None else validity  # thesis 3.2.3, as the clouds
@@ -96,6 +99,8 @@ def gnss_stats(path: Path) -> tuple[dict, np.ndarray, tuple]:
         errors = 0
     else:
         data = novatel.parse(map_file(path))
+        if "bestpos" not in data.logs:
+            raise AeromapError(f"{path}: no BESTPOS log (the position solution) in {data.skipped.total} bytes skipped")
         bp = data.logs["bestpos"]
         t = bp["t_gps"]
         ok = (bp["sol_status"] == 0) & (bp["pos_type"] != 0) & np.isfinite(t)
@@ -119,15 +124,17 @@ def flight_stats(flight, lidar_time: tuple[TimeReference, ValidityResult] | None
     raw = flight / "raw"
     if not raw.is_dir():
         raise AeromapError(f"{flight}: not a flight folder (no raw/ inside)")
+    rig = load_flight_toml(flight / "flight.toml")[0] if (flight / "flight.toml").exists() else None
     sensors, valid, spans = {}, {}, []
     gnss_file = raw / "gnss.novatel" if (raw / "gnss.novatel").exists() else raw / "gnss.pos"
-    for name, path, fn in (("lidar", raw / "lidar.pcap", lidar_stats), ("imu", raw / "imu.mip", imu_stats),
+    lidar = lambda p: lidar_stats(p, *(lidar_time or ()), rig=rig)  # noqa: E731
+    for name, path, fn in (("lidar", raw / "lidar.pcap", lidar), ("imu", raw / "imu.mip", imu_stats),
                            ("gnss", gnss_file, gnss_stats)):
         if not path.exists():
             sensors[name] = {"file": str(path), "records": 0, "valid": 0, "rate_hz": None, "missing": True}
             valid[name] = np.empty((0, 2))
             continue
-        sensors[name], valid[name], span = fn(path, *lidar_time) if name == "lidar" and lidar_time else fn(path)
+        sensors[name], valid[name], span = fn(path)
         spans.append(span)
     starts = [s[0] for s in spans if np.isfinite(s[0])]
     ends = [s[1] for s in spans if np.isfinite(s[1])]

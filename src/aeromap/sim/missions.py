@@ -82,24 +82,38 @@ def from_file(path) -> Mission:
     header; ``# yaw_deg=..``, ``# speed=..`` comments)."""
     path = Path(path)
     yaw, speed, rows = 0.0, 5.0, []
-    for line in path.read_text().splitlines():
+    try:
+        text = path.read_bytes().decode("utf-8")
+    except UnicodeDecodeError:
+        raise ConfigError(f"{path}: not a text file; expected waypoint lines 'n,e,d' (m, NED)") from None
+    for line in text.splitlines():
         line = line.strip()
         if not line:
             continue
         if line.startswith("#"):
             for key, value in (kv.split("=", 1) for kv in line[1:].replace(" ", "").split(",") if "=" in kv):
+                if key not in ("yaw_deg", "speed"):
+                    continue
+                try:
+                    number = float(value)
+                except ValueError:
+                    raise ConfigError(f"{path}: '# {key}={value}' is not a number") from None
                 if key == "yaw_deg":
-                    yaw = np.radians(float(value))
-                elif key == "speed":
-                    speed = float(value)
+                    yaw = np.radians(number)
+                else:
+                    speed = number
             continue
         try:
             rows.append([float(v) for v in line.replace(";", ",").split(",")[:4]])
         except ValueError:
             if rows:
                 raise ConfigError(f"{path}: waypoint line {line!r} is not numbers n,e,d[,yaw_deg]") from None
-    if not rows or any(len(r) not in (3, 4) for r in rows) or len({len(r) for r in rows}) > 1:
-        raise ConfigError(f"{path}: expected waypoint lines 'n,e,d' (m, NED) or 'n,e,d,yaw_deg', all alike")
+    if (not rows or any(len(r) not in (3, 4) for r in rows) or len({len(r) for r in rows}) > 1
+            or not np.isfinite(rows).all()):
+        raise ConfigError(f"{path}: expected waypoint lines 'n,e,d' (m, NED) or 'n,e,d,yaw_deg', all alike, "
+                          "finite numbers")
+    if not (np.isfinite(speed) and speed > 0 and np.isfinite(yaw)):
+        raise ConfigError(f"{path}: '# speed={speed:g}' or the yaw is not allowed; allowed: speed > 0 m/s, a finite yaw")
     wp = np.asarray(rows)
     per_waypoint = tuple(np.radians(wp[:, 3]).tolist()) if wp.shape[1] == 4 else None
     return Mission(path.stem, wp[:, :3], yaw, speed, waypoint_yaw=per_waypoint)
