@@ -200,6 +200,22 @@ CASES = [
     ("serve", "serve --root {ws} --status-port 0", ["--status-port 0", ">= 1"]),
     ("demo", "demo --duration 0 --out {ws}/demo", ["--duration 0", "> 6"]),
     ("demo", "demo --out {ws}/afile --duration 10", ["afile"]),
+    ("calibrate", "calibrate {ws}/missing", ["missing", "flight.toml"]),
+    ("calibrate", "calibrate {ws}/dir", ["dir", "flight.toml"]),
+    ("calibrate", "calibrate {ws}/flight_badpcap --trajectory truth", ["lidar.pcap", "pcap magic"]),
+    ("calibrate", "calibrate {ws}/flight_nopcap --trajectory truth", ["lidar.pcap", "no such file"]),
+    ("calibrate", "calibrate {flight} --trajectory truth", ["flight line", "overlapping lines"]),
+    ("calibrate", "calibrate {flight} --estimate boresight,scale", ["--estimate", "scale", "lever"]),
+    ("calibrate", "calibrate {flight} --packets 0", ["--packets 0", "> 0"]),
+    ("calibrate", "calibrate {flight} --trajectory foo", ["--trajectory foo", "kf18"]),
+    ("cloud", "cloud {flight} --out {ws}/c.las --rig {ws}/missing.toml", ["missing.toml"]),
+    ("cloud", "cloud {flight} --out {ws}/c.las --rig {ws}/binary.toml", ["binary.toml", "not a text file"]),
+    ("cloud", "cloud {flight} --out {ws}/c.las --trajectory truth --strip-adjust",
+     ["--strip-adjust", "aeromap calibrate"]),
+    ("cloud", "cloud {pcap} --out {ws}/c.las --rig {rig}", ["bare capture", "--rig"]),
+    ("simulate", "simulate {ws}/new --lidar-mount-error 1,2", ["--lidar-mount-error", "ROLL,PITCH,YAW"]),
+    ("simulate", "simulate {ws}/new --lidar-time-offset 5", ["--lidar-time-offset 5", "<= 1"]),
+    ("simulate", "simulate {ws}/new --scene moon", ["--scene moon", "calibration"]),
 ]
 
 reliability.expect("bad_inputs", len(CASES))
@@ -268,6 +284,10 @@ def _workspace(tmp_path_factory, data_dir_module, busy_port: int) -> dict:
                        ("flight_empty", ""), ("flight_rig5", "rig = 5\n")):
         shutil.copytree(flight, root / name)
         (root / name / "flight.toml").write_text(text)
+    for name in ("flight_badpcap", "flight_nopcap"):  # a lidar capture that is garbage, or none
+        shutil.copytree(flight, root / name)
+    shutil.copyfile(root / "random.bin", root / "flight_badpcap/raw/lidar.pcap")
+    (root / "flight_nopcap/raw/lidar.pcap").unlink()
     # an IMU CSV at 250 Hz over the flight's GNSS span (GPS seconds), and the same in 1980
     t = np.arange(1000) / 250.0 + float(load_gnss(flight, Rig()).t[0])
     rows = np.column_stack([np.zeros((len(t), 2)), np.ones(len(t)), np.zeros((len(t), 3)), t])

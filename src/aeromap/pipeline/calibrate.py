@@ -47,12 +47,11 @@ def parse_estimate(text: str | None) -> tuple[str, ...]:
     return tuple(dict.fromkeys(["boresight", *names]))
 
 
-def lidar_points(flight: Flight, rig: Rig, traj, *, packets: int = DEFAULT_PACKETS, seed: int = 0,
-                 t_u: float = 0.05):
-    """Returns of a random subset of about ``packets`` valid data packets inside the trajectory:
-    (t: lidar time + the rig's time offset (GPS s), xyz_sensor (n, 3), packets decoded, packets valid)."""
-    capture = LidarCapture(flight.raw("lidar.pcap"), data_port=rig.lidar.data_port,
-                           position_port=rig.lidar.position_port)
+def lidar_points(flight: Flight, capture: LidarCapture, rig: Rig, traj, *, packets: int = DEFAULT_PACKETS,
+                 seed: int = 0, t_u: float = 0.05):
+    """Returns of a random subset of about ``packets`` valid data packets of the flight's
+    ``capture`` inside the trajectory: (t: lidar time + the rig's time offset (GPS s), xyz_sensor
+    (n, 3), packets decoded, packets valid)."""
     lidar_time = products.lidar_time(flight, t_u)
     valid = lidar_time.validity.valid
     rng = np.random.default_rng(seed)
@@ -102,6 +101,8 @@ def calibrate(flight, *, estimate=("boresight",), out=None, trajectory: str = "i
     estimate = parse_estimate(estimate if isinstance(estimate, str) else ",".join(estimate))
     fl = Flight.open(flight)
     flight, rig = fl.path, fl.rig
+    capture = LidarCapture(fl.raw("lidar.pcap"), data_port=rig.lidar.data_port,  # a bad capture: said first
+                           position_port=rig.lidar.position_port)
     tr = products.resolve_trajectory(fl, trajectory, load_config(flight))
     traj = Trajectory(tr.t_gps, tr.pos_ned, tr.rpy, tr.pos_sd, tr.rpy_sd)
     lines_traj = flight_lines(tr.t_gps, tr.pos_ned)
@@ -109,7 +110,7 @@ def calibrate(flight, *, estimate=("boresight",), out=None, trajectory: str = "i
     if len(spans) < 2:
         raise ConfigError(f"{flight}: {len(spans)} flight line(s): a calibration needs overlapping lines")
     clock = {"trajectory": time.perf_counter() - started}
-    t, xyz, n_packets, n_valid = lidar_points(fl, rig, traj, packets=packets, seed=seed)
+    t, xyz, n_packets, n_valid = lidar_points(fl, capture, rig, traj, packets=packets, seed=seed)
     line = lines_traj[np.clip(np.searchsorted(tr.t_gps, t), 0, len(lines_traj) - 1)]
     clock["points"] = time.perf_counter() - started - clock["trajectory"]
     mounting = rig.lidar.mounting
