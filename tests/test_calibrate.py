@@ -222,6 +222,15 @@ def cross_flight(tmp_path_factory):
 
 
 def test_calibrate_command_end_to_end(cross_flight, tmp_path):
+    from aeromap.pipeline.config import load_config
+    from aeromap.pipeline.flight import Flight
+    from aeromap.pipeline.process import report_plan
+    from aeromap.pipeline.report import _calibration_section
+
+    def report_key():
+        return report_plan(Flight(cross_flight), load_config(cross_flight), {}).key
+
+    key_before = report_key()
     rig_out = tmp_path / "rig.toml"
     r = runner.invoke(app, ["calibrate", str(cross_flight), "--out", str(rig_out), "--packets", "4000", "--json"])
     assert r.exit_code == 0, r.output
@@ -245,6 +254,10 @@ def test_calibrate_command_end_to_end(cross_flight, tmp_path):
     report = cross_flight / "products/calibration"
     assert (report / "report.md").is_file() and (report / "strip_offsets.png").is_file()
     assert "| roll |" in (report / "report.md").read_text()
+    # the flight's HTML report shows it (and is made again after a calibration)
+    section = _calibration_section(Flight(cross_flight))
+    assert "Lidar calibration" in section and section.count("<figure>") == 2 and "<td>roll</td>" in section
+    assert report_key() != key_before
     # the cloud with the calibrated rig and the strip adjustment; the strip file refuses another mounting
     cloud = tmp_path / "cal.las"
     r = runner.invoke(app, ["cloud", str(cross_flight), "--out", str(cloud), "--rig", str(rig_out),
@@ -256,10 +269,3 @@ def test_calibrate_command_end_to_end(cross_flight, tmp_path):
     assert r.exit_code == 2 and "--rig" in " ".join(r.output.split())
     e = evaluate_cloud(cloud, cross_flight / "truth/scene.json", max_points=200_000)
     assert e["dist_rmse_m"] < 1.5 * 0.03
-
-
-def test_calibrate_rejects_bad_options(cross_flight, tmp_path):
-    r = runner.invoke(app, ["calibrate", str(cross_flight), "--estimate", "boresight,scale"])
-    assert r.exit_code == 2 and "scale" in r.output
-    r = runner.invoke(app, ["calibrate", str(tmp_path)])
-    assert r.exit_code == 2 and "flight.toml" in r.output

@@ -26,7 +26,7 @@ from aeromap.cloud.strips import (StripCorrections, adjust_strips, line_spans, o
                                   strip_offsets)
 from aeromap.errors import ConfigError
 from aeromap.pipeline import products
-from aeromap.pipeline.calibration_report import write_report
+from aeromap.pipeline.calibration_report import REPORT_DIR, write_report
 from aeromap.pipeline.config import load_config
 from aeromap.pipeline.files import atomic_path
 from aeromap.pipeline.flight import Flight
@@ -139,7 +139,7 @@ def calibrate(flight, *, estimate=("boresight",), out=None, trajectory: str = "i
     new_rig = calibrated_rig(rig, cal.x, flight)
     folder = fl.products
     out = Path(out) if out else folder / "rig_calibrated.toml"
-    report_dir = Path(report_dir) if report_dir else folder / "calibration"
+    report_dir = Path(report_dir) if report_dir else flight / REPORT_DIR
     summary = _summary(flight, tr.label, trajectory, estimate, cal, strips, summaries, thickness, planes,
                        n_packets, n_valid, len(t), out, report_dir)
     _write_rig(out, new_rig, summary)

@@ -13,6 +13,10 @@ from aeromap.cloud.planes import KINDS
 from aeromap.pipeline.files import atomic_path
 
 STAGES = (("before", "rig file"), ("after", "calibrated"), ("after_strip_adjust", "calibrated + strip adjustment"))
+REPORT_DIR = "products/calibration"  # the default report folder, inside the flight
+FIGURES = ("strip_offsets.png", "line_pairs.png")
+# what the flight's HTML report shows of the last calibration (relative to the flight folder)
+SHOWN_FILES = (f"{REPORT_DIR}/report.json", *(f"{REPORT_DIR}/{name}" for name in FIGURES))
 
 
 def _cm(v) -> str:
@@ -75,12 +79,7 @@ def draw_figures(report_dir: Path, s: dict, offsets: dict) -> list[str]:
         ax.set_title(f"{kind} planes")
         ax.set_xlabel("offset between lines along the normal (cm)")
         ax.legend(fontsize=7)
-    fig.tight_layout()
-    path = report_dir / "strip_offsets.png"
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, dpi=110, format="png")
-    plt.close(fig)
-    written.append(str(path))
+    written.append(_save(fig, report_dir / FIGURES[0]))
     pairs = list(s["strip_offsets"]["before"]["per_line_pair"])
     if pairs:
         fig, ax = plt.subplots(figsize=(max(6, 0.35 * len(pairs)), 3.6))
@@ -92,13 +91,18 @@ def draw_figures(report_dir: Path, s: dict, offsets: dict) -> list[str]:
         ax.set_ylabel("strip offset RMS (cm)")
         ax.set_xlabel("flight line pair")
         ax.legend(fontsize=8)
-        fig.tight_layout()
-        path = report_dir / "line_pairs.png"
-        with atomic_path(path) as tmp:
-            fig.savefig(tmp, dpi=110, format="png")
-        plt.close(fig)
-        written.append(str(path))
+        written.append(_save(fig, report_dir / FIGURES[1]))
     return written
+
+
+def _save(fig, path: Path) -> str:
+    import matplotlib.pyplot as plt
+
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=110, format="png")
+    plt.close(fig)
+    return str(path)
 
 
 def write_report(report_dir: Path, summary: dict, offsets: dict, *, figures: bool = True) -> None:

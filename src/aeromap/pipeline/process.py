@@ -86,7 +86,9 @@ REFERENCE_FILES = ("truth/trajectory.parquet", "truth/scene.json", "reference/au
 
 def report_plan(flight: Flight, config: ProcessingConfig, upstream: dict) -> products.Plan:
     """``upstream``: the keys of the products the report shows (stage -> key)."""
-    extra = [flight.path / rel for rel in REFERENCE_FILES if (flight.path / rel).exists()]
+    from aeromap.pipeline.calibration_report import SHOWN_FILES
+
+    extra = [flight.path / rel for rel in REFERENCE_FILES + SHOWN_FILES if (flight.path / rel).exists()]
     payload = {"config": config.section("report"), "upstream": dict(upstream),
                "files": flight.manifest.digests(extra)}
     return products.plan("report", "report", payload, [flight.products / "report.html"])

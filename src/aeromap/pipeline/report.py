@@ -3,8 +3,9 @@
 Sections: a summary, the sensors' statistics and validity timeline (the ``tables`` product),
 the track on a map-like plot, altitude and attitude over time, GNSS residuals (innovations)
 with their ±3σ bounds and rejected epochs marked, the NIS against its chi-square gate, a
-top-down image of the cloud (its preview subsample), and, for a simulated flight, the
-trajectory's and the cloud's errors against the truth.
+top-down image of the cloud (its preview subsample), the lidar calibration of ``aeromap
+calibrate`` when it was run (parameters, strip offsets before/after, its figures), and, for a
+simulated flight, the trajectory's and the cloud's errors against the truth.
 """
 
 from __future__ import annotations
@@ -276,6 +277,26 @@ def _truth_section(flight, traj_path: Path, preview: dict | None) -> tuple[str, 
     return "<section>" + "".join(parts) + "</section>", out
 
 
+def _calibration_section(flight) -> str:
+    """The last ``aeromap calibrate`` of this flight (its default report folder), or ''."""
+    from aeromap.pipeline.calibration_report import FIGURES, REPORT_DIR, STAGES
+
+    folder = flight.path / REPORT_DIR
+    if not (folder / "report.json").is_file():
+        return ""
+    s = json.loads((folder / "report.json").read_text())
+    rows = [[r["parameter"], r["value"], r["sd"], r["unit"], r["note"]] for r in s["parameters"]]
+    offsets = [[label, s["strip_offsets"][key]["rmse_m"]] for key, label in STAGES]
+    parts = ["<h2>Lidar calibration</h2>",
+             f"<p>{html.escape(', '.join(s['estimate']))} from {s['planes']['count']} planes along "
+             f"{html.escape(s['trajectory'])} (mounting relative to the rig file).</p>",
+             _table(rows, ["parameter", "value", "sd", "unit", "note"]),
+             _table(offsets, ["strip offsets", "RMS (m)"])]
+    parts += [_img(base64.b64encode((folder / name).read_bytes()).decode(), name[:-4].replace("_", " "))
+              for name in FIGURES if (folder / name).is_file()]
+    return "<section>" + "".join(parts) + "</section>"
+
+
 def _reference_section(flight, traj_path: Path) -> tuple[str, dict]:
     """Agreement with a reference estimate (e.g. the autopilot's EKF in ``reference/``): no truth."""
     from aeromap.pipeline import evaluate
@@ -355,6 +376,10 @@ def write_report(flight, config, made: dict, out: Path) -> dict:
                                  ["points written", "returns decoded", "flight lines", "CRS", "file"])
                         + _img(cloud_figure(preview, cloud_meta["crs"]), "the cloud from above") + "</section>")
         figures += 1
+    calibration = _calibration_section(flight)
+    if calibration:
+        sections.append(calibration)
+        figures += calibration.count("<figure>")
     evaluation = {}
     if traj is not None and flight.simulated:
         html_part, evaluation = _truth_section(flight, Path(made["trajectory"].files[0]), preview)
