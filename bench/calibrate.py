@@ -15,7 +15,10 @@ own benchmark), then times ``aeromap calibrate`` (two cores) and prints:
   noise (goal: <= 1.5x);
 - the wall time against the flight's duration (goal: a 10-minute flight in <= 60 s);
 - with ``--zero-duration S`` a second flight without mounting error: what the calibration changes
-  (goal: nothing beyond its own sd).
+  (goal: nothing beyond its own sd);
+- the trajectory's own attitude sd and its mean attitude error against the truth (what a
+  self-calibration along that trajectory cannot tell from a boresight error), and with
+  ``--also-truth`` the angles found along the true trajectory (the method without the filter's errors).
 """
 
 from __future__ import annotations
@@ -62,6 +65,24 @@ def angles(s: dict, truth) -> None:
               f"goal |error| <= 0.01 and <= 3 sd: {flag}")
 
 
+def attitude_error(flight: Path, s: dict) -> None:
+    """The trajectory's mean attitude error against the truth over the flight (deg), beside its sd."""
+    from aeromap.pipeline.tables import read_table
+
+    sd = s.get("trajectory_attitude_sd_deg")
+    if s["trajectory_kind"] == "truth" or sd is None:
+        return
+    got = read_table(flight / f"products/trajectory_{s['trajectory_kind']}.parquet")
+    truth = read_table(flight / "truth/trajectory.parquet")
+    mean = [float(np.degrees(np.mean(np.angle(np.exp(1j * (got[k] - np.interp(got["t_gps"], truth["t_gps"],
+                                                                                np.unwrap(truth[k]))))))))
+            for k in ("roll", "pitch", "yaw")]
+    lines = s["rounds"][-1]["lines"]
+    print(f"[trajectory] attitude sd at the plane points (roll, pitch, yaw) {np.round(sd, 4).tolist()} deg "
+          f"(/ sqrt({lines} lines): {np.round(np.asarray(sd) / np.sqrt(lines), 4).tolist()}); its mean error "
+          f"against the truth {np.round(mean, 4).tolist()} deg")
+
+
 def cloud_rms(flight: Path, rig: Path, strip: bool, out: Path) -> dict:
     from aeromap.pipeline.cloud import build_cloud
     from aeromap.pipeline.cloud_accuracy import evaluate_cloud
@@ -84,6 +105,7 @@ def main():
     ap.add_argument("--flight", type=Path, help="an existing cross-survey flight folder (truth/rig.toml)")
     ap.add_argument("--zero-duration", type=float, default=0.0, help="also calibrate a flight without error")
     ap.add_argument("--seed", type=int, default=7)
+    ap.add_argument("--also-truth", action="store_true", help="also calibrate along the true trajectory")
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
@@ -103,6 +125,7 @@ def main():
               f"{s['points']['packets_valid']} packets; {s['planes']}; on planes {s['points']['on_planes']}; "
               f"noise {s['noise']}")
         angles(s, truth)
+        attitude_error(flight, s)
         noise = truth_doc[0].lidar.range_noise_sd_m
         after = s["strip_offset_rmse_after_strip_adjust_m"]
         print(f"[strips] RMS before {100 * s['strip_offset_rmse_before_m']:.2f} cm, calibrated "
@@ -120,11 +143,17 @@ def main():
         ratio = cal_cloud["dist_rmse_m"] / true_cloud["dist_rmse_m"]
         print(f"[cloud] calibrated / true mounting RMS = {ratio:.3f} (goal <= 1.1: {'ok' if ratio <= 1.1 else 'MISSED'}); "
               f"with strip adjustment {cal_strip['dist_rmse_m'] / true_cloud['dist_rmse_m']:.3f}")
+        if args.also_truth:  # last: it rewrites the flight's strip adjustment
+            along = calibrate(flight, out=tmp / "rig_truth.toml", report_dir=tmp / "report_truth", trajectory="truth",
+                              figures=False)
+            print("[angles] along the true trajectory:")
+            angles(along, truth)
         if args.zero_duration:
             zero = tmp / "zero"
             simulate(zero, args.zero_duration, (0.0, 0.0, 0.0), args.seed + 1)
             trajectory(zero)
             z = calibrate(zero, out=tmp / "zero_rig.toml", report_dir=tmp / "zero_report")
+            attitude_error(zero, z)
             for name, f, d in zip(("roll", "pitch", "yaw"), z["boresight_deg"], z["boresight_sd_deg"]):
                 print(f"[no error] {name:<5} found {f:+.5f} deg sd {d:.5f} ({f / d:+.1f} sd; goal within 3 sd: "
                       f"{'ok' if abs(f) <= 3 * d else 'MISSED'})")

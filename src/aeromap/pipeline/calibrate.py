@@ -142,6 +142,7 @@ def calibrate(flight, *, estimate=("boresight",), out=None, trajectory: str = "i
     report_dir = Path(report_dir) if report_dir else flight / REPORT_DIR
     summary = _summary(flight, tr.label, trajectory, estimate, cal, strips, summaries, thickness, planes,
                        n_packets, n_valid, len(t), out, report_dir)
+    summary["trajectory_attitude_sd_deg"] = _attitude_sd_deg(traj, t[cal.planes.point])
     _write_rig(out, new_rig, summary)
     _write_strips(folder / STRIP_FILE, flight, tr, new_rig, strips, drift)
     summary["strip_adjustment"] = str(folder / STRIP_FILE)
@@ -150,6 +151,16 @@ def calibrate(flight, *, estimate=("boresight",), out=None, trajectory: str = "i
     summary["wall_time_s"] = round(time.perf_counter() - started, 3)
     write_report(report_dir, summary, offsets, figures=figures)
     return summary
+
+
+def _attitude_sd_deg(traj: Trajectory, t) -> list | None:
+    """The trajectory's own attitude sd (roll, pitch, yaw; deg) averaged over times ``t``, or None.
+    An attitude error the trajectory keeps over many lines turns every point as a boresight error
+    does: the flight cannot tell the two apart, so the boresight's sd leaves it out and this says
+    how large it may be (fully shared: this much; independent per line: this over sqrt(lines))."""
+    if traj.rpy_sd is None:
+        return None
+    return np.degrees(traj.sd_at(t, 0.0, 0.0)[1].mean(0)).tolist()
 
 
 def _value(cal, j, scale=1.0):

@@ -35,6 +35,11 @@ def markdown(s: dict) -> str:
         value = "not determined" if row["value"] is None else f"{row['value']:+.5f} {row['unit']}"
         sd = "-" if row["sd"] is None else f"{row['sd']:.5f}"
         out.append(f"| {row['parameter']} | {value} | {sd} | {_cm(row['displacement_sd_m'])} cm | {row['note']} |")
+    att = s.get("trajectory_attitude_sd_deg")
+    if att is not None:
+        out += ["", "The trajectory's own attitude sd at the plane points: roll {:.4f}, pitch {:.4f}, yaw {:.4f} deg. "
+                "An attitude error the trajectory keeps over many lines turns the points as a boresight error does; "
+                "the sd above leaves it out (docs/calibration.md).".format(*att)]
     if s["tradeoffs"]:
         out += ["", "Correlated beyond 0.9: " + "; ".join(f"{t['a']} / {t['b']} ({t['correlation']:+.2f})"
                                                          for t in s["tradeoffs"])]
