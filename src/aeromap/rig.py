@@ -64,6 +64,16 @@ class Mounting:
         schema.check(m, where)
         return m
 
+    def turned(self, rpy_body_rad=(0.0, 0.0, 0.0), lever_offset_m=(0.0, 0.0, 0.0)) -> "Mounting":
+        """This mounting turned by a small rotation in the body frame and moved by an offset:
+        ``rotation' = euler_to_dcm(roll, pitch, yaw) @ rotation``, ``lever' = lever + offset``
+        (rad, m; body FRD). Roll turns about the body's forward axis. This is the convention of a
+        boresight (mounting) error: the simulator's ``--lidar-mount-error`` and what ``aeromap
+        calibrate`` finds."""
+        R = euler_to_dcm(*np.asarray(rpy_body_rad, np.float64)) @ self.C_sensor_to_body
+        lever = np.asarray(self.lever_arm_m, np.float64) + np.asarray(lever_offset_m, np.float64)
+        return Mounting(tuple(map(tuple, R.tolist())), tuple(float(v) for v in lever))
+
     def to_dict(self) -> dict:
         out = {"mounting_matrix": [list(r) for r in self.rotation], "lever_arm_m": list(self.lever_arm_m)}
         roll, pitch, yaw = dcm_to_euler(self.C_sensor_to_body)
@@ -142,6 +152,10 @@ class LidarConfig:
     rpm: float = field(default=600.0, metadata={"ge": 300, "le": 1200, "unit": "rev/min"})
     return_mode: str = field(default="strongest", metadata={"choices": ("strongest", "last", "dual")})
     range_noise_sd_m: float = field(default=0.03, metadata={"ge": 0, "unit": "m"})
+    # added to the lidar's timestamps to give the trajectory's GPS time
+    time_offset_s: float = field(default=0.0, metadata={"ge": -1, "le": 1, "unit": "s"})
+    calibrated_utc: str = ""  # when the mounting / time offset were last calibrated (aeromap calibrate)
+    calibrated_from: str = ""  # the flight they were calibrated from
     min_range_m: float = field(default=0.5, metadata={"ge": 0, "unit": "m"})
     max_range_m: float = field(default=100.0, metadata={"gt": 0, "unit": "m"})
     # measured on real VLP-16 captures
@@ -259,7 +273,8 @@ class FlightMeta:
                               "or none (then the first GNSS epoch is the origin)")
 
 
-FLIGHT_TOML_TABLES = ("flight", "rig")
+# [calibration]: how the lidar mounting was found (aeromap calibrate's rig file); a record, not read back
+FLIGHT_TOML_TABLES = ("flight", "rig", "calibration")
 
 
 def load_flight_toml(path) -> tuple[Rig, dict]:
@@ -287,6 +302,8 @@ def load_flight_toml(path) -> tuple[Rig, dict]:
         flight = data.get("flight", {})
         if not isinstance(flight, dict):
             raise ConfigError(f"flight = {flight!r}: not a table")
+        if not isinstance(data.get("calibration", {}), dict):
+            raise ConfigError(f"calibration = {data['calibration']!r}: not a table")
         schema.from_table(FlightMeta, flight, "flight", keep_unknown=True)
         return Rig.from_dict(data["rig"]), flight
     except ConfigError as e:

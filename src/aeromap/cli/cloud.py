@@ -39,7 +39,11 @@ def cloud_cmd(source: Path = typer.Argument(..., help="Flight folder, or a bare 
               chunk_seconds: float = typer.Option(None, parser=number(gt=0, unit="s"),
                                                   help="Capture seconds per processing chunk (memory)."),
               pose: str = typer.Option(None, help="Bare capture: static pose N,E,D,ROLL,PITCH,YAW (m, deg) "
-                                                  "into a local frame; default: the sensor frame.")):
+                                                  "into a local frame; default: the sensor frame."),
+              rig: Path = typer.Option(None, help="Rig file whose lidar mounting and time offset to use instead "
+                                                  "of the flight's (e.g. FLIGHT/products/rig_calibrated.toml)."),
+              strip_adjust: bool = typer.Option(False, "--strip-adjust", help="Apply the per-line strip "
+                                                "corrections of aeromap calibrate (products/strip_adjustment.json).")):
     """Georeference valid lidar returns along a trajectory and write LAS/LAZ with its CRS
     (a bare capture: in the sensor frame or with a static pose)."""
     check_range_pair(min_range, max_range)
@@ -52,7 +56,8 @@ def cloud_cmd(source: Path = typer.Argument(..., help="Flight folder, or a bare 
         task = bar.add_task("cloud", total=size)
         s = build_cloud(source, out, trajectory=trajectory, crs=crs, t_u=t_u, min_range=min_range,
                         max_range=max_range, returns=returns, chunk_seconds=chunk_seconds, pose=pose,
-                        vertical=vertical, las_version=las_version, wkt=wkt,
+                        vertical=vertical, las_version=las_version, wkt=wkt, rig=rig,
+                        strip_adjust=strip_adjust,
                         progress=lambda pos: bar.update(task, completed=pos))
     con = Console()
     if "trajectory" in s:

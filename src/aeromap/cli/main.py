@@ -20,8 +20,8 @@ import typer
 from typer.core import TyperGroup
 
 from aeromap import __version__
-from aeromap.cli import (cloud, demo, evaluate, field, importers, inspect, lidar, noise, process, serve, simulate,
-                         stats, trajectory)
+from aeromap.cli import (calibrate, cloud, demo, evaluate, field, importers, inspect, lidar, noise, process, serve,
+                         simulate, stats, trajectory)
 from aeromap.cli.common import error_line, is_finite_number, say
 from aeromap.errors import AeromapError, ConfigError
 
@@ -155,6 +155,7 @@ app.command("demo")(demo.demo_cmd)
 app.command("stats")(stats.stats_cmd)
 app.command("simulate")(simulate.simulate_cmd)
 app.command("cloud")(cloud.cloud_cmd)
+app.command("calibrate")(calibrate.calibrate_cmd)
 app.command("trajectory")(trajectory.trajectory_cmd)
 app.add_typer(evaluate.app, name="evaluate")
 app.command("record")(field.record_cmd)

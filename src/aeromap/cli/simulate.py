@@ -12,6 +12,7 @@ from aeromap.cli.common import choice, number, rig_value, warn
 from aeromap.errors import ConfigError
 from aeromap.rig import GnssConfig, ImuConfig, LidarConfig, Rig, load_flight_toml
 from aeromap.sim import MAX_DURATION_S, MAX_SEED
+from aeromap.sim.scene import SCENES
 
 
 def _windows(text: list[str], what: str) -> list[tuple[float, float]]:
@@ -27,20 +28,22 @@ def _windows(text: list[str], what: str) -> list[tuple[float, float]]:
     return out
 
 
-def _angles(text: str) -> tuple:
+def _numbers(text: str, what: str, counts: tuple[int, ...], meaning: str) -> tuple[float, ...]:
+    """Comma-separated numbers, as many as one of ``counts``, each within -360..360."""
     try:
         values = tuple(float(v) for v in text.split(","))
     except ValueError:
         values = ()
-    if len(values) != 3 or not all(abs(v) <= 360 for v in values):
-        raise ConfigError(f"--imu-mounting {text!r}: allowed: ROLL,PITCH,YAW in degrees (-360..360)")
+    if len(values) not in counts or not all(abs(v) <= 360 for v in values):
+        raise ConfigError(f"--{what} {text!r}: allowed: {meaning} (-360..360)")
     return values
 
 
 def simulate_cmd(outdir: Path = typer.Argument(..., help="Flight folder to write."),
-                 mission: str = typer.Option("survey", help="survey, hover, static, crab (the survey flown "
-                                                            "sideways), walk (hand-held), vehicle (a car that "
-                                                            "reverses) or a waypoint CSV file (n,e,d)."),
+                 mission: str = typer.Option("survey", help="survey, cross-survey (boresight calibration: cross "
+                                                            "lines at two heights), hover, static, crab (the survey "
+                                                            "flown sideways), walk (hand-held), vehicle (a car that "
+                                                            "reverses) or a waypoint CSV file (n,e,d[,yaw_deg])."),
                  duration: float = typer.Option(None, parser=number(gt=0, le=MAX_DURATION_S, unit="s"),
                                                 help="Seconds to fly (default: one circuit of the mission)."),
                  seed: int = typer.Option(0, parser=number(integer=True, ge=0, le=MAX_SEED),
@@ -69,6 +72,15 @@ def simulate_cmd(outdir: Path = typer.Argument(..., help="Flight folder to write
                                                              "(flight.toml keeps the rig's: a datasheet-only rig)."),
                  no_imu_attitude: bool = typer.Option(False, "--no-imu-attitude",
                                                       help="The IMU outputs no attitude of its own (no MIP 0x82)."),
+                 lidar_mount_error: str = typer.Option(None, help="R,P,Y[,DX,DY,DZ]: the lidar's true mounting is the "
+                                                                  "rig file's turned by R,P,Y (deg, body frame) and "
+                                                                  "moved by DX,DY,DZ (m); truth/rig.toml has it."),
+                 lidar_time_offset: float = typer.Option(0.0, parser=number(ge=-1, le=1, unit="s"),
+                                                         help="The lidar's clock runs this many seconds behind GPS "
+                                                              "time (true = stamp + offset)."),
+                 scene: str = typer.Option(None, parser=choice(*SCENES),
+                                           help="survey (buildings, trees, plates) or calibration (plus gable-roofed "
+                                                "houses); default: calibration for the cross-survey, else survey."),
                  force: bool = typer.Option(False, "--force", help="Replace OUTDIR whole if it is not empty.")):
     """Simulate a flight of the thesis's hexacopter; raw files as a real rig records them, plus the truth.
     OUTDIR must be new or empty (or give --force); nothing is left of a failed run."""
@@ -80,10 +92,14 @@ def simulate_cmd(outdir: Path = typer.Argument(..., help="Flight folder to write
                       gnss_outages=_windows(gnss_outage or [], "gnss-outage") or None, gnss_latency=gnss_latency,
                       pps_lost=_windows(pps_lost or [], "pps-lost") or None, return_mode=return_mode,
                       heading_offset_deg=heading_offset, reorder_fraction=reorder_fraction,
-                      imu_mounting_rpy_deg=_angles(imu_mounting) if imu_mounting else None)
+                      imu_mounting_rpy_deg=_numbers(imu_mounting, "imu-mounting", (3,), "ROLL,PITCH,YAW in degrees")
+                      if imu_mounting else None)
+    mount_error = (_numbers(lidar_mount_error, "lidar-mount-error", (3, 6), "ROLL,PITCH,YAW[,DX,DY,DZ] in deg, m")
+                   if lidar_mount_error else (0.0,) * 6)
     spec = SimulationSpec(mission=mission, duration_s=duration, seed=seed, with_lidar=not no_lidar, rig=rig,
                           env=CALM if calm else Environment(), imu_noise_factor=imu_noise_factor,
-                          imu_attitude=not no_imu_attitude)
+                          imu_attitude=not no_imu_attitude, lidar_mount_error=mount_error,
+                          lidar_time_offset_s=lidar_time_offset, scene=scene)
     con = Console(stderr=True)
     with Progress(TextColumn("simulating lidar"), BarColumn(), TimeRemainingColumn(), console=con,
                   transient=True, disable=not con.is_terminal) as bar:
@@ -99,4 +115,4 @@ def simulate_cmd(outdir: Path = typer.Argument(..., help="Flight folder to write
                     f"{c['gnss_epochs']} epochs ({c['gnss_float_epochs']} float, {c['gnss_outliers']} outliers)"
                     + (f"; raw/lidar.pcap {c['lidar_data_packets']} data + {c['lidar_position_packets']} position "
                        f"packets ({c['lidar_delayed_packets']} delayed)" if 'lidar_data_packets' in c else "")
-                    + "\n  truth/trajectory.parquet, truth/scene.json, flight.toml", highlight=False)
+                    + "\n  truth/trajectory.parquet, truth/scene.json, truth/rig.toml, flight.toml", highlight=False)

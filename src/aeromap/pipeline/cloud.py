@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import json
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numba as nb
@@ -33,6 +34,7 @@ from aeromap.pipeline.las_writer import (NED_AXES, SENSOR_AXES, CloudWriter, bou
                                          return_columns, sensor_frame_records)
 from aeromap.pipeline.lidar import DEFAULT_CHUNK_PACKETS, LidarCapture, decode_capture
 from aeromap.pipeline.scratch import Scratch
+from aeromap.rig import load_flight_toml
 
 
 def utm_epsg(lat_deg: float, lon_deg: float) -> int:
@@ -147,7 +149,8 @@ def build_cloud(source, out, *, trajectory="ins", crs: str | None = None, t_u: f
                 chunk_seconds: float | None = None, pose=None, vertical: str = "ellipsoidal",
                 las_version: str = "1.4", wkt: str = "WKT1", progress=None,
                 config: ProcessingConfig | None = None, threads: int | None = None,
-                preview: Path | None = None, preview_points: int = 200_000) -> dict:
+                preview: Path | None = None, preview_points: int = 200_000, rig=None,
+                strip_adjust: bool = False) -> dict:
     """Write the cloud of a flight folder (or of a bare pcap, see :func:`build_sensor_cloud`) to
     ``out`` (.las/.laz) and ``out``.json; returns the summary.
 
@@ -159,7 +162,10 @@ def build_cloud(source, out, *, trajectory="ins", crs: str | None = None, t_u: f
     flight origin), or any CRS pyproj reads (projected or geographic; a compound CRS brings its
     own vertical); ``vertical``: ellipsoidal, EGM2008, EGM96 or EPSG:XXXX (heights above that
     geoid, through PROJ's grid); ``las_version``: 1.4 (point format 6) or 1.2 (point format 3,
-    GeoTIFF keys); ``wkt``: WKT1 (LAS 1.4 R15, as PDAL writes) or WKT2."""
+    GeoTIFF keys); ``wkt``: WKT1 (LAS 1.4 R15, as PDAL writes) or WKT2. ``rig``: a rig file (or
+    :class:`Rig`) whose lidar mounting and time offset replace the flight's (the one ``aeromap
+    calibrate`` wrote); ``strip_adjust``: add the flight's per-line strip corrections
+    (``products/strip_adjustment.json``, :func:`aeromap.pipeline.calibrate.load_strip_adjustment`)."""
     source, out = Path(source) if not isinstance(source, Flight) else source, Path(out)
     if out.suffix.lower() not in (".las", ".laz"):
         raise ConfigError(f"{out}: the cloud is written as .las or .laz")
@@ -169,13 +175,16 @@ def build_cloud(source, out, *, trajectory="ins", crs: str | None = None, t_u: f
         if vertical not in (None, "ellipsoidal") or crs not in (None, "ned"):
             raise ConfigError(f"{source}: a bare capture is written in its sensor (or --pose) frame; --crs and "
                               "--vertical need a flight folder")
+        if rig is not None or strip_adjust:
+            raise ConfigError(f"{source}: a bare capture has no trajectory; --rig and --strip-adjust need a flight "
+                              "folder")
         return build_sensor_cloud(source, out, min_range=min_range, max_range=max_range, returns=returns,
                                   chunk_seconds=chunk_seconds, pose=pose, las_version=las_version, wkt=wkt,
                                   progress=progress)
     if isinstance(source, Path) and not (source / "flight.toml").exists():
         raise ConfigError(f"{source}: neither a flight folder (flight.toml) nor a capture file")
     flight = Flight.open(source)
-    rig = flight.rig
+    rig, mounting_from = lidar_rig(flight, rig)
     if crs not in (None, "utm", "ned"):  # checked before a trajectory may be computed
         from pyproj import CRS
 
@@ -185,6 +194,11 @@ def build_cloud(source, out, *, trajectory="ins", crs: str | None = None, t_u: f
             raise ConfigError(f"--crs {crs!r}: {e}") from None
     traj = trajectory if isinstance(trajectory, products.Trajectory) else \
         products.resolve_trajectory(flight, trajectory, config or load_config(flight.path))
+    corrections = None
+    if strip_adjust:
+        from aeromap.pipeline.calibrate import load_strip_adjustment
+
+        corrections = load_strip_adjustment(flight.path, rig, traj)
     origin = traj.origin
     target = output_target(crs, origin, vertical=vertical, wkt=wkt, las_version=las_version)
     to_crs = NedToCrs(target.crs, origin, 0.2 * target.scales) if target.crs is not None else None
@@ -211,6 +225,8 @@ def build_cloud(source, out, *, trajectory="ins", crs: str | None = None, t_u: f
                                           with_packet=True, chunk_packets=chunk, progress=progress,
                                           ref=lidar_time.ref, scratch=scratch):
                 n_in += len(cols["x"])
+                if rig.lidar.time_offset_s:  # onto the trajectory's time scale
+                    np.add(cols["t_gps"], rig.lidar.time_offset_s, out=cols["t_gps"])
                 sel, dropped = select_returns(cols, validity.valid, span, returns, change_t, line_after,
                                               alloc=scratch.empty)
                 n_invalid += dropped["invalid"]
@@ -220,6 +236,8 @@ def build_cloud(source, out, *, trajectory="ins", crs: str | None = None, t_u: f
                 timing["decode"] += now - clock
                 pts, scan = georeference_along(track, sel["t_gps"], (sel["x"], sel["y"], sel["z"]), R, lever,
                                                elevation=sel["elevation"], alloc=scratch.empty)
+                if corrections is not None:
+                    pts += corrections.at(sel["t_gps"])
                 clock = time.perf_counter()
                 timing["georeference"] += clock - now
                 xyz = to_crs(pts, scratch.empty("points_crs", (3, len(pts)), np.float64).T) if to_crs is not None \
@@ -238,6 +256,9 @@ def build_cloud(source, out, *, trajectory="ins", crs: str | None = None, t_u: f
         if writer.points == 0:
             raise ConfigError(f"{flight.path}: no valid lidar return inside the trajectory's time span")
     result = {"cloud": str(out), "flight": str(flight.path.resolve()), "trajectory": traj.label,
+              "lidar_mounting": {**rig.lidar.mounting.to_dict(), "time_offset_s": rig.lidar.time_offset_s,
+                                 "from": mounting_from},
+              "strip_adjust": corrections is not None,
               "crs": _crs_label(target), "crs_name": target.name, "vertical": target.vertical,
               "las_version": target.las_version, "point_format": las.POINT_FORMATS[target.las_version],
               "crs_record": wkt if target.wkt else ("GeoTIFF keys" if target.geokeys else None),
@@ -256,6 +277,15 @@ def build_cloud(source, out, *, trajectory="ins", crs: str | None = None, t_u: f
         result["preview_points"] = sample.save(preview, crs=result["crs"], origin=origin)
     _write_summary(out, result)
     return result
+
+
+def lidar_rig(flight: Flight, rig=None):
+    """(the flight's rig with the lidar of ``rig`` (a rig file or :class:`Rig`) when given, where that
+    lidar came from)."""
+    if rig is None:
+        return flight.rig, "flight.toml"
+    other, where = (load_flight_toml(rig)[0], str(rig)) if isinstance(rig, (str, Path)) else (rig, "the rig given")
+    return replace(flight.rig, lidar=other.lidar), where
 
 
 def output_target(crs: str | None, origin, *, vertical: str, wkt: str, las_version: str):

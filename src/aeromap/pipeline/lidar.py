@@ -155,13 +155,15 @@ def decode_capture(capture: LidarCapture, *, model: str = "auto", time_ref: str 
                    min_range: float = 0.0, max_range: float = 1e9, keep_zero: bool = False,
                    chunk_packets: int = DEFAULT_CHUNK_PACKETS, with_packet: bool = False,
                    progress: Callable[[int], None] | None = None, ref: TimeReference | None = None,
-                   scratch: Scratch | None = None) -> Iterator[tuple[dict, DecodeSummary]]:
+                   scratch: Scratch | None = None, select_packets: np.ndarray | None = None
+                   ) -> Iterator[tuple[dict, DecodeSummary]]:
     """Decode a capture chunk by chunk, yielding output tables (sensor frame).
 
     ``time_ref``: ``auto`` (the RMC sentences of the position packets when present,
     else seconds past the hour), ``nmea`` (required), ``host`` (the capture clock
     taken as UTC) or ``none``. The time column is ``t_gps`` when dated, else ``t_toh``.
     ``with_packet`` adds ``packet``: the index of each return's data packet in the capture.
+    ``select_packets`` (bool per data packet, capture order) decodes only those packets.
     ``ref``: the capture's time reference when already read (saves a pass over the capture).
     ``scratch``: decode into its arrays (a chunk's columns are then valid until the next is asked for).
     """
@@ -181,11 +183,15 @@ def decode_capture(capture: LidarCapture, *, model: str = "auto", time_ref: str 
         summary.skipped.merge(ref.skipped)
     alloc = scratch.empty if scratch is not None else (lambda name, n, dtype: np.empty(n, dtype))
     for chunk in capture.chunks(chunk_packets):
-        cols, sk = vlp16.decode_data(capture.buf, chunk.data.payload_offset, table, min_range=min_range,
-                                     max_range=max_range, keep_zero=keep_zero, alloc=alloc)
-        summary.skipped.merge(sk)
         first_packet = summary.packets
         summary.packets += len(chunk.data)
+        chosen = None if select_packets is None else np.flatnonzero(select_packets[first_packet:summary.packets])
+        offsets = chunk.data.payload_offset if chosen is None else chunk.data.payload_offset[chosen]
+        cols, sk = vlp16.decode_data(capture.buf, offsets, table, min_range=min_range, max_range=max_range,
+                                     keep_zero=keep_zero, alloc=alloc)
+        if chosen is not None:
+            cols["packet"] = chosen[cols["packet"]]
+        summary.skipped.merge(sk)
         summary.returns += len(cols["x"])
         out = {}
         if dated:

@@ -244,6 +244,16 @@ class Trajectory:
     origin: Origin
     label: str
     key: str  # what identifies its content (a product key or a file digest)
+    pos_sd: np.ndarray | None = None  # (n, 3) m N E D, when the filter gave them
+    rpy_sd: np.ndarray | None = None  # (n, 3) rad
+
+
+def _sd_columns(t: dict) -> dict:
+    """The standard deviations of a trajectory table, when it has them (filtered trajectories)."""
+    if not {"sd_n", "sd_e", "sd_d", "sd_roll", "sd_pitch", "sd_yaw"} <= set(t):
+        return {}
+    return {"pos_sd": np.stack([t["sd_n"], t["sd_e"], t["sd_d"]], 1),
+            "rpy_sd": np.stack([t["sd_roll"], t["sd_pitch"], t["sd_yaw"]], 1)}
 
 
 TRAJECTORIES = ("raw", "truth", "kf12", "kf18", "ins")
@@ -252,7 +262,8 @@ TRAJECTORIES = ("raw", "truth", "kf12", "kf18", "ins")
 def _table_trajectory(path: Path, origin: Origin, label: str, key: str) -> Trajectory:
     t = read_table(path)
     pos = frames.geodetic_to_ned(t["lat"], t["lon"], t["h"], *origin)
-    return Trajectory(t["t_gps"], pos, np.stack([t["roll"], t["pitch"], t["yaw"]], 1), origin, label, key)
+    return Trajectory(t["t_gps"], pos, np.stack([t["roll"], t["pitch"], t["yaw"]], 1), origin, label, key,
+                      **_sd_columns(t))
 
 
 def _raw_key(flight: Flight, config: ProcessingConfig) -> str:
@@ -309,7 +320,7 @@ def resolve_trajectory(flight: Flight, which: str, config: ProcessingConfig) -> 
         t = read_table(table)
         return Trajectory(t["t_gps"], np.stack([t["n"], t["e"], t["d"]], 1),
                           np.stack([t["roll"], t["pitch"], t["yaw"]], 1), origin,
-                          f"{which} ({'reused' if made.reused else 'computed'} {table})", made.key)
+                          f"{which} ({'reused' if made.reused else 'computed'} {table})", made.key, **_sd_columns(t))
     path = _file_path(flight, which)
     cols = read_table(path)  # before its digest is recorded: a file that is no table leaves nothing
     key = _file_key(flight, path)
@@ -321,4 +332,5 @@ def resolve_trajectory(flight: Flight, which: str, config: ProcessingConfig) -> 
                           f"{sidecar.name}")
     origin = tuple(json.loads(sidecar.read_text())["origin_lat_lon_rad_h_m"])
     return Trajectory(cols["t_gps"], np.stack([cols["n"], cols["e"], cols["d"]], 1),
-                      np.stack([cols["roll"], cols["pitch"], cols["yaw"]], 1), origin, str(path), key)
+                      np.stack([cols["roll"], cols["pitch"], cols["yaw"]], 1), origin, str(path), key,
+                      **_sd_columns(cols))
