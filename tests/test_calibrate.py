@@ -12,7 +12,7 @@ import synthetic_lidar as S
 from aeromap import frames
 from aeromap.cli.main import app
 from aeromap.cloud import plane_adjustment
-from aeromap.cloud.boresight import MountingModel, Trajectory, calibrate_mounting, euler_derivatives
+from aeromap.cloud.boresight import MountingModel, calibrate_mounting, euler_derivatives
 from aeromap.cloud.planes import find_planes
 from aeromap.cloud.strips import StripCorrections, adjust_strips, offset_summary, strip_offsets
 from aeromap.pipeline.cloud_accuracy import evaluate_cloud

@@ -19,7 +19,6 @@ from typer.testing import CliRunner
 from aeromap.cli.main import app
 from aeromap.errors import AeromapError, ConfigError
 from aeromap.pipeline import manifest as manifest_mod
-from aeromap.pipeline import products
 from aeromap.pipeline.config import load_config
 from aeromap.pipeline.flight import Flight
 from aeromap.pipeline.manifest import processing_lock
