@@ -184,15 +184,16 @@ def report_cmd(flight: Path = typer.Argument(..., help="Flight folder."),
 
 
 @config_app.command("show")
-def config_show_cmd(flight: Path = typer.Argument(None, help="Flight folder (its aeromap.toml is read)."),
+def config_show_cmd(flight: Path = typer.Argument(None, help="Flight folder, or any folder with an aeromap.toml "
+                                                              "(its aeromap.toml is read)."),
                     config: Path = typer.Option(None, "--config", help="Processing configuration (TOML)."),
                     as_json: bool = typer.Option(False, "--json", help="Print JSON: values and sources.")):
     """The effective processing configuration and where each value came from."""
-    from aeromap.pipeline.config import SCHEMA, load_config
+    from aeromap.pipeline.config import FLIGHT_CONFIG_NAME, SCHEMA, load_config
     from aeromap.pipeline.flight import Flight
 
     with reported_errors():
-        if flight is not None:
+        if flight is not None and not (flight / FLIGHT_CONFIG_NAME).is_file():
             Flight.open(flight)  # a flight folder, or one line saying what it is not
         cfg = load_config(flight, config)
     if as_json:
