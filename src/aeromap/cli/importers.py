@@ -70,28 +70,24 @@ _IMU_HELP = "IMU instance (default: the autopilot's selected/first IMU)."
 _GNSS_HELP = "GNSS receiver instance (default: the autopilot's selected/first receiver)."
 
 
-@app.command("ulog")
-def ulog_cmd(log: Path = typer.Argument(..., help="PX4 ULog (.ulg)."),
-             out: Path = typer.Option(..., "--out", help="Flight folder to write."),
-             rig: Path = typer.Option(None, "--rig", help=_RIG_HELP),
-             imu_instance: int = typer.Option(None, "--imu-instance", help=_IMU_HELP),
-             gnss_instance: int = typer.Option(None, "--gnss-instance", help=_GNSS_HELP),
-             force: bool = typer.Option(False, "--force", help=_FORCE_HELP)):
-    """PX4 flight log -> a flight folder (raw/imu.mip, raw/gnss.pos, reference/autopilot.parquet, flight.toml).
-    OUT must be new or empty (or give --force); nothing is left of a failed import."""
-    _autopilot_cmd("ulog", log, out, rig, imu_instance, gnss_instance, force)
+def _autopilot_command(kind: str, log_help: str, what: str) -> None:
+    """Register ``aeromap import <kind>``: one autopilot log into a flight folder."""
+    def command(log: Path = typer.Argument(..., help=log_help),
+                out: Path = typer.Option(..., "--out", help="Flight folder to write."),
+                rig: Path = typer.Option(None, "--rig", help=_RIG_HELP),
+                imu_instance: int = typer.Option(None, "--imu-instance", help=_IMU_HELP),
+                gnss_instance: int = typer.Option(None, "--gnss-instance", help=_GNSS_HELP),
+                force: bool = typer.Option(False, "--force", help=_FORCE_HELP)):
+        _autopilot_cmd(kind, log, out, rig, imu_instance, gnss_instance, force)
+
+    command.__doc__ = (f"{what} flight log -> a flight folder (raw/imu.mip, raw/gnss.pos, "
+                       "reference/autopilot.parquet, flight.toml). OUT must be new or empty (or give --force); "
+                       "nothing is left of a failed import.")
+    app.command(kind)(command)
 
 
-@app.command("dataflash")
-def dataflash_cmd(log: Path = typer.Argument(..., help="ArduPilot DataFlash log (.bin, or its text form .log)."),
-                  out: Path = typer.Option(..., "--out", help="Flight folder to write."),
-                  rig: Path = typer.Option(None, "--rig", help=_RIG_HELP),
-                  imu_instance: int = typer.Option(None, "--imu-instance", help=_IMU_HELP),
-                  gnss_instance: int = typer.Option(None, "--gnss-instance", help=_GNSS_HELP),
-                  force: bool = typer.Option(False, "--force", help=_FORCE_HELP)):
-    """ArduPilot flight log -> a flight folder (raw/imu.mip, raw/gnss.pos, reference/autopilot.parquet, flight.toml).
-    OUT must be new or empty (or give --force); nothing is left of a failed import."""
-    _autopilot_cmd("dataflash", log, out, rig, imu_instance, gnss_instance, force)
+_autopilot_command("ulog", "PX4 ULog (.ulg).", "PX4")
+_autopilot_command("dataflash", "ArduPilot DataFlash log (.bin, or its text form .log).", "ArduPilot")
 
 
 @app.command("novatel-ins")
