@@ -359,3 +359,18 @@ def test_chain_decomposition_equals_the_full_matrix_filter():
     est = kf.estimate()
     for name, sl in L.items():
         assert np.allclose(est[name], x[sl], rtol=1e-8, atol=1e-10), name
+
+
+def test_outage_nees_counts_the_held_out_fixes_own_noise():
+    """Against single-point fixes of a metre, a trajectory good to 0.3 m is consistent when the
+    fixes' variance is added; scored as if the fixes were exact it would look 10x overconfident."""
+    rng = np.random.default_rng(11)
+    n = 4000
+    t = np.arange(n) * 0.2
+    traj_sd, fix_sd = 0.3, 1.0
+    err = rng.normal(0, np.hypot(traj_sd, fix_sd), (n, 2))
+    est = {"sd_n": np.full(n, traj_sd), "sd_e": np.full(n, traj_sd), "cov_ne": np.zeros(n)}
+    windows = np.stack([t[::100], t[::100] + 10.0], 1)
+    with_fix = evaluate.outage_nees(err, est, t, windows, np.full((n, 2), fix_sd ** 2))
+    assert with_fix["outage_nees_band95"][0] < with_fix["outage_nees_mean"] < with_fix["outage_nees_band95"][1]
+    assert evaluate.outage_nees(err, est, t, windows)["outage_nees_mean"] > 10

@@ -221,8 +221,9 @@ def _interpolation_baseline(sol: dict, t_fix: np.ndarray, windows: np.ndarray, s
 def _solution_columns(pos_path: Path, rig) -> dict:
     """The solution file in any RTKLIB layout as geodetic columns (ellipsoidal heights, the rig's geoid)."""
     g = pos_table(pos_path, np.zeros(3), geoid_model=rig.gnss.pos_geoid if rig is not None else "rtklib")
+    sd = np.where(np.isfinite(g.sd_ned), g.sd_ned, 0.0)
     return {"t_gps": g.t, "q": g.quality, "lat_deg": np.degrees(g.llh[:, 0]), "lon_deg": np.degrees(g.llh[:, 1]),
-            "h": g.llh[:, 2]}
+            "h": g.llh[:, 2], "sd_n": sd[:, 0], "sd_e": sd[:, 1]}
 
 
 def against_fixes(traj: dict, meta: dict, pos_path: Path, outages: Outages, flight: Path | None,
@@ -264,19 +265,22 @@ def against_fixes(traj: dict, meta: dict, pos_path: Path, outages: Outages, flig
                                    "h_rmse_m": summary(h[w])["rmse"], "h_max_m": summary(h[w])["max"],
                                    "v_rmse_m": summary(err[w, 2])["rmse"], "baseline_h_rmse_m": summary(bh[w])["rmse"]})
     if {"sd_n", "sd_e", "cov_ne"} <= set(est):
-        out.update(outage_nees(err[:, :2], est, t, windows))
+        fix_var_ne = np.stack([sol["sd_n"][held] ** 2, sol["sd_e"][held] ** 2], 1)
+        out.update(outage_nees(err[:, :2], est, t, windows, fix_var_ne))
     out["_series"] = {"t": t, "h": h, "v": err[:, 2]}
     return out
 
 
-def outage_nees(err_ne, est: dict, t, windows) -> dict:
-    """Horizontal position NEES (2 dof) of the held-out fixes against the trajectory's own
-    covariance (body origin; the fix's own noise is not added: RTK fixes are centimetres, the
-    outage errors metres), with the 95 % band of its mean: the errors within one window are
-    correlated, so the band uses the effective number of independent values (one per window
-    at least)."""
+def outage_nees(err_ne, est: dict, t, windows, fix_var_ne=None) -> dict:
+    """Horizontal position NEES (2 dof) of the held-out fixes: their difference from the
+    trajectory against the trajectory's covariance (body origin) plus the fix's own reported
+    variance ``fix_var_ne`` (n, 2) m² (centimetres for RTK fixes; for single-point fixes of a
+    metre it is most of the difference), with the 95 % band of its mean: the errors within one
+    window are correlated, so the band uses the effective number of independent values (one per
+    window at least)."""
+    fix = np.zeros((len(t), 2)) if fix_var_ne is None else np.asarray(fix_var_ne, np.float64)
     P = np.zeros((len(t), 2, 2))
-    P[:, 0, 0], P[:, 1, 1] = est["sd_n"] ** 2, est["sd_e"] ** 2
+    P[:, 0, 0], P[:, 1, 1] = est["sd_n"] ** 2 + fix[:, 0], est["sd_e"] ** 2 + fix[:, 1]
     P[:, 0, 1] = P[:, 1, 0] = est["cov_ne"]
     nees = np.einsum("ni,ni->n", err_ne, np.linalg.solve(P, err_ne[..., None])[..., 0])
     per_window = [float(np.mean(nees[(t >= a) & (t < b)])) for a, b in windows if ((t >= a) & (t < b)).any()]
