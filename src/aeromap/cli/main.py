@@ -37,6 +37,7 @@ class AeromapGroup(TyperGroup):
     def main(self, args=None, prog_name=None, complete_var=None, standalone_mode=True, **extra):
         argv = list(sys.argv[1:] if args is None else args)
         _guard_numbers(self)
+        _plain_helps(self)
         previous = _terminate_as_interrupt()
         try:
             code = self._run(argv, prog_name, complete_var, **extra)
@@ -99,6 +100,23 @@ def _given(argv: list[str], opts: list[str]) -> str | None:
             elif token.startswith(opt + "="):
                 found = token[len(opt) + 1:]
     return found
+
+
+def _plain_helps(group) -> None:
+    """Commands' help from their docstrings as prose the terminal re-wraps: the source's line
+    breaks inside a paragraph and the docstrings' ``code`` quoting removed; the command list
+    shows the first sentence."""
+    for cmd in getattr(group, "commands", {}).values():
+        _plain_helps(cmd)
+        if not cmd.help or getattr(cmd, "_plain_help", False):
+            continue
+        paragraphs = [" ".join(p.split()).replace("``", "`") for p in cmd.help.split("\n\n")]
+        cmd.help = "\n\n".join(p for p in paragraphs if p)
+        if cmd.short_help is None:
+            first = paragraphs[0]
+            cut = first.find(". ")
+            cmd.short_help = first if cut < 0 else first[:cut + 1]
+        cmd._plain_help = True
 
 
 def _guard_numbers(group) -> None:
