@@ -105,6 +105,21 @@ def test_variance_matching_scale_is_the_median_nis_over_its_expectation():
     assert imu_noise.process_noise_scale([1.0, 2.0]) == (1.0, 2)  # too few gaps: nothing to match
 
 
+def test_variance_matching_gaps_come_closer_on_a_short_flight():
+    """A 4-minute flight gets enough gaps to match (a 30-s spacing left it 5 candidates and often
+    none matched); a long one keeps its spacing; a gap never follows the last by less than its length."""
+    def gaps(duration):
+        t = np.arange(0.0, duration, 0.2)
+        hide, after = imu_noise.gap_schedule(t, np.ones(len(t), bool), np.ones(len(t), bool), 60.0)
+        starts = t[np.flatnonzero(hide[1:] & ~hide[:-1]) + 1]
+        return starts, after
+
+    short, after = gaps(226.0)
+    assert len(after) >= 7 and np.all(np.diff(short) >= 2 * imu_noise.CV_GAP_S - 1e-9)
+    long_, _ = gaps(600.0)
+    assert np.allclose(np.diff(long_), imu_noise.CV_EVERY_S) and len(long_) == 18
+
+
 def test_health_tells_a_diverged_pass_from_a_bad_gnss_minute():
     """A filter that follows the GNSS but meets a minute of jumps (rejections, then a reset after which
     it follows again) is ok; one whose every epoch is far off for a minute has diverged there."""

@@ -52,21 +52,26 @@ def in_motion(x: np.ndarray, moving: np.ndarray) -> np.ndarray:
 
 
 CV_GAP_S = 10.0  # self-withheld GNSS gaps of the variance-matching pass
-CV_EVERY_S = 30.0
+CV_EVERY_S = 30.0  # gap spacing on flights long enough for CV_WANTED_GAPS at it
+CV_WANTED_GAPS = 8  # a short flight's gaps come closer (down to one gap of GNSS between two) to get these
 CV_MAX_GAPS = 40
 CHI2_3_MEDIAN = 2.3660  # median of the chi-square distribution with 3 degrees of freedom
 
 
 def gap_schedule(t_gnss, use, moving_at_gnss, start: float) -> tuple[np.ndarray, np.ndarray]:
     """GNSS gaps for variance matching: (epochs to hide, index of the first usable epoch after each
-    gap). Gaps of :data:`CV_GAP_S` every :data:`CV_EVERY_S` from ``start``, at most
-    :data:`CV_MAX_GAPS`, kept only where the platform moved through most of the gap (at rest the
-    prediction error says nothing about the IMU's noise)."""
+    gap). Gaps of :data:`CV_GAP_S` from ``start`` every :data:`CV_EVERY_S`, or closer on a flight
+    too short for :data:`CV_WANTED_GAPS` at that spacing (never closer than one gap's length of
+    GNSS between two gaps, for the filter to settle again), at most :data:`CV_MAX_GAPS`, kept only
+    where the platform moved through most of the gap (at rest the prediction error says nothing
+    about the IMU's noise)."""
     t_gnss = np.asarray(t_gnss, np.float64)
     use = np.asarray(use, bool)
     hide = np.zeros(len(t_gnss), bool)
     after = []
-    for a in start + CV_EVERY_S * np.arange(int(max(0.0, t_gnss[-1] - start) / CV_EVERY_S) + 1):
+    span = max(0.0, t_gnss[-1] - start)
+    every = float(np.clip(span / CV_WANTED_GAPS, 2.0 * CV_GAP_S, CV_EVERY_S))
+    for a in start + every * np.arange(int(span / every) + 1):
         inside = use & (t_gnss >= a) & (t_gnss < a + CV_GAP_S)
         following = np.flatnonzero(use & (t_gnss >= a + CV_GAP_S))
         if inside.sum() < 2 or not len(following) or np.mean(moving_at_gnss[inside]) < 0.5:
