@@ -323,6 +323,13 @@ def test_process_day_local_cluster_one_broken_flight(flight, tmp_path):
     assert results["flight1"]["worker_pid"] != os.getpid()
 
 
+def test_process_json_answers_on_stdout_when_the_flight_fails(flight):
+    (flight / "raw/imu.mip").write_bytes(b"\x00" * 4096)
+    r = runner.invoke(app, ["process", str(flight), "--json"])
+    out = json.loads(r.stdout)
+    assert r.exit_code == 2 and out["status"] == "failed" and "imu.mip" in out["error"]
+
+
 def test_process_day_refuses_bad_options_before_any_work(flight, tmp_path):
     day = _day(flight, tmp_path)
     bad = tmp_path / "bad.toml"

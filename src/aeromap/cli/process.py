@@ -11,8 +11,8 @@ from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from rich.table import Table
 
-from aeromap.cli.common import count, number, reported_errors
-from aeromap.errors import ConfigError
+from aeromap.cli.common import count, error_line, number, reported_errors
+from aeromap.errors import AeromapError, ConfigError
 
 config_app = typer.Typer(no_args_is_help=True, help="The processing configuration.")
 STATE_WORDS = {"current": "current", "stale": "out of date", "missing": "missing"}
@@ -104,8 +104,14 @@ def process_cmd(flight: Path = typer.Argument(..., help="Flight folder."),
         Console().print(t)
         return
     con = Console(stderr=True)
-    with reported_errors(), StageBars(con, con.is_terminal and not as_json) as bars:
-        s = process_flight(flight, config=config, force=forced, until=until, on_progress=bars)
+    try:
+        with StageBars(con, con.is_terminal and not as_json) as bars:
+            s = process_flight(flight, config=config, force=forced, until=until, on_progress=bars)
+    except AeromapError as e:
+        if as_json:  # a script reading stdout gets an answer too (the one line still goes to stderr)
+            failed = {"flight": str(flight), "status": "failed", "error": error_line(e).removeprefix("error: ")}
+            typer.echo(json.dumps(failed, indent=1))
+        raise
     if as_json:
         typer.echo(json.dumps(s, indent=1))
     else:
