@@ -126,12 +126,15 @@ def _first_forced(force: bool | str, until: str | None) -> int:
     return 0 if force is True else (STAGES.index(force) if isinstance(force, str) else len(STAGES))
 
 
-def status(flight_dir, config=None, *, force: bool | str = False, until: str | None = None) -> dict:
+def status(flight_dir, config=None, *, force: bool | str = False, until: str | None = None,
+           remember_hashes: bool = False) -> dict:
     """Each stage's product, its state (``current``, ``stale``: made under other inputs,
     options or code, or ``missing``) and what a run with these ``force`` and ``until``
     (as :func:`process_flight`'s) would do with it (``action``: reuse or make), computed from
-    the keys without making or writing anything."""
-    flight = Flight.open(flight_dir, read_only=True)
+    the keys without making anything, and without writing anything unless ``remember_hashes``
+    (the manifest then keeps the input hashes and the origin, as a run would: for a caller that
+    asks again and again, such as the web UI)."""
+    flight = Flight.open(flight_dir, read_only=not remember_hashes)
     if not isinstance(config, ProcessingConfig):
         config = load_config(flight.path, config)
     first_forced = _first_forced(force, until)

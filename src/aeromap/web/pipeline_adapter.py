@@ -64,7 +64,7 @@ def stage_states(flight: Path) -> dict:
     other inputs, configuration or code: processing would remake it); when the flight's inputs
     cannot even be read, from what ``products/manifest.json`` records."""
     try:
-        states = processing.status(flight)
+        states = processing.status(flight, remember_hashes=True)
         return {s: {"current": "done"}.get(states[s]["state"], states[s]["state"]) if s in states else "missing"
                 for s in STAGES}
     except (AeromapError, OSError, ValueError):
