@@ -10,6 +10,7 @@ from rich.console import Console
 from rich.table import Table
 
 from aeromap.cli.common import reported_errors
+from aeromap.errors import ConfigError
 
 app = typer.Typer(no_args_is_help=True, help="Score a trajectory or a point cloud against a truth.")
 
@@ -41,6 +42,8 @@ def trajectory_cmd(traj: Path = typer.Argument(..., help="Trajectory table (.par
     from aeromap.pipeline.trajectory import Outages
 
     with reported_errors():
+        if held_out != "best" and not outages:
+            raise ConfigError(f"--held-out {held_out}: scores the epochs withheld by --outages; give --outages too")
         spec = Outages.parse(outages) if outages else None
         r = evaluate.evaluate(traj, truth, reference=reference, flight=flight, outages=spec, held_out=held_out)
         label = f"{r.get('filter') or traj.stem}{'_forward' if r.get('filter') == 'ins' and r.get('smoothed') is False else ''}"

@@ -132,8 +132,8 @@ def by_name(name: str) -> Mission:
         return static()
     if Path(name).is_file():
         return from_file(name)
-    raise ConfigError(f"mission must be survey, cross-survey, hover, static, {', '.join(KINEMATIC_MISSIONS)} or a "
-                      f"waypoint file, got {name!r}")
+    raise ConfigError(f"--mission {name!r}: allowed: survey, cross-survey, hover, static, "
+                      f"{', '.join(KINEMATIC_MISSIONS)} or a waypoint file")
 
 
 def circuit(m: Mission) -> np.ndarray:
