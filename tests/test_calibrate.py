@@ -241,6 +241,7 @@ def test_calibrate_command_end_to_end(cross_flight, tmp_path):
     # goals, within 0.01 deg and 3 sd, are measured by bench/calibrate.py)
     assert np.all(np.abs(err) < 0.05), err
     assert np.all(np.array(s["boresight_sd_deg"]) > 0)
+    assert s["not_determined"] == {}  # every angle is far from the rig file's: none may be held there
     assert s["strip_offset_rmse_after_m"] < 0.2 * s["strip_offset_rmse_before_m"]
     assert s["strip_offset_rmse_after_strip_adjust_m"] <= 1.5 * 0.03
     # the calibrated rig: the flight's rig with the mounting turned by what was found, dated, named
@@ -269,3 +270,15 @@ def test_calibrate_command_end_to_end(cross_flight, tmp_path):
     assert r.exit_code == 2 and "--rig" in " ".join(r.output.split())
     e = evaluate_cloud(cloud, cross_flight / "truth/scene.json", max_points=200_000)
     assert e["dist_rmse_m"] < 1.5 * 0.03
+
+
+def test_calibrate_refuses_outputs_over_the_flights_inputs_before_any_work(cross_flight, tmp_path):
+    (tmp_path / "afile").write_text("")
+    before = (cross_flight / "flight.toml").read_bytes()
+    for args, words in ((["--out", str(cross_flight / "flight.toml")], "one of the flight's inputs"),
+                        (["--out", str(cross_flight / "raw/lidar.toml")], "one of the flight's inputs"),
+                        (["--out", str(tmp_path / "rig.json")], "allowed: the path of a rig file"),
+                        (["--report", str(tmp_path / "afile")], "--report")):
+        r = runner.invoke(app, ["calibrate", str(cross_flight), *args])
+        assert r.exit_code == 2 and words in " ".join(r.output.split()), r.output
+    assert (cross_flight / "flight.toml").read_bytes() == before and not (cross_flight / "raw/lidar.toml").exists()

@@ -21,9 +21,12 @@ parameter asked for, until the estimate moves by less than a tenth of its standa
 Separability. From the reduced normal matrix (planes eliminated) each parameter's standard
 deviation is turned into the displacement it causes: sd_j times the RMS over the plane points of
 |dp/dx_j|. A parameter whose 1-sigma uncertainty moves the points by more than the lidar's own
-point noise is *not determined* by this flight's geometry (a vertical lever-arm error shifts every
-line alike; lever arm and angles trade off on parallel lines at one height): it is reported as
-such, held at the rig file's value and the rest adjusted again without it. Pairs of parameters
+point noise, and whose estimate is within :data:`SIGNIFICANT` sds of the rig file's value, is *not
+determined* by this flight's geometry (a vertical lever-arm error shifts every line alike; lever
+arm and angles trade off on parallel lines at one height): it is reported as such, held at the
+rig file's value and the rest adjusted again without it. One the data place many sds away from
+the rig's value is kept with its (large) sd: holding it at a value the data reject would push
+its error into every other parameter. Pairs of parameters
 correlated beyond 0.9 are reported as trading off.
 """
 
@@ -44,6 +47,7 @@ UNITS = ("rad", "rad", "rad", "m", "m", "m", "s")
 GROUPS = {"boresight": (0, 1, 2), "lever": (3, 4, 5), "time": (6,)}
 MAX_CORRELATION = 0.9  # reported as trading off
 TIED = 0.5  # dropped with an undetermined parameter it correlates with, when it is the less wanted one
+SIGNIFICANT = 3.0  # an estimate this many sds from the rig's value is kept, however loosely determined
 
 
 def skew(v) -> np.ndarray:
@@ -307,7 +311,10 @@ def calibrate_mounting(t, xyz_sensor, line, traj: Trajectory, C_rig, lever_rig, 
             adj = adjust(planes, model, columns, x_full, wanted, prior_information=prior, clusters=group_line,
                          group_variance=shared, max_iterations=10 if first else 30)
             disp_sd, tradeoffs, corr = separability(adj, n_mount)
-            bad = [j for j in range(n_mount) if wanted[j] and not disp_sd[j] <= adj.sigma_point]
+            sd_all = np.sqrt(np.maximum(np.diag(honest_covariance(adj, n_mount)), 0.0))
+            significant = np.abs(adj.x[:n_mount]) > SIGNIFICANT * sd_all  # the data say: not the rig's value
+            bad = [j for j in range(n_mount) if wanted[j] and not disp_sd[j] <= adj.sigma_point
+                   and not significant[j]]
             if not bad or first or settled:  # the first round only aligns coarsely: too early to judge
                 break
             # the lever arm and time offset go first: those undetermined and those trading off with an

@@ -101,6 +101,9 @@ def calibrate(flight, *, estimate=("boresight",), out=None, trajectory: str = "i
     estimate = parse_estimate(estimate if isinstance(estimate, str) else ",".join(estimate))
     fl = Flight.open(flight)
     flight, rig = fl.path, fl.rig
+    out = Path(out) if out else fl.products / "rig_calibrated.toml"
+    report_dir = Path(report_dir) if report_dir else flight / REPORT_DIR
+    _check_outputs(flight, out, report_dir)  # before any work: a wrong path is said at once
     capture = LidarCapture(fl.raw("lidar.pcap"), data_port=rig.lidar.data_port,  # a bad capture: said first
                            position_port=rig.lidar.position_port)
     tr = products.resolve_trajectory(fl, trajectory, load_config(flight))
@@ -136,21 +139,41 @@ def calibrate(flight, *, estimate=("boresight",), out=None, trajectory: str = "i
     summaries = {k: offset_summary(v) for k, v in offsets.items()}
     thickness = {k: plane_thickness(p[sub], planes) for k, p in
                  (("before", p_before), ("after", p_after), ("after_strip_adjust", p_strip))}
+    if not cal.estimated[:3].any():
+        raise ConfigError(f"{flight}: no boresight angle is determined by this flight "
+                          f"({'; '.join(f'{k}: {v}' for k, v in cal.not_determined.items())}); nothing written")
     new_rig = calibrated_rig(rig, cal.x, flight)
     folder = fl.products
-    out = Path(out) if out else folder / "rig_calibrated.toml"
-    report_dir = Path(report_dir) if report_dir else flight / REPORT_DIR
     summary = _summary(flight, tr.label, trajectory, estimate, cal, strips, summaries, thickness, planes,
                        n_packets, n_valid, len(t), out, report_dir)
     summary["trajectory_attitude_sd_deg"] = _attitude_sd_deg(traj, t[cal.planes.point])
     _write_rig(out, new_rig, summary)
-    _write_strips(folder / STRIP_FILE, flight, tr, new_rig, strips, drift)
+    _write_strips(folder / STRIP_FILE, flight, tr, new_rig, strips, drift, out)
     summary["strip_adjustment"] = str(folder / STRIP_FILE)
     clock["write"] = time.perf_counter() - started - sum(clock.values())
     summary["stage_seconds"] = {k: round(v, 3) for k, v in clock.items()}
     summary["wall_time_s"] = round(time.perf_counter() - started, 3)
     write_report(report_dir, summary, offsets, figures=figures)
     return summary
+
+
+def _check_outputs(flight: Path, out: Path, report_dir: Path) -> None:
+    """``--out`` a .toml file that is none of the flight's inputs, ``--report`` a folder outside them."""
+    inputs = [(flight / "flight.toml").resolve(), (flight / "raw").resolve(), (flight / "truth").resolve()]
+
+    def is_input(path: Path) -> bool:
+        p = path.resolve()
+        return p == inputs[0] or any(p == d or d in p.parents for d in inputs[1:])
+
+    if out.suffix.lower() != ".toml" or out.is_dir():
+        raise ConfigError(f"--out {out}: allowed: the path of a rig file (.toml)")
+    if is_input(out):
+        raise ConfigError(f"--out {out}: is one of the flight's inputs (flight.toml, raw/, truth/); write the "
+                          "calibrated rig elsewhere (default: FLIGHT/products/rig_calibrated.toml)")
+    if report_dir.exists() and not report_dir.is_dir():
+        raise ConfigError(f"--report {report_dir}: is a file; allowed: a folder")
+    if is_input(report_dir):
+        raise ConfigError(f"--report {report_dir}: is inside the flight's inputs (raw/, truth/)")
 
 
 def _attitude_sd_deg(traj: Trajectory, t) -> list | None:
@@ -243,9 +266,11 @@ def _write_rig(path: Path, rig: Rig, summary: dict) -> None:
                        + tomli_w.dumps({"rig": rig.to_dict(), "calibration": calibration}))
 
 
-def _write_strips(path: Path, flight: Path, traj, rig: Rig, strips: StripCorrections, drift: bool) -> None:
+def _write_strips(path: Path, flight: Path, traj, rig: Rig, strips: StripCorrections, drift: bool,
+                  rig_path: Path) -> None:
     m = rig.lidar.mounting
     doc = {"flight": str(flight.resolve()), "trajectory": traj.label, "trajectory_key": traj.key, "drift": drift,
+           "rig": str(rig_path),
            "mounting": {"rotation": [list(r) for r in m.rotation], "lever_arm_m": list(m.lever_arm_m),
                         "time_offset_s": rig.lidar.time_offset_s},
            "about": "per flight line: NED correction added to the cloud's points (aeromap cloud --strip-adjust)",
@@ -261,15 +286,27 @@ def load_strip_adjustment(flight: Path, rig: Rig, traj) -> StripCorrections:
     path = Path(flight) / "products" / STRIP_FILE
     if not path.is_file():
         raise ConfigError(f"--strip-adjust: {path} does not exist; run aeromap calibrate {flight} first")
-    doc = json.loads(path.read_text())
+    damaged = ConfigError(f"--strip-adjust: {path} is not the strip adjustment aeromap calibrate writes (damaged?); "
+                          f"run aeromap calibrate {flight} again")
+    try:
+        doc = json.loads(path.read_text())
+        strips = StripCorrections.from_dict(doc)
+        recorded = doc["mounting"]
+        rotation, lever, offset = (np.asarray(recorded[k], np.float64) for k in ("rotation", "lever_arm_m",
+                                                                                  "time_offset_s"))
+    except (ValueError, KeyError, TypeError, AttributeError):
+        raise damaged from None
+    finite = [np.isfinite(a).all() for a in (strips.offset_ned, strips.drift_ned, rotation, lever, offset)]
+    if not all(finite):
+        raise damaged
     if doc.get("trajectory_key") != traj.key:
         raise ConfigError(f"--strip-adjust: {path} was computed along {doc.get('trajectory')}, not along this "
                           f"cloud's trajectory {traj.label}; run aeromap calibrate again")
     m = rig.lidar.mounting
-    same = np.allclose(doc["mounting"]["rotation"], m.rotation, atol=1e-9) and \
-        np.allclose(doc["mounting"]["lever_arm_m"], m.lever_arm_m, atol=1e-9) and \
-        abs(doc["mounting"]["time_offset_s"] - rig.lidar.time_offset_s) < 1e-9
+    same = rotation.shape == (3, 3) and lever.shape == (3,) and np.allclose(rotation, m.rotation, atol=1e-9) and \
+        np.allclose(lever, m.lever_arm_m, atol=1e-9) and abs(float(offset) - rig.lidar.time_offset_s) < 1e-9
     if not same:
-        raise ConfigError(f"--strip-adjust: {path} was computed with the calibrated lidar mounting, not the one this "
-                          f"cloud uses; build it with --rig {Path(flight) / 'products/rig_calibrated.toml'}")
-    return StripCorrections.from_dict(doc)
+        raise ConfigError(f"--strip-adjust: {path} was computed with another lidar mounting than the one this cloud "
+                          f"uses (the rig of its last aeromap calibrate: {doc.get('rig', 'recorded in the file')}); "
+                          f"build the cloud with that rig (--rig), or run aeromap calibrate again")
+    return strips

@@ -284,14 +284,18 @@ def _calibration_section(flight) -> str:
     folder = flight.path / REPORT_DIR
     if not (folder / "report.json").is_file():
         return ""
-    s = json.loads((folder / "report.json").read_text())
-    rows = [[r["parameter"], r["value"], r["sd"], r["unit"], r["note"]] for r in s["parameters"]]
-    offsets = [[label, s["strip_offsets"][key]["rmse_m"]] for key, label in STAGES]
-    parts = ["<h2>Lidar calibration</h2>",
-             f"<p>{html.escape(', '.join(s['estimate']))} from {s['planes']['count']} planes along "
-             f"{html.escape(s['trajectory'])} (mounting relative to the rig file).</p>",
-             _table(rows, ["parameter", "value", "sd", "unit", "note"]),
-             _table(offsets, ["strip offsets", "RMS (m)"])]
+    try:
+        s = json.loads((folder / "report.json").read_text())
+        rows = [[r["parameter"], r["value"], r["sd"], r["unit"], r["note"]] for r in s["parameters"]]
+        offsets = [[label, s["strip_offsets"][key]["rmse_m"]] for key, label in STAGES]
+        parts = ["<h2>Lidar calibration</h2>",
+                 f"<p>{html.escape(', '.join(s['estimate']))} from {s['planes']['count']} planes along "
+                 f"{html.escape(s['trajectory'])} (mounting relative to the rig file).</p>",
+                 _table(rows, ["parameter", "value", "sd", "unit", "note"]),
+                 _table(offsets, ["strip offsets", "RMS (m)"])]
+    except (ValueError, KeyError, TypeError, AttributeError):
+        return (f"<section><h2>Lidar calibration</h2><p>{html.escape(str(folder / 'report.json'))} is not the "
+                "report aeromap calibrate writes (damaged?): run aeromap calibrate again.</p></section>")
     parts += [_img(base64.b64encode((folder / name).read_bytes()).decode(), name[:-4].replace("_", " "))
               for name in FIGURES if (folder / name).is_file()]
     return "<section>" + "".join(parts) + "</section>"
