@@ -282,3 +282,11 @@ def test_calibrate_refuses_outputs_over_the_flights_inputs_before_any_work(cross
         r = runner.invoke(app, ["calibrate", str(cross_flight), *args])
         assert r.exit_code == 2 and words in " ".join(r.output.split()), r.output
     assert (cross_flight / "flight.toml").read_bytes() == before and not (cross_flight / "raw/lidar.toml").exists()
+
+
+def test_offset_summary_counts_a_line_pair_once_whichever_line_came_first():
+    offsets = {"offset": np.array([0.01, -0.02, 0.03, 0.04]), "line_a": np.array([1, 2, 1, 3]),
+               "line_b": np.array([2, 1, 3, 1]), "kind": np.zeros(4, np.int64)}
+    pairs = offset_summary(offsets)["per_line_pair"]
+    assert set(pairs) == {"1-2", "1-3"} and pairs["1-2"]["planes"] == 2 and pairs["1-3"]["planes"] == 2
+    assert pairs["1-2"]["rms_m"] == pytest.approx(np.sqrt((0.01 ** 2 + 0.02 ** 2) / 2))

@@ -187,9 +187,11 @@ def _rms(v) -> float | None:
 def offset_summary(offsets: dict) -> dict:
     """RMS strip offset overall, per plane kind and per line pair (m)."""
     off = offsets["offset"]
+    low = np.minimum(offsets["line_a"], offsets["line_b"])  # a pair is one whichever line came first
+    high = np.maximum(offsets["line_a"], offsets["line_b"])
     pairs = {}
-    for a, b in sorted(set(zip(offsets["line_a"].tolist(), offsets["line_b"].tolist()))):
-        sel = (offsets["line_a"] == a) & (offsets["line_b"] == b)
+    for a, b in sorted(set(zip(low.tolist(), high.tolist()))):
+        sel = (low == a) & (high == b)
         pairs[f"{a}-{b}"] = {"planes": int(sel.sum()), "rms_m": _rms(off[sel])}
     return {"rmse_m": _rms(off), "pairs": int(len(off)),
             "per_kind": {k: {"pairs": int((offsets["kind"] == i).sum()), "rmse_m": _rms(off[offsets["kind"] == i])}
