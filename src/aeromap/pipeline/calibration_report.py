@@ -83,7 +83,10 @@ def draw_figures(report_dir: Path, s: dict, offsets: dict) -> list[str]:
                 ax.hist(v, bins=bins, histtype="step", label=f"{label} (RMS {np.sqrt(np.mean(v ** 2)):.1f} cm)")
         ax.set_title(f"{kind} planes")
         ax.set_xlabel("offset between lines along the normal (cm)")
-        ax.legend(fontsize=7)
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=7)
+        else:
+            ax.text(0.5, 0.5, f"no {kind} plane seen by two lines", ha="center", va="center", transform=ax.transAxes)
     written.append(_save(fig, report_dir / FIGURES[0]))
     pairs = list(s["strip_offsets"]["before"]["per_line_pair"])
     if pairs:
