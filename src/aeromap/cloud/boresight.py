@@ -38,9 +38,10 @@ import numba as nb
 import numpy as np
 
 from aeromap import frames
-from aeromap.cloud.georef import georeference
+from aeromap.cloud.georef import PoseTrack, georeference_along
 from aeromap.cloud.plane_adjustment import Adjustment, adjust
 from aeromap.cloud.planes import KINDS, Planes, find_planes
+from aeromap.nav.strapdown import skew
 
 PARAMETERS = ("roll", "pitch", "yaw", "lever_x", "lever_y", "lever_z", "time_offset")
 UNITS = ("rad", "rad", "rad", "m", "m", "m", "s")
@@ -48,11 +49,6 @@ GROUPS = {"boresight": (0, 1, 2), "lever": (3, 4, 5), "time": (6,)}
 MAX_CORRELATION = 0.9  # reported as trading off
 TIED = 0.5  # dropped with an undetermined parameter it correlates with, when it is the less wanted one
 SIGNIFICANT = 3.0  # an estimate this many sds from the rig's value is kept, however loosely determined
-
-
-def skew(v) -> np.ndarray:
-    """[v]x: skew(v) @ w = v x w."""
-    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
 
 
 def euler_derivatives(rpy) -> np.ndarray:
@@ -120,6 +116,8 @@ class MountingModel:
         self.t = np.asarray(t, np.float64)
         self.s = np.ascontiguousarray(xyz_sensor, np.float64)
         self.traj = traj
+        self.track = PoseTrack.from_euler(traj.t_gps, traj.pos_ned, traj.rpy)  # quaternions once
+        self._sensor_columns = (self.s[:, 0], self.s[:, 1], self.s[:, 2])
         self.C_rig = np.asarray(C_rig, np.float64)
         self.lever_rig = np.asarray(lever_rig, np.float64)
         self.b_nominal = self.s @ self.C_rig.T  # body-frame vector from the lidar, nominal mounting
@@ -133,8 +131,8 @@ class MountingModel:
 
     def points(self, x, t_shift: float = 0.0) -> np.ndarray:
         R, lever = self.mounting(x)
-        tr = self.traj
-        return georeference(self.t + x[6] + t_shift, self.s, tr.t_gps, tr.pos_ned, tr.rpy, R, lever)
+        return np.ascontiguousarray(georeference_along(self.track, self.t + x[6] + t_shift, self._sensor_columns,
+                                                       R, lever))
 
     def __call__(self, x, normal=None):
         """Points (m, 3) for parameters x; given the points' plane normals (m, 3) also J (m, 7) =
@@ -156,11 +154,11 @@ class MountingModel:
     def _pose_at(self, dt):
         """Body origin (n, 3) and C_body_to_ned (n, 3, 3) at every point time (cached per dt)."""
         if self._pose_key != dt:
-            tr = self.traj
             t = self.t + dt
-            zero = np.zeros_like(self.s)
-            origin = georeference(t, zero, tr.t_gps, tr.pos_ned, tr.rpy, np.zeros((3, 3)), np.zeros(3))
-            cols = [georeference(t, zero, tr.t_gps, tr.pos_ned, tr.rpy, np.zeros((3, 3)), e) - origin
+            zero = np.zeros(len(t))
+            origin = np.ascontiguousarray(georeference_along(self.track, t, (zero, zero, zero), np.zeros((3, 3)),
+                                                             np.zeros(3)))
+            cols = [georeference_along(self.track, t, (zero, zero, zero), np.zeros((3, 3)), e) - origin
                     for e in np.eye(3)]
             self._pose_cache = (origin, np.stack(cols, 2))
             self._pose_key = dt
@@ -295,13 +293,13 @@ def calibrate_mounting(t, xyz_sensor, line, traj: Trajectory, C_rig, lever_rig, 
         mount = MountingModel(t[sub], xyz_sensor[sub], traj, C_rig, lever_rig)
         mount.time_derivative = bool(active[6])
         line_of = np.searchsorted(line_ids, line[sub])
-        mid = _unit_mean(np.repeat(t[sub, None], 3, 1), line_of, len(line_ids))[:, 0]
+        mid = _unit_mean(t[sub], line_of, len(line_ids))
         tau = t[sub] - mid[line_of]
         model = TrajectoryCorrections(mount, n_mount, line_of, len(line_ids), tau=tau)
         group_line = np.searchsorted(line_ids, planes.group_line)
         columns = model.columns(group_line)
         line_pos_sd = _unit_mean(pos_sd[sub], line_of, len(line_ids))
-        half = np.maximum(_unit_mean(np.repeat(np.abs(tau)[:, None], 3, 1), line_of, len(line_ids)), 1.0)
+        half = np.maximum(_unit_mean(np.abs(tau), line_of, len(line_ids)), 1.0)[:, None]
         prior = model.prior_information(line_pos_sd, line_pos_sd / half)
         wanted = np.concatenate([active & (requested_mask(("boresight",)) if first and active[:3].any() else True),
                                  np.ones(model.n_global - n_mount, bool)])
@@ -393,9 +391,12 @@ def honest_covariance(adj: Adjustment, n: int) -> np.ndarray:
 
 
 def _unit_mean(values: np.ndarray, unit: np.ndarray, n: int) -> np.ndarray:
-    """Mean of (m, 3) values per unit (n, 3)."""
-    count = np.maximum(np.bincount(unit, minlength=n), 1)[:, None]
-    return np.stack([np.bincount(unit, weights=values[:, k], minlength=n) for k in range(3)], 1) / count
+    """Mean per unit of (m,) or (m, k) values: (n,) or (n, k)."""
+    count = np.maximum(np.bincount(unit, minlength=n), 1)
+    if values.ndim == 1:
+        return np.bincount(unit, weights=values, minlength=n) / count
+    return np.stack([np.bincount(unit, weights=values[:, k], minlength=n) for k in range(values.shape[1])],
+                    1) / count[:, None]
 
 
 def _metres(v: float) -> str:
