@@ -43,6 +43,7 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 from aeromap.cloud.planes import Planes
+from aeromap.robust import robust_sd
 
 CAUCHY_C = 2.385  # Cauchy constant with 95 % efficiency at the normal distribution
 
@@ -153,10 +154,6 @@ def tangent_basis(normal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return u, np.cross(normal, u)
 
 
-def _mad(x: np.ndarray) -> float:
-    return float(1.4826 * np.median(np.abs(x - np.median(x)))) if len(x) else 0.0
-
-
 class _Problem:
     """The fixed structure of one adjustment and the evaluation of its residuals."""
 
@@ -190,8 +187,8 @@ class _Problem:
         mean_g = self.group_means(r)
         d = r - mean_g[self.group_of_point]
         n_bar = float(np.mean(self.group_size))
-        sigma_p = _mad(d) * np.sqrt(n_bar / max(n_bar - 1.0, 1.0))
-        spread = _mad(mean_g * np.sqrt(self.mean_correction)) ** 2 - \
+        sigma_p = robust_sd(d) * np.sqrt(n_bar / max(n_bar - 1.0, 1.0))
+        spread = robust_sd(mean_g * np.sqrt(self.mean_correction)) ** 2 - \
             float(np.median(sigma_p ** 2 / self.group_size + self.group_variance))
         return max(sigma_p, 1e-6), float(np.sqrt(max(spread, 0.0))), mean_g, d
 

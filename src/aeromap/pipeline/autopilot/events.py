@@ -20,6 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from aeromap import frames
+from aeromap.robust import robust_sd
 
 YAW_FLOOR_RAD = np.radians(1.0)
 TILT_FLOOR_RAD = np.radians(3.0)
@@ -86,7 +87,7 @@ def steps(t_att, rpy, t_imu, gyro, C_imu_to_body=None) -> list[Step]:
     out = []
     for values, floor in ((np.abs(yaw), YAW_FLOOR_RAD), (tilt, TILT_FLOOR_RAD)):
         v = values[judged]
-        sigma = 1.4826 * np.median(np.abs(v - np.median(v)))
+        sigma = robust_sd(v)
         limit = max(floor, ROBUST_SIGMAS * sigma + np.median(v))
         for k in np.flatnonzero(judged & (values > limit)):
             out.append(Step(float(t_att[k + 1]), float(yaw[k]), float(tilt[k])))

@@ -36,6 +36,7 @@ from aeromap.pipeline.autopilot.log import AutopilotLog, ClockFit, fit_boot_to_g
 from aeromap.pipeline.files import atomic_path, staged_folder
 from aeromap.pipeline.tables import write_table
 from aeromap.rig import GnssConfig, ImuConfig, Mounting, PlatformConfig, Rig, dump_flight_toml, load_flight_toml
+from aeromap.robust import robust_sd
 from aeromap.timebase import gps_to_week_tow
 
 FIX_TO_Q = {3: rtklib_pos.Q_SINGLE, 4: rtklib_pos.Q_DGPS, 5: rtklib_pos.Q_FLOAT, 6: rtklib_pos.Q_FIX}
@@ -70,8 +71,7 @@ def in_flight_noise(t, x, moving_from: float | None, until: float) -> tuple[floa
         sel = np.ones(len(t), bool)
         how = "over the whole log"
     d = np.diff(x[sel], axis=0)
-    mad = np.median(np.abs(d - np.median(d, axis=0)), axis=0)
-    return float(np.sqrt(np.mean((1.4826 * mad / np.sqrt(2)) ** 2))), how
+    return float(np.sqrt(np.mean((robust_sd(d, axis=0) / np.sqrt(2)) ** 2))), how
 
 
 def analyse(log: AutopilotLog, R_imu: np.ndarray) -> dict:

@@ -16,6 +16,7 @@ import numpy as np
 from aeromap import frames
 from aeromap.errors import ConfigError
 from aeromap.formats.skips import SkipCounts
+from aeromap.robust import robust_sd
 
 
 @dataclass
@@ -185,7 +186,7 @@ def fit_boot_to_gps(gnss: GnssSeries | None, delay_s: float, path) -> ClockFit:
         else:
             offset, drift = float(np.median(y - x)), 0.0
         res = tg - (offset + (1 + drift) * (tb - t_ref))
-        sigma = 1.4826 * np.median(np.abs(res[keep] - np.median(res[keep])))
+        sigma = robust_sd(res[keep])
         keep = np.abs(res) <= max(5 * sigma, 0.02)
         if not keep.any():
             keep = np.abs(res) <= np.abs(res).min() + 1e-9
