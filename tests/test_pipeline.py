@@ -323,6 +323,17 @@ def test_process_day_local_cluster_one_broken_flight(flight, tmp_path):
     assert results["flight1"]["worker_pid"] != os.getpid()
 
 
+def test_a_dry_run_hashes_each_input_once(flight, monkeypatch):
+    from aeromap.pipeline import manifest
+
+    hashed = []
+    real = manifest.sha256_file
+    monkeypatch.setattr(manifest, "sha256_file", lambda p, *a, **k: hashed.append(Path(p).name) or real(p, *a, **k))
+    status(flight)
+    assert hashed and len(hashed) == len(set(hashed)), hashed
+    assert not (flight / "products").exists()
+
+
 def test_process_json_answers_on_stdout_when_the_flight_fails(flight):
     (flight / "raw/imu.mip").write_bytes(b"\x00" * 4096)
     r = runner.invoke(app, ["process", str(flight), "--json"])

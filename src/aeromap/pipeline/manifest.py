@@ -88,6 +88,7 @@ class Manifest:
         self.path = self.products / MANIFEST_NAME
         self._lock_path = self.products / ".manifest.lock"
         self.read_only = read_only  # nothing is written (what a dry run may look at)
+        self._hashes: dict = {}  # this object's own memo of the hashes (a read-only one writes none)
 
     def read(self) -> dict:
         try:
@@ -128,7 +129,7 @@ class Manifest:
     def digests(self, paths) -> dict:
         """``{relative path: sha256}`` of existing files (missing files: None); hashes are
         remembered by size + mtime + ctime + inode and recomputed only when one changed."""
-        known = self.read()["files"]
+        known = {**self.read()["files"], **self._hashes}
         out, fresh = {}, {}
         for p in paths:
             p = Path(p)
@@ -146,6 +147,7 @@ class Manifest:
             if _stat_key(p.stat()) == _stat_key(st):  # not changed while we read it
                 fresh[rel] = {"stat": _stat_key(st), "sha256": digest}
             out[rel] = digest
+        self._hashes.update(fresh)
         if fresh and self.products.parent.is_dir():
             with contextlib.suppress(OSError), self.updating() as data:
                 data["files"].update(fresh)
