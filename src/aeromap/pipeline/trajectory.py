@@ -49,7 +49,7 @@ from aeromap.nav import align, gnss_timing, health, ins, linear_kf
 from aeromap.nav import noise as imu_noise
 from aeromap.nav.config import InsConfig, build_config
 from aeromap.nav.states import COV_ATT, COV_POS, TIME_OFF, TIME_RATE, initial_covariance
-from aeromap.nav.strapdown import apply_position_correction
+from aeromap.nav.strapdown import apply_position_correction, radii
 from aeromap.pipeline.files import temp_path as staged_path
 from aeromap.pipeline.navdata import GnssTable, ImuTable
 from aeromap.pipeline.spill import DiskNodeStore
@@ -517,9 +517,7 @@ def ins_column_chunks(sol: InsSolution, origin, gnss_time: bool) -> Iterable[dic
 def _shifted(llh: np.ndarray, offset_ned: np.ndarray) -> np.ndarray:
     """Geodetic positions moved by small NED offsets (m; the lever arm: curvature error ~ offset²/R)."""
     lat, h = llh[:, 0], llh[:, 2]
-    s2 = np.sin(lat) ** 2
-    d = 1.0 - frames.WGS84_E2 * s2
-    rn, re = frames.WGS84_A * (1.0 - frames.WGS84_E2) / d ** 1.5, frames.WGS84_A / np.sqrt(d)
+    rn, re = radii(np.ascontiguousarray(lat))
     return np.stack([lat + offset_ned[:, 0] / (rn + h), llh[:, 1] + offset_ned[:, 1] / ((re + h) * np.cos(lat)),
                      h - offset_ned[:, 2]], 1)
 
