@@ -10,8 +10,9 @@ from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 import pytest
 from fastapi.testclient import TestClient
 
+from aeromap.field.bridge import is_loopback
 from aeromap.pipeline import tiles
-from aeromap.web.app import create_app, is_loopback
+from aeromap.web.app import create_app
 from aeromap.web.live import LiveFeed
 
 from webtools import FLIGHT, LiveServer, free_tcp_port
@@ -162,6 +163,7 @@ def test_beyond_loopback_every_request_needs_the_token(web_root):
         assert c.post("/api/login", json={"token": "s3cret-token"}).status_code == 200
         assert c.get("/api/flights").status_code == 200  # the cookie carries it from now on
     assert is_loopback("127.0.0.1") and is_loopback("::1") and is_loopback("localhost") and is_loopback("127.4.5.6")
+    assert is_loopback("[::1]")  # as URLs write it (the bridge once refused it)
     assert not is_loopback("0.0.0.0") and not is_loopback("192.168.1.20") and not is_loopback("::")
     assert not is_loopback("") and not is_loopback("example.org")
 

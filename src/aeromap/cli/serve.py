@@ -20,7 +20,8 @@ def serve_cmd(root: Path = typer.Option(Path("."), "--root", help="Folder of fli
     """Flights, configurations, processing, plots, the point cloud and the live recorder in a browser."""
     import uvicorn
 
-    from aeromap.web.app import LOOPBACK_NAMES, create_app, is_loopback, new_token
+    from aeromap.field.bridge import is_loopback
+    from aeromap.web.app import LOOPBACK_NAMES, create_app, new_token
 
     con = Console(stderr=True)
     local = is_loopback(host)

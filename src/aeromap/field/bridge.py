@@ -30,10 +30,13 @@ from aeromap.errors import ConfigError
 
 
 def is_loopback(host: str) -> bool:
+    """Whether listening on ``host`` keeps the server to this machine (127.0.0.0/8, ::1, [::1], localhost)."""
+    if host == "localhost":
+        return True
     try:
-        return ipaddress.ip_address(host).is_loopback
+        return ipaddress.ip_address(host.strip("[]")).is_loopback
     except ValueError:
-        return host == "localhost"
+        return False
 
 
 class _Client:

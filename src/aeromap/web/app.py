@@ -23,7 +23,6 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import hmac
-import ipaddress
 import json
 import re
 import secrets
@@ -48,16 +47,6 @@ LOOPBACK_NAMES = {"127.0.0.1", "localhost", "::1"}
 PRESET_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9 _.-]{0,63}$")
 MAX_BODY = 256 * 1024
 LIVE_EVENT_S = 1.0
-
-
-def is_loopback(host: str) -> bool:
-    """Whether listening on ``host`` keeps the server to this machine (127.0.0.0/8, ::1, localhost)."""
-    if host == "localhost":
-        return True
-    try:
-        return ipaddress.ip_address(host.strip("[]")).is_loopback
-    except ValueError:
-        return False
 
 
 def _host_name(host_header: str) -> str:
