@@ -44,7 +44,12 @@ class Key:
 
 
 def one_of(*choices) -> Callable[[Any], str | None]:
-    return lambda v: None if v in choices else "one of " + ", ".join(map(str, choices))
+    """A check accepting only ``choices`` (kept as its ``choices`` attribute, for forms)."""
+    def check(v) -> str | None:
+        return None if v in choices else "one of " + ", ".join(map(str, choices))
+
+    check.choices = list(choices)
+    return check
 
 
 def positive(v) -> str | None:

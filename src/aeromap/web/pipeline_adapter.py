@@ -99,21 +99,13 @@ def config_view(flight: Path, preset: Path | None = None) -> dict:
 
 
 def _choices(spec) -> list | None:
-    """The values a select offers: the ``one_of`` choices of a string key (read back from its
-    check's message), or auto/true/false for a key that takes either."""
+    """The values a select offers: the ``one_of`` choices of a string key, or auto/true/false
+    for a key that takes either."""
     if spec is None or spec.check is None:
         return None
     if set(spec.types) == {bool, str}:
         return [v for v in ("auto", True, False) if spec.check(v) is None]
-    if spec.types != (str,):
-        return None
-    try:
-        message = spec.check(object()) or ""
-    except Exception:  # noqa: BLE001 (a check that is not a one_of may reject a non-string any way)
-        return None
-    if message.startswith("one of "):
-        return [c.strip() for c in message[len("one of "):].split(",")]
-    return None
+    return getattr(spec.check, "choices", None) if spec.types == (str,) else None
 
 
 def validate_config(values: dict) -> tuple[dict | None, dict]:
