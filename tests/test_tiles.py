@@ -111,7 +111,7 @@ def test_tiles_are_rebuilt_when_the_cloud_changes(built, tmp_path):
     st = other.stat()
     os.utime(other, ns=(st.st_atime_ns, st.st_mtime_ns + 10**9))
     assert tiles.current_tiles(other) is None
-    assert tiles.ensure_tiles(other)["points"] == 5000 and tiles.current_tiles(other) is not None
+    assert tiles.build_tiles(other)["points"] == 5000 and tiles.current_tiles(other) is not None
     with pytest.raises(AeromapError, match="no tile node"):
         tiles.read_node(other, tiles.current_tiles(other), 10**6)
 

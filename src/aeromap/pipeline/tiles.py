@@ -25,6 +25,7 @@ Points outside the header's bounds (a header that lies) are clamped to the cube 
 
 from __future__ import annotations
 
+import functools
 import json
 from pathlib import Path
 
@@ -52,11 +53,19 @@ def _source_stamp(cloud: Path) -> dict:
     return {"name": Path(cloud).name, "size": st.st_size, "mtime_ns": st.st_mtime_ns}
 
 
+@functools.lru_cache(maxsize=16)
+def _index(path: str, size: int, mtime_ns: int) -> dict:
+    """A tile index parsed once per version of its file (the viewer asks for hundreds of nodes)."""
+    return json.loads(Path(path).read_text())
+
+
 def current_tiles(cloud: Path) -> dict | None:
-    """The tile index of ``cloud`` if it was built from the file as it is now, else None."""
+    """The tile index of ``cloud`` if it was built from the file as it is now, else None (the
+    index is shared between callers: read it, never change it)."""
     index = tiles_dir(cloud) / "tiles.json"
     try:
-        meta = json.loads(index.read_text())
+        st = index.stat()
+        meta = _index(str(index), st.st_size, st.st_mtime_ns)
     except (OSError, ValueError):
         return None
     if meta.get("version") != TILES_VERSION or meta.get("source") != _source_stamp(cloud):
@@ -344,10 +353,6 @@ def build_tiles(cloud, out_dir=None, *, leaf_points: int = LEAF_POINTS, chunk_po
         progress(1.0)
     return meta
 
-
-def ensure_tiles(cloud, progress=None) -> dict:
-    """The current tile index of ``cloud``, built first when missing or stale."""
-    return current_tiles(cloud) or build_tiles(cloud, progress=progress)
 
 
 def read_node(cloud, meta: dict, index: int) -> bytes:
