@@ -80,8 +80,8 @@ class FlightIndex:
     # ------------------------------------------------------------------ stats
     def _stamp(self, path: Path) -> str:
         raw = path / "raw"
-        parts = sorted(f"{p.name}:{p.stat().st_size}:{p.stat().st_mtime_ns}" for p in raw.glob("*") if p.is_file()) \
-            if raw.is_dir() else []
+        files = [(p.name, p.stat()) for p in raw.glob("*") if p.is_file()] if raw.is_dir() else []
+        parts = sorted(f"{name}:{st.st_size}:{st.st_mtime_ns}" for name, st in files)
         return hashlib.sha256("|".join(parts).encode()).hexdigest()[:16]
 
     def _cache_file(self, fid: str) -> Path:
@@ -150,9 +150,9 @@ class FlightIndex:
         return entry
 
     def list(self) -> list[dict]:
-        fids = discover(self.root)
-        self.stats_in_background([f for f in fids if self.cached_stats(f) is None])
-        return [self.summary(f) for f in fids]
+        entries = [self.summary(f) for f in discover(self.root)]
+        self.stats_in_background([e["id"] for e in entries if e.get("stats_pending")])
+        return entries
 
 
 def _flight_meta(path: Path) -> dict:
@@ -209,11 +209,11 @@ def _floats(a) -> list:
 def chart_series(path: Path, stats: dict | None) -> dict:
     """Series for the flight page's charts from its trajectory product and stats (decimated)."""
     from aeromap.pipeline.tables import read_table
+    from aeromap.pipeline.trajectory import default_path, sidecars
 
     out = {"trajectory": None, "epochs": None, "validity": None}
-    products_dir = path / "products"
     for name in ("ins", "kf18", "kf12"):
-        traj_path = products_dir / f"trajectory_{name}.parquet"
+        traj_path = default_path(path, name)
         if traj_path.is_file():
             break
     else:
@@ -227,11 +227,10 @@ def chart_series(path: Path, stats: dict | None) -> dict:
                              "e": _floats(t["e"][s]), "h": _floats(t["h"][s]),
                              **{k: _floats(np.degrees(t[k][s])) for k in ("roll", "pitch", "yaw")},
                              **{f"sd_{k}": _floats(t[f"sd_{k}"][s]) for k in ("n", "e", "d") if f"sd_{k}" in t}}
-        epochs_path = traj_path.with_name(traj_path.stem + ".gnss" + traj_path.suffix)
+        epochs_path, meta_path = sidecars(traj_path)
         if epochs_path.is_file():
             g = read_table(epochs_path)
             flag = np.asarray(g["flag"])
-            meta_path = traj_path.with_suffix(traj_path.suffix + ".json")
             names = json.loads(meta_path.read_text()).get("flags", {}) if meta_path.is_file() else {}
             rejected = np.isin(flag, [int(k) for k, v in names.items() if v in REJECTED_FLAGS])
             s = np.union1d(np.arange(len(flag))[_every(len(flag))], np.flatnonzero(rejected))  # every rejection shown
