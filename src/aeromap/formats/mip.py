@@ -428,6 +428,16 @@ def serialize_data(desc_set: int, descriptors: list[int], columns: dict) -> byte
     return raw.tobytes()
 
 
+def serialize_imu(accel, gyro, gps_week, gps_tow, gps_flags: int) -> bytes:
+    """IMU data packets, one per row: scaled acceleration (m/s², sensor axes), scaled gyro (rad/s)
+    and the GPS time stamp (week, time of week s, ``gps_flags``), the fields a recorder logs."""
+    n = len(gps_tow)
+    return serialize_data(SET_IMU, [0x04, 0x05, 0x12], {
+        "acc_x": accel[:, 0], "acc_y": accel[:, 1], "acc_z": accel[:, 2],
+        "gyro_x": gyro[:, 0], "gyro_y": gyro[:, 1], "gyro_z": gyro[:, 2],
+        "gps_tow": gps_tow, "gps_week": gps_week, "gps_flags": np.full(n, gps_flags)})
+
+
 # ------------------------------------------------------------------ commands
 
 @dataclass(frozen=True)

@@ -102,13 +102,10 @@ def import_imu_csv(csv_path, gnss_path, rig_path, out, layout: CsvLayout, tag_pa
                           f"the GNSS solution's {format_gps(gnss_t[0])} .. {format_gps(gnss_t[-1])}; check "
                           "--time-base, --tag and --time-offset")
     week, tow = gps_to_week_tow(t_gps)
-    n = len(t_gps)
     a, g = ACCEL_UNITS[layout.accel_unit], GYRO_UNITS[layout.gyro_unit]
     flags = mip.GPS_TIME_TOW_VALID | mip.GPS_TIME_WEEK_VALID | mip.GPS_TIME_INITIALIZED
-    stream = mip.serialize_data(mip.SET_IMU, [0x04, 0x05, 0x12], {
-        "acc_x": col["ax"] * a, "acc_y": col["ay"] * a, "acc_z": col["az"] * a,
-        "gyro_x": col["gx"] * g, "gyro_y": col["gy"] * g, "gyro_z": col["gz"] * g,
-        "gps_tow": tow, "gps_week": week, "gps_flags": np.full(n, flags)})
+    stream = mip.serialize_imu(np.stack([col["ax"], col["ay"], col["az"]], 1) * a,
+                               np.stack([col["gx"], col["gy"], col["gz"]], 1) * g, week, tow, flags)
     rate = float(1.0 / np.median(np.diff(t_gps)))
     meta = {"name": out.name, "simulated": False, "imported": True, "start_gps": float(t_gps[0]),
             "duration_s": float(t_gps[-1] - t_gps[0]),
@@ -125,6 +122,6 @@ def import_imu_csv(csv_path, gnss_path, rig_path, out, layout: CsvLayout, tag_pa
         (folder / "raw/imu.mip").write_bytes(stream)
         shutil.copyfile(gnss_path, folder / "raw/gnss.pos")
         (folder / "flight.toml").write_text(dump_flight_toml(rig, meta))
-    return {"imu_rows": n, "imu_rate_hz": rate, "skipped": skipped.as_dict(), "imu_start_gps": float(t_gps[0]),
+    return {"imu_rows": len(t_gps), "imu_rate_hz": rate, "skipped": skipped.as_dict(), "imu_start_gps": float(t_gps[0]),
             "imu_end_gps": float(t_gps[-1]), "gnss_epochs": int(len(gnss_t)), "gnss_start_gps": float(gnss_t[0]),
             "gnss_end_gps": float(gnss_t[-1]), "warning": meta.get("warning")}

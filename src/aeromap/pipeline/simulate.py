@@ -183,10 +183,7 @@ def _mip_stream(imu: sensors.ImuSamples, rig: Rig, start_gps: float, with_filter
     week, tow = timebase.gps_to_week_tow(t_gps)
     flags = mip.GPS_TIME_PPS_VALID | mip.GPS_TIME_INITIALIZED | mip.GPS_TIME_TOW_VALID | mip.GPS_TIME_WEEK_VALID
     n = len(t_gps)
-    imu_cols = {"acc_x": imu.accel[:, 0], "acc_y": imu.accel[:, 1], "acc_z": imu.accel[:, 2],
-                "gyro_x": imu.gyro[:, 0], "gyro_y": imu.gyro[:, 1], "gyro_z": imu.gyro[:, 2],
-                "gps_tow": tow, "gps_week": week, "gps_flags": np.full(n, flags)}
-    imu_bytes = mip.serialize_data(mip.SET_IMU, [0x04, 0x05, 0x12], imu_cols)
+    imu_bytes = mip.serialize_imu(imu.accel, imu.gyro, week, tow, flags)
     if not with_filter:
         return imu_bytes
     step = max(1, int(round(rig.imu.rate_hz / rig.imu.filter_rate_hz)))

@@ -107,11 +107,7 @@ def analyse(log: AutopilotLog, R_imu: np.ndarray) -> dict:
 def _mip_stream(t_gps, gyro, accel, att_t, att_rpy) -> bytes:
     week, tow = gps_to_week_tow(t_gps)
     flags = mip.GPS_TIME_TOW_VALID | mip.GPS_TIME_WEEK_VALID | mip.GPS_TIME_INITIALIZED
-    n = len(t_gps)
-    stream = mip.serialize_data(mip.SET_IMU, [0x04, 0x05, 0x12], {
-        "acc_x": accel[:, 0], "acc_y": accel[:, 1], "acc_z": accel[:, 2],
-        "gyro_x": gyro[:, 0], "gyro_y": gyro[:, 1], "gyro_z": gyro[:, 2],
-        "gps_tow": tow, "gps_week": week, "gps_flags": np.full(n, flags)})
+    stream = mip.serialize_imu(accel, gyro, week, tow, flags)
     if att_t is not None and len(att_t):
         m = len(att_t)
         w, s = gps_to_week_tow(att_t)
