@@ -198,8 +198,8 @@ class _Problem:
         group_w = 1.0 / (1.0 + (mean_g / (CAUCHY_C * sd_mean)) ** 2)
         return a, group_w
 
-    def normal_equations(self, x, normal, offset, a, group_w, sigma_g):
-        r, rel, Jg = self.residuals(x, normal, offset, jacobian=True)
+    def normal_equations(self, r, rel, Jg, normal, a, group_w, sigma_g):
+        """From :meth:`residuals` (with ``jacobian``) at the current estimate."""
         k = self.plane_of_point
         u, v = tangent_basis(normal)
         Jp = np.stack([np.einsum("ij,ij->i", rel, u[k]), np.einsum("ij,ij->i", rel, v[k]), -np.ones(len(r))], 1)
@@ -327,10 +327,10 @@ def _adjust(planes, model, columns, x0, estimate, prior_information, clusters, g
     converged = False
     it = 0
     for it in range(1, max_iterations + 1):
-        r, _, _ = prob.residuals(x, normal, offset)
+        r, rel, J = prob.residuals(x, normal, offset, jacobian=True)
         sigma_p, sigma_g, mean_g, d = prob.noise(r)
         a, group_w = prob.weights(r, sigma_p, sigma_g, mean_g, d)
-        cost, blocks, u, v, _ = prob.normal_equations(x, normal, offset, a, group_w, sigma_g)
+        cost, blocks, u, v, _ = prob.normal_equations(r, rel, J, normal, a, group_w, sigma_g)
         N, b, inv, Npg_e = _reduce(blocks, est)
         N_prior = N + np.diag(prior_info)
         b_prior = b + prior_info * x[est]
@@ -355,10 +355,10 @@ def _adjust(planes, model, columns, x0, estimate, prior_information, clusters, g
         if np.all(np.abs(step) <= tolerance * sd) and it > 1:
             converged = True
             break
-    r, _, _ = prob.residuals(x, normal, offset)
+    r, rel, J = prob.residuals(x, normal, offset, jacobian=True)
     sigma_p, sigma_g, mean_g, d = prob.noise(r)
     a, group_w = prob.weights(r, sigma_p, sigma_g, mean_g, d)
-    cost, blocks, _, _, Jg = prob.normal_equations(x, normal, offset, a, group_w, sigma_g)
+    cost, blocks, _, _, Jg = prob.normal_equations(r, rel, J, normal, a, group_w, sigma_g)
     N, _, inv, _ = _reduce(blocks, est)
     dof = max(len(r) - 3 * planes.count - len(est), 1)
     sigma0 = float(np.sqrt(cost / dof))
