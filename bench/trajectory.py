@@ -64,7 +64,8 @@ def speed_one_hour(hours: float = 1.0) -> None:
     tg = t[0] + np.arange(m) / grate
     llh = np.tile([lat, lon, h], (m, 1)) + rng.normal(0, 1, (m, 3)) * np.array([0.33 / 6.4e6, 0.33 / 4.1e6, 0.33])
     var = np.full((m, 3), 0.33 ** 2)
-    gnss = ins.GnssArrays(tg, llh, var, var, np.ones(m), np.ones(m, bool), np.full((m, 3), np.nan),
+    gnss = ins.GnssArrays(tg, llh, var, var, np.zeros_like(var), np.ones_like(var), np.ones(m), np.ones(m, bool),
+                          np.full((m, 3), np.nan),
                           np.full((m, 3), 0.01))
     cfg = InsConfig(gyro_arw=6.7e-3 / np.sqrt(rate), accel_vrw=6.7e-3 / np.sqrt(rate), lever_gnss_body=(0, 0, -0.25))
     kcfg = cfg.kernel(0, 0.01)

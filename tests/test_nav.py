@@ -37,7 +37,7 @@ def test_error_transition_matches_perturbed_mechanization():
     acc = np.array([1.0, -0.5, -9.8]) + rng.normal(0, 1, (n + 1, 3))
     pos0, vel0, C0 = np.array([0.87, 0.25, 200.0]), np.array([5.0, 2.0, -0.5]), rodrigues(np.array([0.1, -0.05, 1.0]))
     dx = np.concatenate([[0.5, -0.3, 0.2], [0.05, 0.02, -0.03], [1e-3, -2e-3, 3e-3], [1e-4, -2e-4, 1e-4],
-                         [0.01, -0.02, 0.01], [0.0, 0.0]])
+                         [0.01, -0.02, 0.01], [0.0, 0.0], [0.0, 0.0, 0.0]])
     assert len(dx) == N_ERR
     true_pos = pos0.copy()
     apply_position_correction(true_pos, dx[:3])
@@ -52,7 +52,7 @@ def test_error_transition_matches_perturbed_mechanization():
         f_sum = np.zeros(3)
         for i in range(block * 25, (block + 1) * 25):
             f_sum += mechanize(pos, vel, C, gyro[i], gyro[i + 1], acc[i], acc[i + 1], np.zeros(3), np.zeros(3), dt) * dt
-        Phi, _ = ins.transition(C, f_sum / 0.1, pos, vel, 0.1, kcfg)
+        Phi, _ = ins.transition(C, f_sum / 0.1, pos, vel, 0.1, kcfg, np.zeros(3), np.ones(3), False)
         x = Phi @ x
     assert np.allclose(x[:9], actual, rtol=0.02, atol=2e-5)
     assert not np.allclose(dx[:9], actual, rtol=0.02, atol=2e-5)  # the errors did grow
@@ -371,6 +371,6 @@ def test_outage_nees_counts_the_held_out_fixes_own_noise():
     err = rng.normal(0, np.hypot(traj_sd, fix_sd), (n, 2))
     est = {"sd_n": np.full(n, traj_sd), "sd_e": np.full(n, traj_sd), "cov_ne": np.zeros(n)}
     windows = np.stack([t[::100], t[::100] + 10.0], 1)
-    with_fix = evaluate.outage_nees(err, est, t, windows, np.full((n, 2), fix_sd ** 2))
+    with_fix = evaluate.outage_nees(err, est, t, windows, np.tile([fix_sd ** 2, 0.0, fix_sd ** 2], (n, 1)))
     assert with_fix["outage_nees_band95"][0] < with_fix["outage_nees_mean"] < with_fix["outage_nees_band95"][1]
     assert evaluate.outage_nees(err, est, t, windows)["outage_nees_mean"] > 10

@@ -23,7 +23,8 @@ def _static(seconds, imu_rate=100.0, gnss_rate=5.0, gnss_sd=2.0, seed=0):
     scale = np.array([1 / 6.37e6, 1 / (6.39e6 * np.cos(LAT)), 1.0])
     llh = np.array([LAT, LON, H]) + rng.normal(0, gnss_sd, (m, 3)) * scale
     var = np.full((m, 3), gnss_sd ** 2)
-    gnss = ins.GnssArrays(tg, llh, var, var, np.ones(m), np.ones(m, bool), np.full((m, 3), np.nan),
+    gnss = ins.GnssArrays(tg, llh, var, var, np.zeros_like(var), np.ones_like(var), np.ones(m), np.ones(m, bool),
+                          np.full((m, 3), np.nan),
                           np.full((m, 3), 1.0))
     return t, gyro, accel, gnss
 
@@ -49,3 +50,121 @@ def test_rest_updates_happen_where_the_data_show_rest_and_nowhere_else():
         sd[still] = (np.sqrt(P[VEL, VEL]), np.sqrt(P[GYRO_BIAS + 2, GYRO_BIAS + 2]))
     assert sd[True][0] < 0.01 and sd[False][0] > 0.03
     assert sd[True][1] < 0.2 * sd[False][1]
+
+
+def _gauss_markov(n, dt, sd, tau, rng):
+    """A first-order Gauss-Markov sequence of stationary ``sd`` and correlation time ``tau`` (s)."""
+    a = np.exp(-dt / tau)
+    e = rng.normal(0, sd * np.sqrt(1 - a * a), n)
+    x = np.empty(n)
+    x[0] = rng.normal(0, sd)
+    for k in range(1, n):
+        x[k] = a * x[k - 1] + e[k]
+    return x
+
+
+def _moving_fixes(white_sd, corr_sd, tau, n=20000, rate=5.0, seed=3):
+    """Antenna fixes of a vehicle circling at 10 m/s: truth + white noise + a Gauss-Markov error per axis."""
+    from aeromap import frames
+
+    rng = np.random.default_rng(seed)
+    t = 1e9 + np.arange(n) / rate
+    ang = 0.05 * (t - t[0])
+    ned = np.stack([200 * np.sin(ang), 200 * (1 - np.cos(ang)), np.zeros(n)], 1)
+    vel = np.stack([10 * np.cos(ang), 10 * np.sin(ang), np.zeros(n)], 1)
+    err = rng.normal(0, white_sd, (n, 3))
+    if corr_sd > 0:
+        err += np.stack([_gauss_markov(n, 1 / rate, corr_sd, tau, rng) for _ in range(3)], 1)
+    llh = np.stack(frames.ned_to_geodetic(ned + err, LAT, LON, H), 1)
+    return t, llh, vel
+
+
+def test_gnss_error_model_recovers_a_simulated_gauss_markov_error():
+    """Given single-point fixes with 3 cm white noise and a 0.8 m Gauss-Markov error of 40 s, and a
+    reported sd of their total, when the motion is taken out with the true velocity, then the white
+    part comes out within 15 % (with the process's own steps, q/3 per epoch: second differences
+    see them too), the rest as correlated, and the correlation time within 40 %."""
+    from aeromap.nav import gnss_errors
+
+    t, llh, vel = _moving_fixes(0.03, 0.8, 40.0)
+    q = np.full(len(t), 5.0)
+    total = np.full((len(t), 3), 0.03 ** 2 + 0.8 ** 2)
+    white, corr, times, report = gnss_errors.model(t, llh, vel, np.ones(len(t), bool), q, total)
+    steps = 0.8 ** 2 * (1 - np.exp(-2 * 0.2 / 40.0))
+    assert np.allclose(white[0], 0.03 ** 2 + steps / 3, rtol=0.3)  # sd within 15 %
+    assert np.allclose(corr[0], total[0] - white[0])
+    assert 24.0 < times[0, 0] < 56.0 and 24.0 < times[0, 2] < 56.0, report["single"]["time_from"]
+
+
+def test_white_gnss_gets_no_correlated_part_and_rtk_fixes_stay_white():
+    """Given white fixes reported at their true sd, then no correlated part is found (the white
+    estimate's sampling error is not taken for one); given RTK-fixed fixes with a wandering error,
+    they stay white with their reported variance (the class that the INS cannot resolve)."""
+    from aeromap.nav import gnss_errors
+
+    t, llh, vel = _moving_fixes(0.5, 0.0, 1.0)
+    q = np.full(len(t), 5.0)
+    use = np.ones(len(t), bool)
+    white, corr, _, report = gnss_errors.model(t, llh, vel, use, q, np.full((len(t), 3), 0.25))
+    assert np.all(corr == 0.0) and np.all(white == 0.25) and "why_white" in report["single"]
+    t, llh, vel = _moving_fixes(0.005, 0.02, 60.0)
+    white, corr, _, _ = gnss_errors.model(t, llh, vel, use, np.ones(len(t)), np.full((len(t), 3), 0.02 ** 2))
+    assert np.all(corr == 0.0) and np.allclose(white, 0.02 ** 2)
+
+
+def test_correlation_time_is_not_taken_from_differences_the_model_does_not_describe():
+    """Given GNSS-minus-INS differences that grow far beyond the reported error (an INS velocity
+    error integrating), then no correlation time is fitted from them (the quality's prior stands)."""
+    from aeromap.nav import gnss_errors
+
+    lags = np.array(gnss_errors.LAGS_S)
+    drift = 0.04 + (0.2 * lags) ** 2  # a 0.2 m/s velocity error: the differences grow with the lag
+    tau, why = gnss_errors.correlation_time(lags, drift, 0.04, 0.7)
+    assert tau is None and why
+    good = 0.04 + 0.7 * (1 - np.exp(-lags / 30.0))
+    tau, _ = gnss_errors.correlation_time(lags, good, 0.04, 0.7)
+    assert abs(tau - 30.0) < 3.0
+
+
+def test_filter_carries_a_gauss_markov_gnss_error_as_a_state():
+    """Given an IMU at rest (rest updates on) and GNSS whose error is 3 cm white plus a 1 m
+    Gauss-Markov error of 30 s, when the filter models that error, then its estimate b̂ follows
+    the true error and the position stays within its covariance; taken as white (the reported
+    total), the filter is far too sure of its position (the wander averages down as if it were noise)."""
+    from aeromap import frames
+
+    t, gyro, accel, gnss = _static(300.0, gnss_sd=0.0)
+    rng = np.random.default_rng(5)
+    m = len(gnss.t)
+    b = np.stack([_gauss_markov(m, 0.2, 1.0, 30.0, rng) for _ in range(3)], 1)
+    ned = b + rng.normal(0, 0.03, (m, 3))
+    llh = np.stack(frames.ned_to_geodetic(ned, LAT, LON, H), 1)
+    kcfg = InsConfig(gyro_arw=1e-4, accel_vrw=1e-3).kernel(0, 0.01)
+    imu = ins.ImuArrays(t, gyro, accel, np.ones(len(t), bool), np.zeros((0, 3)))
+    white = np.full((m, 3), 0.03 ** 2)
+    runs = {}
+    for name, (var, err_var) in {"gm": (white, np.ones((m, 3))), "white": (white + 1.0, np.zeros((m, 3)))}.items():
+        g = gnss._replace(llh=llh, var=var, var_update=var, err_var=err_var, err_time=np.full((m, 3), 30.0))
+        P = initial_covariance(1.0, 0.3, np.radians(2), np.radians(5), 1e-3, 0.05, 0.0, 0.0)
+        if name == "gm":
+            from aeromap.nav import gnss_errors
+            from aeromap.nav.states import GNSS_ERR, POS
+
+            P = gnss_errors.start_covariance(P, slice(POS, POS + 3), slice(GNSS_ERR, GNSS_ERR + 3), white[0],
+                                             err_var[0])
+        fp = ins.ForwardPass(kcfg, imu, g, _start(P), np.zeros(m, np.int64), keep_nodes=True)
+        fp.advance()
+        nodes = fp.nodes()
+        pos_err = frames.geodetic_to_ned(nodes.nominal[:, 0], nodes.nominal[:, 1], nodes.nominal[:, 2], LAT, LON, H)
+        runs[name] = (fp, nodes, pos_err)
+    fp, nodes, pos_err = runs["gm"]
+    late = nodes.t > t[0] + 60
+    sd = np.sqrt(nodes.cov_post[late][:, [0, 3]])
+    assert np.mean((pos_err[late, :2] / sd) ** 2) < 3.0  # consistent (1 expected, generous for 10 correlation times)
+    est_b = fp.epochs.err[fp.epochs.node >= 0]
+    true_b = b[fp.epochs.node >= 0]
+    for a in range(2):  # b̂ follows b (what it misses is the position's own slow uncertainty, about 0.3 m)
+        assert np.corrcoef(est_b[:, a], true_b[:, a])[0, 1] > 0.9
+    _, white_nodes, white_err = runs["white"]
+    white_sd = np.sqrt(white_nodes.cov_post[late][:, [0, 3]])
+    assert np.mean((white_err[late, :2] / white_sd) ** 2) > 3.0  # white: far too sure of the mean

@@ -38,6 +38,7 @@ PLATFORM_NHC = {"multicopter": False, "ground_vehicle": True, "handheld": False,
 HEADING_MODES = ("auto", "imu", "align", "gnss")
 ATTITUDE_MODES = ("auto", "off", "tilt", "full")
 NOISE_MODES = ("auto", "rig")
+GNSS_ERROR_MODELS = ("auto", "white")
 
 
 @dataclass(frozen=True)
@@ -71,7 +72,8 @@ class InsConfig:
     quality_sd_factor: dict = field(default_factory=lambda: {1: 1.0, 2: 1.5, 3: 2.0, 4: 2.0, 5: 3.0, 6: 1.0})
     min_gnss_sd_m: float = 0.005
     gnss_floor_sd_m: tuple = (0.0, 0.0, 0.0)  # the rig's GNSS noise: no epoch is trusted more (N, E, D)
-    not_fixed_correlation_s: float = 5.0  # float/DGNSS/single errors: correlation time for the update weight
+    not_fixed_correlation_s: float = 5.0  # float/DGNSS/single errors not modelled: correlation time for the update weight
+    gnss_error_model: str = "auto"  # auto: white + Gauss-Markov where the data show a correlated part | white
     gnss_velocity: bool = True  # use the solution's velocities (with their sd) when it has them
     # constraints (None: the platform's default)
     platform: str = DEFAULT_PLATFORM
@@ -203,6 +205,8 @@ def _check(cfg: InsConfig) -> None:
         raise ConfigError(f"--attitude {cfg.attitude!r}: one of {', '.join(ATTITUDE_MODES)}")
     if cfg.noise not in NOISE_MODES:
         raise ConfigError(f"--noise {cfg.noise!r}: one of {', '.join(NOISE_MODES)}")
+    if cfg.gnss_error_model not in GNSS_ERROR_MODELS:
+        raise ConfigError(f"gnss_error_model {cfg.gnss_error_model!r}: one of {', '.join(GNSS_ERROR_MODELS)}")
     heading = str(cfg.heading)
     if heading not in HEADING_MODES:
         try:

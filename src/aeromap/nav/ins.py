@@ -3,8 +3,20 @@
 Nominal state (strapdown, :mod:`aeromap.nav.strapdown`): position of the IMU (lat, lon, h),
 velocity NED, attitude C_body_to_ned, gyro and accelerometer biases, and the time offset
 τ between the IMU's clock and the GNSS solution's (GNSS time of an IMU sample = t_imu + τ)
-with its drift ρ = dτ/dt (a clock mapped onto GPS time at a slightly wrong rate).
-Error state: :mod:`aeromap.nav.states` (17 elements, declared once there).
+with its drift ρ = dτ/dt (a clock mapped onto GPS time at a slightly wrong rate), and the
+GNSS position's time-correlated error b. Error state: :mod:`aeromap.nav.states` (20
+elements, declared once there).
+
+GNSS error model (:mod:`aeromap.nav.gnss_errors` finds it from the data): a GNSS position
+is the antenna's plus b plus white noise of variance ``GnssArrays.var``. b is a first-order
+Gauss-Markov process per NED axis with the epoch's stationary variance ``err_var`` and
+correlation time ``err_time``: from one node to the next it decays by a = e^(−Δt/T) and
+gains the variance err_var·(1 − a²). Where the solution's quality changes (a float solution
+fixes, a receiver loses its corrections) the new solution's error is independent of the
+old: a = 0, b restarts from its stationary variance. Between epochs, and across withheld
+ones, the last regime goes on. An epoch with ``err_var`` 0 has no correlated part (b is held
+at zero); such epochs may carry a larger ``var_update`` than ``var`` (the older stand-in for
+correlated errors: down-weighting, used where no model was found).
 
 The mechanization runs at the IMU rate. The covariance is propagated at *nodes*: every
 GNSS epoch, and at least every ``node_dt`` (with the transition Φ = I + FΔ + (FΔ)²/2 built
@@ -53,17 +65,16 @@ from numba import njit
 
 from aeromap.nav.gating import (ACCEPTED, FLAG_NAMES, JUMP, OUTLIER, OUTSIDE, RESET, UNUSABLE,  # noqa: F401
                                 WITHHELD, gate_decision, new_run_state)
-from aeromap.nav.states import (ACC_BIAS, ATT, CARRY_DT, CARRY_F_SUM, CARRY_LOGLIK, CARRY_N,
-                                CARRY_NEXT_ATT, CARRY_NEXT_NHC, CARRY_RESET_AT_NODE, CARRY_W_SUM,
-                                COUNT_EPOCH,
-                                COUNT_NODE, COUNT_VEL_EPOCH, COV_ATT, COV_POS, GYRO_BIAS,
-                                N_CARRY, N_COUNT, N_COV, N_ERR, N_NOM, NOM_BA, NOM_BG, NOM_C, NOM_POS, NOM_TOFF,
-                                NOM_TRATE, NOM_VEL, POS, TIME_OFF, TIME_RATE, UPPER_COLS, UPPER_ROWS, VEL,
-                                nominal_row)
+from aeromap.nav.states import (ACC_BIAS, ATT, CARRY_DT, CARRY_ERR_QUALITY, CARRY_ERR_TIME, CARRY_ERR_VAR,
+                                CARRY_F_SUM, CARRY_LOGLIK, CARRY_N, CARRY_NEXT_ATT, CARRY_NEXT_NHC,
+                                CARRY_RESET_AT_NODE, CARRY_W_SUM, COUNT_EPOCH, COUNT_NODE, COUNT_VEL_EPOCH, COV_ATT,
+                                COV_POS, GNSS_ERR, GYRO_BIAS, N_CARRY, N_COUNT, N_COV, N_ERR, N_NOM, NOM_BA, NOM_BG,
+                                NOM_C, NOM_GNSS_ERR, NOM_POS, NOM_TOFF, NOM_TRATE, NOM_VEL, POS, TIME_OFF, TIME_RATE,
+                                UPPER_COLS, UPPER_ROWS, VEL, nominal_row)
 from aeromap.nav.strapdown import (apply_position_correction, euler_dcm, gravity, mechanize, orthonormalize, radii,
                                    rates, rodrigues, rotation_terms, skew)
 
-BG, BA = GYRO_BIAS, ACC_BIAS
+BG, BA, GE = GYRO_BIAS, ACC_BIAS, GNSS_ERR
 ACCEL_WINDOW_S = 0.2  # the acceleration in a velocity's time-offset Jacobian: mean specific force over this, centred
 
 
@@ -81,12 +92,14 @@ class ImuArrays(NamedTuple):
 
 
 class GnssArrays(NamedTuple):
-    """GNSS epochs on the GNSS clock; variances already inflated by quality."""
+    """GNSS epochs on the GNSS clock: the white part of the error, and the time-correlated part's model."""
 
     t: np.ndarray  # (m,) s
     llh: np.ndarray  # (m, 3) antenna lat, lon (rad), h (m)
-    var: np.ndarray  # (m, 3) NED m², for the gate
-    var_update: np.ndarray  # (m, 3) NED m², for the update (larger for time-correlated errors)
+    var: np.ndarray  # (m, 3) NED m²: the white part of the error (the gate's)
+    var_update: np.ndarray  # (m, 3) NED m², for the update: var, or larger where a correlated error is not modelled
+    err_var: np.ndarray  # (m, 3) NED m²: stationary variance of the correlated part b (0: none)
+    err_time: np.ndarray  # (m, 3) s: its correlation time
     quality: np.ndarray  # (m,) float: RTKLIB Q codes
     use: np.ndarray  # (m,) bool: False = withheld or unusable (never read)
     vel: np.ndarray  # (m, 3) antenna velocity NED m/s, NaN when none
@@ -102,6 +115,10 @@ class EpochResults(NamedTuple):
     imu_index: np.ndarray  # (m,) int64: the node's IMU sample, -1 if not processed
     vel_nis: np.ndarray  # (m,)
     vel_flag: np.ndarray  # (m,) int64: the velocity's flag (accepted, outlier, reset; -1 not used)
+    vel_ant: np.ndarray  # (m, 3) the INS's antenna velocity NED (m/s) at the epoch's node, before its updates
+    node: np.ndarray  # (m,) int64: the node the epoch was due at (withheld epochs too), -1 none
+    err: np.ndarray  # (m, 3) the GNSS error estimate b̂ (NED m) after that node's updates
+    err_cov: np.ndarray  # (m, 6) upper triangle of P_bb + P_pb + P_bp there (the fix's error relative to the position's)
 
 
 class FilterState(NamedTuple):
@@ -113,6 +130,7 @@ class FilterState(NamedTuple):
     bg: np.ndarray  # (3,) rad/s
     ba: np.ndarray  # (3,) m/s²
     toff: np.ndarray  # (2,) τ (s) and its drift ρ (s/s)
+    gb: np.ndarray  # (3,) the GNSS error estimate b̂, NED m
     P: np.ndarray  # (N_ERR, N_ERR)
     P_prev: np.ndarray  # (N_ERR, N_ERR) posterior covariance at the last node (for the smoother's gain)
     run: np.ndarray  # gating run state of the positions (:func:`aeromap.nav.gating.new_run_state`)
@@ -150,10 +168,12 @@ def new_node_buffer(capacity: int) -> NodeBuffer:
 
 
 @njit(cache=True)
-def transition(C, f_ned, pos, vel, dt, cfg):
+def transition(C, f_ned, pos, vel, dt, cfg, err_var, err_time, restart):
     """(Φ, Q_d) of the error state over dt. The white noise of the gyro and accelerometer is
     per body axis (``cfg.gyro_psd``, ``cfg.accel_psd``: (rad/s)²/Hz, (m/s²)²/Hz), rotated into
-    NED; the biases walk (``cfg.gyro_walk_psd``, ``cfg.accel_walk_psd``); τ drifts at the constant ρ."""
+    NED; the biases walk (``cfg.gyro_walk_psd``, ``cfg.accel_walk_psd``); τ drifts at the constant ρ;
+    the GNSS error decays by a = e^(−dt/T) (``err_time``, s) and gains ``err_var``·(1 − a²), or
+    starts afresh (a = 0: ``restart``, or no correlated part)."""
     F = np.zeros((N_ERR, N_ERR))
     w_ie, w_en = rates(pos[0], pos[2], vel)
     for a in range(3):
@@ -181,6 +201,10 @@ def transition(C, f_ned, pos, vel, dt, cfg):
         Qc[BG + a, BG + a] = cfg.gyro_walk_psd
         Qc[BA + a, BA + a] = cfg.accel_walk_psd
     Qd = 0.5 * (Phi @ Qc @ Phi.T + Qc) * dt
+    for a in range(3):
+        decay = 0.0 if restart or err_var[a] <= 0.0 else np.exp(-dt / err_time[a])
+        Phi[GE + a, GE + a] = decay
+        Qd[GE + a, GE + a] = err_var[a] * (1.0 - decay * decay)
     return Phi, Qd
 
 
@@ -188,11 +212,12 @@ def transition(C, f_ned, pos, vel, dt, cfg):
 def gated_update(P, dx, nu, H, R, gate):
     """:func:`kf_update` when the innovation's NIS is within ``gate`` (pseudo-measurements that do
     not hold, a rest that is a slow turn, a skid, are tested like any measurement); returns whether."""
-    S = H @ P @ H.T + R
+    PHt = P @ H.T
+    S = H @ PHt + R
     nis, _ = _nis_logdet(S, nu)
     if nis > gate:
         return False
-    kf_update(P, dx, nu, H, R)
+    _apply_gain(P, dx, nu, PHt, S)
     return True
 
 
@@ -202,7 +227,12 @@ def kf_update(P, dx, nu, H, R):
     by construction; the node symmetrizes P again); ν is the innovation net of dx, so updates
     can follow each other at one node."""
     PHt = P @ H.T
-    S = H @ PHt + R
+    _apply_gain(P, dx, nu, PHt, H @ PHt + R)
+
+
+@njit(cache=True)
+def _apply_gain(P, dx, nu, PHt, S):
+    """The update of :func:`kf_update` from P Hᵀ and S = H P Hᵀ + R (computed once by a gated update)."""
     K = PHt @ _inverse_spd(S)
     n, r = K.shape
     for a in range(n):
@@ -283,37 +313,48 @@ def _nis_logdet(S, nu):
 
 
 @njit(cache=True)
-def gnss_epoch(P, dx, pos, vel, C, omega_body, z_llh, var, var_update, dtau, lever, quality, t, gate, reset_after,
-               run, jump):
-    """Gate and apply one GNSS antenna position; returns (innovation NED, NIS, log det S, flag).
-    A reset adds the jump's variance (ν² + var per axis) to the position's, and to ``jump``.
+def gnss_epoch(P, dx, pos, vel, C, gb, omega_body, z_llh, var, var_update, dtau, lever, quality, t, gate,
+               reset_after, run, jump):
+    """Gate and apply one GNSS antenna position z = antenna + b + white noise (``gb``: b̂); returns
+    (innovation NED, NIS, log det S, flag, the antenna velocity NED). A reset adds the jump's
+    variance (ν² + var per axis) to the position's, and to ``jump``.
 
     ``dtau`` (s) = node time − the epoch's instant on the IMU clock (t_epoch − τ). The gate
-    uses the epoch's own variance ``var``; the update weighs it with ``var_update`` (larger for
-    float/DGNSS/single epochs, whose errors are correlated over seconds). ``run`` is the gate's
-    run state between epochs.
+    uses the epoch's own variance ``var``; the update weighs it with ``var_update`` (larger
+    where a correlated error is stood in for by down-weighting). ``run`` is the gate's run
+    state between epochs.
     """
     lever_ned = C @ lever
     vel_ant = vel + C @ np.cross(omega_body, lever)
-    predicted = lever_ned - vel_ant * dtau
+    predicted = lever_ned - vel_ant * dtau + gb
     H = np.zeros((3, N_ERR))
     for a in range(3):
         H[a, POS + a] = 1.0
         H[a, VEL + a] = -dtau
         H[a, TIME_OFF] = -vel_ant[a]
+        H[a, GE + a] = 1.0
     H[:, ATT:ATT + 3] = skew(lever_ned)
     innov = ned_offset(z_llh, pos) - predicted
     nu = innov - H @ dx
-    S = H @ P @ H.T + np.diag(var)
+    PHt = P @ H.T
+    S = H @ PHt
+    for a in range(3):
+        S[a, a] += var[a]
     nis, logdet = _nis_logdet(S, nu)
     flag = gate_decision(nis, t, quality, gate, reset_after, run)
     if flag == RESET:  # a position jump of the size seen: process noise, which the smoother sees too
         for a in range(3):
             jump[a] += nu[a] ** 2 + var[a]
             P[POS + a, POS + a] += nu[a] ** 2 + var[a]
+        PHt = P @ H.T
+        S = H @ PHt
+        for a in range(3):
+            S[a, a] += var[a]
     if flag == ACCEPTED or flag == RESET:
-        kf_update(P, dx, nu, H, np.diag(var_update))
-    return innov, nis, logdet, flag
+        for a in range(3):
+            S[a, a] += var_update[a] - var[a]
+        _apply_gain(P, dx, nu, PHt, S)
+    return innov, nis, logdet, flag, vel_ant
 
 
 @njit(cache=True)
@@ -397,7 +438,7 @@ def attitude_update(P, dx, C, rpy, var, rows):
 
 
 @njit(cache=True)
-def apply_correction(pos, vel, C, bg, ba, toff, dx):
+def apply_correction(pos, vel, C, bg, ba, toff, gb, dx):
     apply_position_correction(pos, dx[POS:POS + 3])
     vel += dx[VEL:VEL + 3]
     C[:, :] = rodrigues(-dx[ATT:ATT + 3]) @ C
@@ -405,6 +446,7 @@ def apply_correction(pos, vel, C, bg, ba, toff, dx):
     ba += dx[BA:BA + 3]
     toff[0] += dx[TIME_OFF]
     toff[1] += dx[TIME_RATE]
+    gb += dx[GE:GE + 3]
 
 
 @njit(cache=True)
@@ -434,12 +476,22 @@ def _blocks(P, out):
 
 
 @njit(cache=True)
+def _fix_error_block(P, out):
+    """Upper triangle (6) of P_bb + P_pb + P_bp: the covariance a GNSS fix's correlated error adds
+    to the position's error when the two are compared (b the GNSS error, p the position)."""
+    for c in range(6):
+        r, k = UPPER_ROWS[c], UPPER_COLS[c]
+        out[c] = P[GE + r, GE + k] + P[POS + r, GE + k] + P[GE + r, POS + k]
+
+
+@njit(cache=True)
 def _store_nominal(st, row):
     for a in range(3):
         row[NOM_POS + a] = st.pos[a]
         row[NOM_VEL + a] = st.vel[a]
         row[NOM_BG + a] = st.bg[a]
         row[NOM_BA + a] = st.ba[a]
+        row[NOM_GNSS_ERR + a] = st.gb[a]
         for b in range(3):
             row[NOM_C + 3 * a + b] = st.C[a, b]
     row[NOM_TOFF] = st.toff[0]
@@ -462,6 +514,10 @@ def _start_node(imu, st, nodes):
     st.P_prev[:, :] = st.P
     st.carry[CARRY_NEXT_NHC] = imu.t[i0]
     st.carry[CARRY_NEXT_ATT] = imu.t[i0]
+    for a in range(3):  # the first GNSS error regime: the one the initial covariance describes
+        st.carry[CARRY_ERR_VAR + a] = st.P[GE + a, GE + a]
+        st.carry[CARRY_ERR_TIME + a] = 1.0  # until the first epoch's is known (forward)
+    st.carry[CARRY_ERR_QUALITY] = -1.0
     st.counts[COUNT_NODE] = 1
 
 
@@ -478,7 +534,7 @@ def forward(cfg, imu, gnss, st, ep, nodes, i_end, gains):
     n = len(t)
     m = len(gnss.t)
     cap = len(nodes.t)
-    pos, vel, C, bg, ba, toff, P, carry = st.pos, st.vel, st.C, st.bg, st.ba, st.toff, st.P, st.carry
+    pos, vel, C, bg, ba, toff, gb, P, carry = st.pos, st.vel, st.C, st.bg, st.ba, st.toff, st.gb, st.P, st.carry
     written = 0
     if st.counts[COUNT_NODE] == 0:
         j = st.counts[COUNT_EPOCH]
@@ -490,10 +546,14 @@ def forward(cfg, imu, gnss, st, ep, nodes, i_end, gains):
         st.counts[COUNT_VEL_EPOCH] = j
         _start_node(imu, st, nodes)
         written = 1
+        if j < m and gnss.use[j]:  # the first regime's correlation time: the first epoch's
+            for a in range(3):
+                carry[CARRY_ERR_TIME + a] = gnss.err_time[j, a]
     has_att = cfg.att_rows > 0 and len(imu.att_rpy) == n
     half = max(1, int(0.5 * ACCEL_WINDOW_S * (n - 1) / max(t[n - 1] - t[0], 1e-9)))
     f_mean = np.empty(3)
     w_mean = np.empty(3)
+    prior = np.empty((N_ERR, N_ERR))
     for i in range(st.sample[0] + 1, min(i_end, n)):
         if written == cap:
             return written
@@ -516,12 +576,23 @@ def forward(cfg, imu, gnss, st, ep, nodes, i_end, gains):
         for a in range(3):
             f_mean[a] = carry[CARRY_F_SUM + a] / dt_sum
             w_mean[a] = carry[CARRY_W_SUM + a] / carry[CARRY_N] - bg[a]
-        Phi, Qd = transition(C, f_mean, pos, vel, dt_sum, cfg)
+        restart = False
+        if j < m and gnss.use[j] and gnss.t[j] - toff[0] <= t[i]:  # the GNSS error regime of the epoch due here
+            restart = carry[CARRY_ERR_QUALITY] >= 0.0 and gnss.quality[j] != carry[CARRY_ERR_QUALITY]
+            carry[CARRY_ERR_QUALITY] = gnss.quality[j]
+            for a in range(3):
+                carry[CARRY_ERR_VAR + a] = gnss.err_var[j, a]
+                carry[CARRY_ERR_TIME + a] = gnss.err_time[j, a]
+        Phi, Qd = transition(C, f_mean, pos, vel, dt_sum, cfg, carry[CARRY_ERR_VAR:CARRY_ERR_VAR + 3],
+                             carry[CARRY_ERR_TIME:CARRY_ERR_TIME + 3], restart)
         P[:, :] = Phi @ P @ Phi.T + Qd
         toff[0] += toff[1] * dt_sum
+        for a in range(3):
+            gb[a] *= Phi[GE + a, GE + a]
         nodes.t[written] = t[i]
         nodes.i[written] = i
         nodes.Pm[written] = P
+        prior[:, :] = P  # float64: a reset's gain below starts from it, not from the float32 store
         if gains:  # G_{k-1} = P⁺_{k-1} Φᵀ (P⁻_k)⁻¹, computed here in float64 (the stores hold float32)
             nodes.gain[written] = _cholesky_solve(_cholesky(_fixed_states_to_one(P)), Phi @ st.P_prev).T
         _blocks(P, nodes.cov_prior[written])
@@ -539,12 +610,15 @@ def forward(cfg, imu, gnss, st, ep, nodes, i_end, gains):
                 carry[CARRY_LOGLIK] -= 0.5 * (min(vnis, cfg.gate) + vlogdet)
             jv += 1
         st.counts[COUNT_VEL_EPOCH] = jv
+        j_first = j
         while j < m and gnss.t[j] - toff[0] <= t[i]:
+            ep.node[j] = st.counts[COUNT_NODE]
             if gnss.use[j]:
                 dtau = t[i] - (gnss.t[j] - toff[0])
-                innov, nis, logdet, flag = gnss_epoch(P, dx, pos, vel, C, w_mean, gnss.llh[j], gnss.var[j],
-                                                      gnss.var_update[j], dtau, cfg.lever, gnss.quality[j],
-                                                      gnss.t[j], cfg.gate, cfg.reset_after, st.run, jump[:3])
+                innov, nis, logdet, flag, vel_ant = gnss_epoch(
+                    P, dx, pos, vel, C, gb, w_mean, gnss.llh[j], gnss.var[j], gnss.var_update[j], dtau, cfg.lever,
+                    gnss.quality[j], gnss.t[j], cfg.gate, cfg.reset_after, st.run, jump[:3])
+                ep.vel_ant[j] = vel_ant
                 ep.innov[j] = innov
                 ep.nis[j] = nis
                 ep.flag[j] = flag
@@ -553,7 +627,6 @@ def forward(cfg, imu, gnss, st, ep, nodes, i_end, gains):
             j += 1
         st.counts[COUNT_EPOCH] = j
         if jump.sum() > 0.0:  # the prior the smoother sees includes the jumps, and so does its gain
-            prior = nodes.Pm[written].astype(np.float64)
             for a in range(3):
                 prior[POS + a, POS + a] += jump[a]
                 prior[VEL + a, VEL + a] += jump[3 + a]
@@ -575,8 +648,12 @@ def forward(cfg, imu, gnss, st, ep, nodes, i_end, gains):
         st.P_prev[:, :] = P
         nodes.dx[written] = dx
         _blocks(P, nodes.cov_post[written])
-        apply_correction(pos, vel, C, bg, ba, toff, dx)
+        apply_correction(pos, vel, C, bg, ba, toff, gb, dx)
         _store_nominal(st, nodes.nominal[written])
+        for k in range(j_first, j):
+            for a in range(3):
+                ep.err[k, a] = gb[a]
+            _fix_error_block(P, ep.err_cov[k])
         for a in CARRY_RESET_AT_NODE:
             carry[a] = 0.0
         st.counts[COUNT_NODE] += 1
@@ -623,7 +700,7 @@ class InsInit:
         return FilterState(np.asarray(self.llh, np.float64).copy(), np.asarray(self.vel_ned, np.float64).copy(),
                            np.ascontiguousarray(self.C_body_to_ned, np.float64).copy(),
                            np.asarray(self.gyro_bias, np.float64).copy(), np.asarray(self.accel_bias, np.float64).copy(),
-                           np.array([self.time_offset, self.time_drift], np.float64),
+                           np.array([self.time_offset, self.time_drift], np.float64), np.zeros(3),
                            np.ascontiguousarray(self.P, np.float64).copy(),
                            np.ascontiguousarray(self.P, np.float64).copy(), new_run_state(), new_run_state(), np.zeros(N_CARRY), np.zeros(N_COUNT, np.int64),
                            np.array([self.i0], np.int64))
@@ -632,7 +709,9 @@ class InsInit:
 def new_epoch_results(gnss: GnssArrays, preset_flags) -> EpochResults:
     m = len(gnss.t)
     return EpochResults(np.full((m, 3), np.nan), np.full(m, np.nan), np.asarray(preset_flags, np.int64).copy(),
-                        np.full(m, -1, np.int64), np.full(m, np.nan), np.full(m, -1, np.int64))
+                        np.full(m, -1, np.int64), np.full(m, np.nan), np.full(m, -1, np.int64),
+                        np.full((m, 3), np.nan), np.full(m, -1, np.int64), np.full((m, 3), np.nan),
+                        np.full((m, 6), np.nan))
 
 
 class ForwardPass:
@@ -718,7 +797,8 @@ def _fixed_states_to_one(P):
 
 
 @njit(cache=True)
-def _backward_chunk(k_lo, Pm, Pp, gain, dx, ds_out, cov_out, nxt_ds, nxt_Ps, nxt_Pm, nxt_gain, has_next):
+def _backward_chunk(k_lo, Pm, Pp, gain, dx, ds_out, cov_out, err_cov_out, nxt_ds, nxt_Ps, nxt_Pm, nxt_gain,
+                    has_next):
     """RTS over one chunk of nodes, from its last to its first. ``nxt_*`` carry the node after the
     chunk (its smoothed error and covariance, prior covariance, the gain into it); updated in place.
 
@@ -736,6 +816,7 @@ def _backward_chunk(k_lo, Pm, Pp, gain, dx, ds_out, cov_out, nxt_ds, nxt_Ps, nxt
             Ps = Pp_k
         ds_out[k] = ds
         _blocks(Ps, cov_out[k])
+        _fix_error_block(Ps, err_cov_out[k])
         nxt_ds[:] = ds
         nxt_Ps[:, :] = Ps
         nxt_Pm[:, :] = Pm[r].astype(np.float64)
@@ -744,10 +825,12 @@ def _backward_chunk(k_lo, Pm, Pp, gain, dx, ds_out, cov_out, nxt_ds, nxt_Ps, nxt
 
 
 class Smoothed(NamedTuple):
-    """Per node: the smoothed error relative to the prior nominal, and its covariance blocks."""
+    """Per node: the smoothed error relative to the prior nominal, its covariance blocks, and the
+    covariance a GNSS fix's correlated error adds to the position's (:func:`_fix_error_block`)."""
 
     ds: np.ndarray
     cov: np.ndarray
+    err_cov: np.ndarray
 
 
 def smooth(nodes: Nodes, store: NodeStore) -> Smoothed:
@@ -755,11 +838,12 @@ def smooth(nodes: Nodes, store: NodeStore) -> Smoothed:
     n = len(nodes.t)
     ds = np.zeros((n, N_ERR))
     cov = np.zeros((n, N_COV))
+    err_cov = np.zeros((n, 6))
     nxt = (np.zeros(N_ERR), np.zeros((N_ERR, N_ERR)), np.zeros((N_ERR, N_ERR)), np.zeros((N_ERR, N_ERR)),
            np.zeros(1, np.bool_))
     for k_lo, Pm, Pp, gain in store.reversed_chunks():
-        _backward_chunk(k_lo, Pm, Pp, gain, nodes.dx, ds, cov, *nxt)
-    return Smoothed(ds, cov)
+        _backward_chunk(k_lo, Pm, Pp, gain, nodes.dx, ds, cov, err_cov, *nxt)
+    return Smoothed(ds, cov, err_cov)
 
 
 # --------------------------------------------------------------------------- per-sample outputs
@@ -861,8 +945,8 @@ class StreamingIns:
     def __init__(self, init: InsInit, gyro0, accel0, cfg, t0: float):
         st = init.state()
         self.cfg = cfg
-        self.pos, self.vel, self.C, self.bg, self.ba, self.toff, self.P = st.pos, st.vel, st.C, st.bg, st.ba, \
-            st.toff, st.P
+        self.pos, self.vel, self.C, self.bg, self.ba, self.toff, self.gb, self.P = st.pos, st.vel, st.C, st.bg, \
+            st.ba, st.toff, st.gb, st.P
         self.t, self.gyro, self.accel = t0, np.asarray(gyro0, np.float64), np.asarray(accel0, np.float64)
         self._fn = np.zeros(3)
         self._w = np.zeros(3)
@@ -889,13 +973,15 @@ class StreamingIns:
 
     def _propagate(self) -> None:
         if self._dt > 0:
-            Phi, Qd = transition(self.C, self._fn / self._dt, self.pos, self.vel, self._dt, self.cfg)
+            Phi, Qd = transition(self.C, self._fn / self._dt, self.pos, self.vel, self._dt, self.cfg, np.zeros(3),
+                                 np.ones(3), False)
             self.P[:, :] = Phi @ self.P @ Phi.T + Qd
         self._fn[:] = 0.0
         self._dt = 0.0
 
     def push_gnss(self, t: float, llh, var_ned, quality: int = 1) -> tuple[np.ndarray, float, int]:
-        """One antenna position (lat, lon rad, h m) with its variances (m²); returns (innovation, NIS, flag)."""
+        """One antenna position (lat, lon rad, h m) with its variances (m², white: the streaming filter
+        has no time-correlated GNSS error); returns (innovation, NIS, flag)."""
         self._propagate()
         omega = self._w / max(self._n, 1) - self.bg
         self._w[:] = 0.0
@@ -904,10 +990,11 @@ class StreamingIns:
         var = np.asarray(var_ned, np.float64)
         self.toff[0] += self.toff[1] * (self.t - self._t_last)
         self._t_last = self.t
-        innov, nis, _, flag = gnss_epoch(self.P, dx, self.pos, self.vel, self.C, omega, np.asarray(llh, np.float64),
-                                         var, var, self.t - (t - self.toff[0]), self.cfg.lever, float(quality), t,
-                                         self.cfg.gate, self.cfg.reset_after, self._run, np.zeros(3))
-        apply_correction(self.pos, self.vel, self.C, self.bg, self.ba, self.toff, dx)
+        innov, nis, _, flag, _ = gnss_epoch(self.P, dx, self.pos, self.vel, self.C, self.gb, omega,
+                                            np.asarray(llh, np.float64), var, var, self.t - (t - self.toff[0]),
+                                            self.cfg.lever, float(quality), t, self.cfg.gate, self.cfg.reset_after,
+                                            self._run, np.zeros(3))
+        apply_correction(self.pos, self.vel, self.C, self.bg, self.ba, self.toff, self.gb, dx)
         return innov, float(nis), int(flag)
 
     def estimate(self) -> dict:

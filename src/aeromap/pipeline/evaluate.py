@@ -265,23 +265,45 @@ def against_fixes(traj: dict, meta: dict, pos_path: Path, outages: Outages, flig
                                    "h_rmse_m": summary(h[w])["rmse"], "h_max_m": summary(h[w])["max"],
                                    "v_rmse_m": summary(err[w, 2])["rmse"], "baseline_h_rmse_m": summary(bh[w])["rmse"]})
     if {"sd_n", "sd_e", "cov_ne"} <= set(est):
-        fix_var_ne = np.stack([sol["sd_n"][held] ** 2, sol["sd_e"][held] ** 2], 1)
-        out.update(outage_nees(err[:, :2], est, t, windows, fix_var_ne))
+        fix_cov = np.stack([sol["sd_n"][held] ** 2, np.zeros(len(t)), sol["sd_e"][held] ** 2], 1)
+        err_ne, modelled = _fix_error_model(meta, t, err[:, :2], fix_cov)
+        out.update(outage_nees(err_ne, est, t, windows, fix_cov), outage_nees_fix_model=modelled)
     out["_series"] = {"t": t, "h": h, "v": err[:, 2]}
     return out
 
 
-def outage_nees(err_ne, est: dict, t, windows, fix_var_ne=None) -> dict:
+def _fix_error_model(meta: dict, t, err_ne, fix_cov):
+    """Where the trajectory's epochs table carries a GNSS error model for a held-out fix
+    (``fix_err_*``, ``fix_cov_*``, written by the ins filter for qualities with a time-correlated
+    error): the fix's error is its estimate plus what the model's covariance allows, not its
+    reported sd. Updates ``fix_cov`` (n, 3: nn, ne, ee) in place; returns (errors less the
+    estimate (n, 2), the number of fixes so scored)."""
+    path = Path(meta.get("epochs") or "")
+    if not meta.get("epochs") or not path.is_file():
+        return err_ne, 0
+    ep = read_table(path)
+    if "fix_cov_nn" not in ep:
+        return err_ne, 0
+    k = np.clip(np.searchsorted(ep["t_gps"], t), 0, len(ep["t_gps"]) - 1)
+    known = (np.abs(ep["t_gps"][k] - t) < 1e-3) & np.isfinite(ep["fix_cov_nn"][k])
+    fix_cov[known] = np.stack([ep["fix_cov_nn"], ep["fix_cov_ne"], ep["fix_cov_ee"]], 1)[k[known]]
+    err_ne = err_ne.copy()
+    err_ne[known] += np.stack([ep["fix_err_n"], ep["fix_err_e"]], 1)[k[known]]  # estimate − fix = −b̂ − δ
+    return err_ne, int(known.sum())
+
+
+def outage_nees(err_ne, est: dict, t, windows, fix_cov=None) -> dict:
     """Horizontal position NEES (2 dof) of the held-out fixes: their difference from the
-    trajectory against the trajectory's covariance (body origin) plus the fix's own reported
-    variance ``fix_var_ne`` (n, 2) m² (centimetres for RTK fixes; for single-point fixes of a
-    metre it is most of the difference), with the 95 % band of its mean: the errors within one
-    window are correlated, so the band uses the effective number of independent values (one per
-    window at least)."""
-    fix = np.zeros((len(t), 2)) if fix_var_ne is None else np.asarray(fix_var_ne, np.float64)
+    trajectory against the trajectory's covariance (body origin) plus the fix's own ``fix_cov``
+    (n, 3: nn, ne, ee) m² (its reported variance: centimetres for RTK fixes; for single-point
+    fixes of a metre it is most of the difference; or the GNSS error model's, see
+    :func:`_fix_error_model`), with the 95 % band of its mean: the errors within one window are
+    correlated, so the band uses the effective number of independent values (one per window at
+    least)."""
+    fix = np.zeros((len(t), 3)) if fix_cov is None else np.asarray(fix_cov, np.float64)
     P = np.zeros((len(t), 2, 2))
-    P[:, 0, 0], P[:, 1, 1] = est["sd_n"] ** 2 + fix[:, 0], est["sd_e"] ** 2 + fix[:, 1]
-    P[:, 0, 1] = P[:, 1, 0] = est["cov_ne"]
+    P[:, 0, 0], P[:, 1, 1] = est["sd_n"] ** 2 + fix[:, 0], est["sd_e"] ** 2 + fix[:, 2]
+    P[:, 0, 1] = P[:, 1, 0] = est["cov_ne"] + fix[:, 1]
     nees = np.einsum("ni,ni->n", err_ne, np.linalg.solve(P, err_ne[..., None])[..., 0])
     per_window = [float(np.mean(nees[(t >= a) & (t < b)])) for a, b in windows if ((t >= a) & (t < b)).any()]
     n_eff = max(float(len(per_window)), min(effective_samples(nees), float(len(nees))))

@@ -45,10 +45,10 @@ import numpy as np
 from aeromap import frames
 from aeromap.errors import AeromapError, ConfigError
 from aeromap.formats import rtklib_pos
-from aeromap.nav import align, gnss_timing, health, ins, linear_kf
+from aeromap.nav import align, gnss_errors, gnss_timing, health, ins, linear_kf
 from aeromap.nav import noise as imu_noise
 from aeromap.nav.config import InsConfig, build_config
-from aeromap.nav.states import COV_ATT, COV_POS, TIME_OFF, TIME_RATE, initial_covariance
+from aeromap.nav.states import COV_ATT, COV_POS, GNSS_ERR, NOM_GNSS_ERR, TIME_OFF, TIME_RATE, initial_covariance
 from aeromap.nav.strapdown import apply_position_correction, radii
 from aeromap.pipeline.files import temp_path as staged_path
 from aeromap.pipeline.navdata import GnssTable, ImuTable
@@ -60,6 +60,7 @@ FILTERS = ("kf12", "kf18", "ins")
 TIME_SCALES = ("gnss", "imu")
 REINIT_ATTEMPTS = 2
 MATCH_ITERATIONS = 2  # passes of variance matching (the predicted variance is not quite proportional)
+GNSS_MODEL_SPAN_S = 900.0  # the GNSS error model is found over this much of the flight
 DRIFT_SIGNIFICANCE = 3.0  # a time-offset drift smaller than this many of its sds is dropped (the simpler model)
 
 
@@ -105,13 +106,15 @@ def in_windows(t: np.ndarray, windows: np.ndarray) -> np.ndarray:
 def gnss_measurements(gnss: GnssTable, cfg: InsConfig, withheld: np.ndarray) -> tuple[ins.GnssArrays, np.ndarray,
                                                                                        np.ndarray]:
     """(epochs for the filter, preset flags, sd used per epoch): reported sd, at least the rig's
-    GNSS noise, inflated by quality; withheld and unusable epochs get ``use`` False and their
-    flag, and nothing of theirs is read (their values are replaced by NaN here)."""
+    GNSS noise, inflated by quality, and the update of float/DGNSS/single epochs weighted down
+    for their correlated errors (``not_fixed_correlation_s``): the stand-in that
+    :func:`with_gnss_error_model` replaces by a correlated error state where it finds one.
+    Withheld and unusable epochs get ``use`` False and their flag, and nothing of theirs is
+    read (their values are replaced by NaN here)."""
     withheld = np.asarray(withheld, bool)
     usable = (gnss.quality > 0) & np.isfinite(gnss.llh).all(1) & ~withheld
-    floor = np.maximum(np.asarray(cfg.gnss_floor_sd_m, np.float64), cfg.min_gnss_sd_m)
     factor = np.array([cfg.quality_sd_factor.get(int(q), 10.0) for q in gnss.quality])
-    sd = np.maximum(np.where(np.isfinite(gnss.sd_ned), gnss.sd_ned, 10.0), floor) * factor[:, None]
+    sd = reported_sd(gnss, cfg) * factor[:, None]
     flag = np.where(withheld, ins.WITHHELD, np.where(usable, ins.ACCEPTED, ins.UNUSABLE))
     rate = 1.0 / np.median(np.diff(gnss.t)) if len(gnss.t) > 1 else 1.0
     correlated = np.where(gnss.quality == 1, 1.0, max(1.0, cfg.not_fixed_correlation_s * rate))
@@ -120,9 +123,58 @@ def gnss_measurements(gnss: GnssTable, cfg: InsConfig, withheld: np.ndarray) -> 
     hide = ~usable[:, None]
     sd = np.where(hide, np.nan, sd)
     arrays = ins.GnssArrays(np.ascontiguousarray(gnss.t, np.float64), np.where(hide, np.nan, gnss.llh),
-                            sd ** 2, sd ** 2 * correlated[:, None], gnss.quality.astype(np.float64), usable,
-                            np.where(hide, np.nan, vel), np.where(hide, np.nan, vel_sd ** 2))
+                            sd ** 2, sd ** 2 * correlated[:, None], np.zeros_like(sd), np.ones_like(sd),
+                            gnss.quality.astype(np.float64), usable, np.where(hide, np.nan, vel),
+                            np.where(hide, np.nan, vel_sd ** 2))
     return arrays, flag, sd
+
+
+def reported_sd(gnss: GnssTable, cfg: InsConfig) -> np.ndarray:
+    """(m, 3) NED m: the solution's own sd, at least the rig's GNSS noise (10 m where none is reported)."""
+    floor = np.maximum(np.asarray(cfg.gnss_floor_sd_m, np.float64), cfg.min_gnss_sd_m)
+    return np.maximum(np.where(np.isfinite(gnss.sd_ned), gnss.sd_ned, 10.0), floor)
+
+
+def with_gnss_error_model(cfg: InsConfig, gnss: GnssTable, arrays: ins.ImuArrays, meas: ins.GnssArrays, flags0,
+                          base: ins.InsInit, heading: dict, att_sd: float, vel_lag: float
+                          ) -> tuple[ins.GnssArrays, ins.InsInit, np.ndarray | None, dict]:
+    """The GNSS error model from the data (:mod:`aeromap.nav.gnss_errors`): a forward pass with
+    the stand-in weights over up to :data:`GNSS_MODEL_SPAN_S` s gives the INS's antenna velocity
+    at each epoch; from it the white part of each quality's error, its correlated part and
+    correlation time. Epochs given a correlated part are weighed by their white part (their
+    quality factor and down-weighting dropped: the state replaces them); the others keep
+    :func:`gnss_measurements`'s treatment. Returns (epochs, start with the GNSS error's
+    covariance, sd per epoch for the epochs table or None if unchanged, report)."""
+    use = meas.use
+    present = set(np.unique(meas.quality[use]).astype(int).tolist())
+    if cfg.gnss_error_model == "white" or not present & set(gnss_errors.CORRELATED):
+        why = ("asked for (gnss_error_model white)" if cfg.gnss_error_model == "white" else
+               "no epoch of a quality with correlated errors (RTK fixed: white)")
+        return meas, base, None, {"model": "white", "why": why}
+    start = with_heading(base, heading["yaw"], max(heading["sd"] or 0.0, cfg.yaw_sd0), cfg.lever_gnss_body)
+    kcfg = cfg.kernel(_attitude_rows(cfg, len(arrays.att_rpy) > 0, heading), att_sd, vel_lag)
+    fp = ins.ForwardPass(kcfg, arrays, meas, start, flags0, keep_nodes=False)
+    fp.advance(int(np.searchsorted(arrays.t, arrays.t[base.i0] + GNSS_MODEL_SPAN_S)))
+    total = np.where(use[:, None], reported_sd(gnss, cfg) ** 2, np.nan)
+    white, corr, times, report = gnss_errors.model(meas.t, meas.llh, fp.epochs.vel_ant, use, meas.quality, total)
+    modelled = use & (corr > 0).any(1)
+    if not modelled.any():
+        return meas, base, None, {"model": "white", "why": "no significant correlated part found", "qualities": report}
+    keep = ~modelled[:, None]
+    var = np.where(keep, meas.var, white)
+    meas = meas._replace(var=var, var_update=np.where(keep, meas.var_update, white),
+                         err_var=np.where(keep, 0.0, corr), err_time=np.where(keep, 1.0, times))
+    j0 = int(base.how["epoch"])
+    base = replace(base, P=gnss_errors.start_covariance(base.P, slice(ins.POS, ins.POS + 3),
+                                                        slice(GNSS_ERR, GNSS_ERR + 3), var[j0], meas.err_var[j0]))
+    sd = np.sqrt(np.where(use[:, None], var + meas.err_var, np.nan))
+    return meas, base, sd, {"model": "gauss-markov", "epochs_modelled": int(modelled.sum()),
+                            "span_s": min(GNSS_MODEL_SPAN_S, float(arrays.t[-1] - arrays.t[base.i0])),
+                            "qualities": report,
+                            "how": "white part from the second differences of the positions less the INS's motion, "
+                                   "per quality; the rest of the reported variance time-correlated (Gauss-Markov "
+                                   "per NED axis, restarted where the quality changes), its correlation time "
+                                   "fitted to the structure function of the positions less the INS's motion"}
 
 
 def rest_mask(imu: ImuTable, meas: ins.GnssArrays) -> np.ndarray:
@@ -361,6 +413,9 @@ def solve_ins(imu: ImuTable, gnss: GnssTable, cfg: InsConfig, *, withheld=None, 
         vel_lag = {"lag": float(cfg.gnss_velocity_lag), "applied": True, "source": "given"}
     bank_cfg = cfg.kernel(2 if (imu.rpy is not None and cfg.attitude != "off") else 0, att_sd, vel_lag["lag"])
     heading = _heading(cfg, bank_cfg, imu, arrays, meas, flags0, base, rest, rate)
+    meas, base, sd_model, gnss_model = with_gnss_error_model(cfg, gnss, arrays, meas, flags0, base, heading, att_sd,
+                                                             vel_lag["lag"])
+    sd_used = sd_used if sd_model is None else sd_model
     if cfg.noise == "auto":
         cfg, noise_used = match_noise(cfg, noise_used, arrays, meas, flags0, base, heading, rest, rate, att_sd,
                                       vel_lag["lag"])
@@ -420,7 +475,7 @@ def solve_ins(imu: ImuTable, gnss: GnssTable, cfg: InsConfig, *, withheld=None, 
     heading_init = {k: v for k, v in heading.items() if k not in ("yaw", "sd", "attitude_yaw_ok")}
     heading_init.update(yaw_deg=float(np.degrees(heading["yaw"])),
                         sd_deg=None if heading["sd"] is None else float(np.degrees(heading["sd"])))
-    findings = {"noise_used": noise_used, "heading_init": heading_init, "health": verdict,
+    findings = {"noise_used": noise_used, "gnss_errors": gnss_model, "heading_init": heading_init, "health": verdict,
                 "gnss_velocity_lag": vel_lag,
                 "attitude_updates": {0: "off", 2: "tilt", 3: "full"}[kcfg.att_rows],
                 "init": {**start.how, "stationary_fraction": float(rest.mean())}}
@@ -471,6 +526,35 @@ def _inflate(P: np.ndarray, scale: float) -> np.ndarray:
 
 
 # --------------------------------------------------------------------------- output columns
+
+
+def fix_error_columns(sol: InsSolution) -> dict:
+    """Per GNSS epoch (withheld ones too), for scoring fixes against the trajectory: the GNSS error
+    model's estimate b̂ of the fix's correlated error (``fix_err_*``, NED m) and the covariance of
+    fix minus trajectory position beyond the trajectory's own (``fix_cov_*``: P_bb + P_pb + P_bp +
+    the quality's white variance, m²), forward or smoothed as the trajectory is; NaN for epochs of a
+    quality without a correlated part (their reported variance is the fix's)."""
+    ep, meas = sol.epochs, sol.meas
+    m = len(meas.t)
+    err, cov = np.full((m, 3), np.nan), np.full((m, 6), np.nan)
+    modelled = meas.use & (meas.err_var > 0).any(1)
+    white = {q: np.median(meas.var[modelled & (meas.quality == q)], axis=0) for q in np.unique(meas.quality[modelled])}
+    at = ep.node >= 0
+    if sol.smoothed is None:
+        err[at], cov[at] = ep.err[at], ep.err_cov[at]
+    else:
+        k = ep.node[at]
+        ge = slice(GNSS_ERR, GNSS_ERR + 3)
+        err[at] = sol.nodes.nominal[k, NOM_GNSS_ERR:NOM_GNSS_ERR + 3] - sol.nodes.dx[k, ge] + sol.smoothed.ds[k, ge]
+        cov[at] = sol.smoothed.err_cov[k]
+    var_w = np.full((m, 3), np.nan)
+    for q, v in white.items():
+        var_w[meas.quality == q] = v
+    known = np.isfinite(var_w).all(1)
+    err[~known], cov[~known] = np.nan, np.nan
+    return {"fix_err_n": err[:, 0], "fix_err_e": err[:, 1], "fix_err_d": err[:, 2],
+            "fix_cov_nn": cov[:, 0] + var_w[:, 0], "fix_cov_ne": cov[:, 1], "fix_cov_ee": cov[:, 3] + var_w[:, 1],
+            "fix_cov_dd": cov[:, 5] + var_w[:, 2]}
 
 
 def euler_sd_from_phi(roll, pitch, yaw, cov6) -> np.ndarray:
@@ -643,7 +727,7 @@ def compute_from_tables(imu: ImuTable, gnss: GnssTable, rig: Rig, origin, *, fli
         gnss_time = time_scale == "gnss"
         flags, innov, nis = sol.epochs.flag, sol.epochs.innov, sol.epochs.nis
         vel_cols = {"vel_nis": sol.epochs.vel_nis, "vel_flag": sol.epochs.vel_flag,
-                    "vel_accepted": np.isin(sol.epochs.vel_flag, (ins.ACCEPTED, ins.RESET))}
+                    "vel_accepted": np.isin(sol.epochs.vel_flag, (ins.ACCEPTED, ins.RESET)), **fix_error_columns(sol)}
         sd_used = sol.sd_used
         n_samples = int(sol.nodes.i[-1] - sol.nodes.i[0] + 1)
         t_span = tuple(float(t + (toff.at(t) if gnss_time else 0.0)) for t in sol.imu.t[sol.nodes.i[[0, -1]]])
@@ -665,7 +749,7 @@ def compute_from_tables(imu: ImuTable, gnss: GnssTable, rig: Rig, origin, *, fli
                          **({} if cfg.platform_declared else
                             {"notice": f"the rig declares no [rig.platform] kind: treated as a {cfg.platform}"})},
             "constraints": cfg.constraints(), "heading_init": f["heading_init"], "noise_used": f["noise_used"],
-            "health": f["health"], "vel_nis_mean": f["health"]["vel_nis_mean"],
+            "gnss_errors": f["gnss_errors"], "health": f["health"], "vel_nis_mean": f["health"]["vel_nis_mean"],
             "attitude_updates": f["attitude_updates"], "init": f["init"],
             "options": _jsonable({k: getattr(sol.cfg, k) for k in sol.cfg.__dataclass_fields__})})
     else:
@@ -741,6 +825,13 @@ EPOCH_FIELDS = {
     "vel_flag": {"values": {"-1": "not used", **{str(k): v for k, v in ins.FLAG_NAMES.items()}},
                  "description": "what the filter did with the GNSS velocity (ins)"},
     "vel_accepted": {"description": "the GNSS velocity used by the filter (ins)"},
+    **{f"fix_err_{k}": {"unit": "m", "frame": "NED",
+                        "description": "the GNSS error model's estimate of the fix's time-correlated error (ins; "
+                                       "NaN: none modelled for its quality)"} for k in "ned"},
+    **{f"fix_cov_{k}": {"unit": "m²", "frame": "NED",
+                        "description": "covariance of fix minus trajectory beyond the trajectory's own: the fix's "
+                                       "correlated error (with its cross-covariance with the position) and white "
+                                       "part (ins; NaN: the reported sd is the fix's)"} for k in ("nn", "ne", "ee", "dd")},
 }
 
 
