@@ -10,7 +10,6 @@ option of every command is also refused when it is not finite (``nan``, ``inf``)
 
 from __future__ import annotations
 
-import contextlib
 import math
 import sys
 
@@ -52,13 +51,6 @@ def say(line: str) -> None:
 def warn(message: str) -> None:
     """A value that is legal but surprising: ``warning: ...`` on stderr."""
     say("warning: " + " ".join(message.split()))
-
-
-@contextlib.contextmanager
-def reported_errors():
-    """Kept for the commands written before the single entry point: errors raised inside are
-    reported by :class:`aeromap.cli.main.AeromapGroup` like any other."""
-    yield
 
 
 def number(*, gt=None, ge=None, lt=None, le=None, integer: bool = False, unit: str = ""):

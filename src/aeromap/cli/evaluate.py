@@ -9,7 +9,6 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
-from aeromap.cli.common import reported_errors
 from aeromap.errors import ConfigError
 
 app = typer.Typer(no_args_is_help=True, help="Score a trajectory or a point cloud against a truth.")
@@ -41,19 +40,18 @@ def trajectory_cmd(traj: Path = typer.Argument(..., help="Trajectory table (.par
     from aeromap.pipeline import evaluate, plots as figures
     from aeromap.pipeline.trajectory import Outages
 
-    with reported_errors():
-        if held_out != "best" and not outages:
-            raise ConfigError(f"--held-out {held_out}: scores the epochs withheld by --outages; give --outages too")
-        spec = Outages.parse(outages) if outages else None
-        r = evaluate.evaluate(traj, truth, reference=reference, flight=flight, outages=spec, held_out=held_out)
-        label = f"{r.get('filter') or traj.stem}{'_forward' if r.get('filter') == 'ins' and r.get('smoothed') is False else ''}"
-        if plots is not None:
-            if spec is not None:
-                r["plots"] = [str(figures.outage_figure(r["_series"], r["windows"], plots / f"{label}_outages.png",
-                                                        label))]
-            else:
-                r["plots"] = [str(p) for p in figures.truth_figures(r["_traj"], r["_truth"], r.get("_raw_series"),
-                                                                   plots, label)]
+    if held_out != "best" and not outages:
+        raise ConfigError(f"--held-out {held_out}: scores the epochs withheld by --outages; give --outages too")
+    spec = Outages.parse(outages) if outages else None
+    r = evaluate.evaluate(traj, truth, reference=reference, flight=flight, outages=spec, held_out=held_out)
+    label = f"{r.get('filter') or traj.stem}{'_forward' if r.get('filter') == 'ins' and r.get('smoothed') is False else ''}"
+    if plots is not None:
+        if spec is not None:
+            r["plots"] = [str(figures.outage_figure(r["_series"], r["windows"], plots / f"{label}_outages.png",
+                                                    label))]
+        else:
+            r["plots"] = [str(p) for p in figures.truth_figures(r["_traj"], r["_truth"], r.get("_raw_series"),
+                                                               plots, label)]
     if as_json:
         typer.echo(json.dumps(_public(r), indent=1))
         return
@@ -102,8 +100,7 @@ def cloud_cmd(cloud: Path = typer.Argument(..., help="Point cloud (.las/.laz) wr
     """Distance of the points to the true surfaces (per surface type), plane thickness, strip offsets."""
     from aeromap.pipeline.cloud_accuracy import evaluate_cloud
 
-    with reported_errors():
-        r = evaluate_cloud(cloud, scene, flight=flight)
+    r = evaluate_cloud(cloud, scene, flight=flight)
     if as_json:
         typer.echo(json.dumps(r, indent=1))
         return

@@ -7,7 +7,7 @@ from pathlib import Path
 import typer
 from rich.console import Console
 
-from aeromap.cli.common import choice, reported_errors, warn
+from aeromap.cli.common import choice, warn
 from aeromap.pipeline.importers import ACCEL_UNITS, GYRO_UNITS, CsvLayout, import_imu_csv
 from aeromap.timebase import format_gps
 
@@ -49,9 +49,8 @@ def _autopilot_cmd(kind: str, log: Path, out: Path, rig: Path | None, imu_instan
                    gnss_instance: int | None, force: bool) -> None:
     from aeromap.pipeline.autopilot.flight import import_dataflash, import_ulog
 
-    with reported_errors():
-        run = import_ulog if kind == "ulog" else import_dataflash
-        s = run(log, out, rig=rig, imu_instance=imu_instance, gnss_instance=gnss_instance, force=force)
+    run = import_ulog if kind == "ulog" else import_dataflash
+    s = run(log, out, rig=rig, imu_instance=imu_instance, gnss_instance=gnss_instance, force=force)
     con = Console()
     con.print(f"{s['imu_rows']} IMU samples ({s['imu_source']}, {s['imu_rate_hz']:.1f} Hz), {s['gnss_epochs']} GNSS "
               f"epochs ({s['gnss_source']}), {format_gps(s['start_gps'])} .. {format_gps(s['end_gps'])} -> {out}/; "
@@ -105,14 +104,13 @@ def novatel_ins_cmd(source: Path = typer.Argument(..., help="NovAtel log stream,
     from aeromap.errors import ConfigError
     from aeromap.pipeline.span import write_reference
 
-    with reported_errors():
-        try:
-            lever = tuple(float(v) for v in lever_arm.split(","))
-        except ValueError:
-            lever = ()
-        if len(lever) != 3:
-            raise ConfigError(f"--lever-arm {lever_arm!r}: expected X,Y,Z in metres (FRD body)")
-        s = write_reference(source, out, lever_arm_body=lever, usable_only=not all_states)
+    try:
+        lever = tuple(float(v) for v in lever_arm.split(","))
+    except ValueError:
+        lever = ()
+    if len(lever) != 3:
+        raise ConfigError(f"--lever-arm {lever_arm!r}: expected X,Y,Z in metres (FRD body)")
+    s = write_reference(source, out, lever_arm_body=lever, usable_only=not all_states)
     Console().print(f"{s['epochs']} INS epochs {format_gps(s['t_start_gps'])} .. {format_gps(s['t_end_gps'])} "
                     f"({s['ins_status']}), {s['imu_records']} IMU records, {s['covariances']} covariances -> "
                     + ", ".join(s["written"]), highlight=False)

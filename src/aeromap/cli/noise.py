@@ -9,7 +9,6 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
-from aeromap.cli.common import reported_errors
 from aeromap.pipeline.noise import identify_flight, write
 
 app = typer.Typer(help="Measurement noise.", no_args_is_help=True)
@@ -19,9 +18,8 @@ app = typer.Typer(help="Measurement noise.", no_args_is_help=True)
 def identify_cmd(flight: Path = typer.Argument(..., help="Flight folder of a static recording."),
                  out: Path = typer.Option(..., "--out", help="TOML file for the identified noise (the filters' R).")):
     """Identify each sensor's measurement noise from a static recording (thesis 5.3.2)."""
-    with reported_errors():
-        result = identify_flight(flight)
-        write(result, flight, out)
+    result = identify_flight(flight)
+    write(result, flight, out)
     table = Table(title=f"noise of {flight} ({result['_duration_s']:.0f} s)", title_justify="left")
     for c in ("quantity", "unit", "samples", "sd x/n", "sd y/e", "sd z/d"):
         table.add_column(c)

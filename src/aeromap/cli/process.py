@@ -11,7 +11,7 @@ from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from rich.table import Table
 
-from aeromap.cli.common import count, error_line, number, reported_errors
+from aeromap.cli.common import count, error_line, number
 from aeromap.errors import AeromapError, ConfigError
 
 config_app = typer.Typer(no_args_is_help=True, help="The processing configuration.")
@@ -91,8 +91,7 @@ def process_cmd(flight: Path = typer.Argument(..., help="Flight folder."),
 
     forced = True if force else (from_stage or False)
     if dry_run:
-        with reported_errors():
-            states = status(flight, config, force=forced, until=until)
+        states = status(flight, config, force=forced, until=until)
         if as_json:
             typer.echo(json.dumps(states, indent=1))
             return
@@ -133,21 +132,20 @@ def process_day_cmd(day: Path = typer.Argument(..., help="Folder holding flight 
     from aeromap.pipeline.batch import process_day
 
     con = Console(stderr=True)
-    with reported_errors():
-        progress = Progress(TextColumn("flights"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
-                            TimeElapsedColumn(), TimeRemainingColumn(), console=con,
-                            disable=not con.is_terminal or as_json)
-        with progress:
-            task = progress.add_task("flights", total=None)
+    progress = Progress(TextColumn("flights"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
+                        TimeElapsedColumn(), TimeRemainingColumn(), console=con,
+                        disable=not con.is_terminal or as_json)
+    with progress:
+        task = progress.add_task("flights", total=None)
 
-            def tell(done: int, total: int, result: dict | None) -> None:
-                progress.update(task, completed=done, total=total)
-                if result is not None and not as_json:
-                    progress.console.print(f"{'ok    ' if result['status'] == 'ok' else 'FAILED'} {result['flight']}"
-                                           f" ({result['wall_time_s']:.1f} s)", highlight=False)
+        def tell(done: int, total: int, result: dict | None) -> None:
+            progress.update(task, completed=done, total=total)
+            if result is not None and not as_json:
+                progress.console.print(f"{'ok    ' if result['status'] == 'ok' else 'FAILED'} {result['flight']}"
+                                       f" ({result['wall_time_s']:.1f} s)", highlight=False)
 
-            results = process_day(day, workers=workers, scheduler=scheduler, config=config, force=force,
-                                  on_result=tell)
+        results = process_day(day, workers=workers, scheduler=scheduler, config=config, force=force,
+                              on_result=tell)
     if as_json:
         typer.echo(json.dumps(results, indent=1))
     else:
@@ -177,7 +175,7 @@ def report_cmd(flight: Path = typer.Argument(..., help="Flight folder."),
     if out is not None and (out.is_dir() or out.suffix.lower() != ".html"):
         raise ConfigError(f"--out {out}: allowed: the path of an .html file")
     con = Console(stderr=True)
-    with reported_errors(), StageBars(con, con.is_terminal) as bars:
+    with StageBars(con, con.is_terminal) as bars:
         s = process_flight(flight, config=config, on_progress=bars)
         if "report" not in s["stages"]:
             raise ConfigError("[report] enabled = false in the configuration: no report written")
@@ -198,10 +196,9 @@ def config_show_cmd(flight: Path = typer.Argument(None, help="Flight folder, or 
     from aeromap.pipeline.config import FLIGHT_CONFIG_NAME, SCHEMA, load_config
     from aeromap.pipeline.flight import Flight
 
-    with reported_errors():
-        if flight is not None and not (flight / FLIGHT_CONFIG_NAME).is_file():
-            Flight.open(flight)  # a flight folder, or one line saying what it is not
-        cfg = load_config(flight, config)
+    if flight is not None and not (flight / FLIGHT_CONFIG_NAME).is_file():
+        Flight.open(flight)  # a flight folder, or one line saying what it is not
+    cfg = load_config(flight, config)
     if as_json:
         typer.echo(json.dumps({"values": cfg.to_dict(),
                                "sources": {f"{s}.{k}": v for (s, k), v in cfg.sources.items()}}, indent=1))

@@ -8,7 +8,6 @@ import typer
 from rich.console import Console
 
 from aeromap.cli.common import port as tcp_port
-from aeromap.cli.common import reported_errors
 
 
 def serve_cmd(root: Path = typer.Option(Path("."), "--root", help="Folder of flights to serve (nothing outside it)."),
@@ -27,9 +26,8 @@ def serve_cmd(root: Path = typer.Option(Path("."), "--root", help="Folder of fli
     local = is_loopback(host)
     if token is None and not local:
         token = new_token()
-    with reported_errors():
-        app = create_app(root, token=token, hosts=LOOPBACK_NAMES | {host.strip("[]")} if local else None,
-                         status_url=f"http://127.0.0.1:{status_port}/status" if status_port else None)
+    app = create_app(root, token=token, hosts=LOOPBACK_NAMES | {host.strip("[]")} if local else None,
+                     status_url=f"http://127.0.0.1:{status_port}/status" if status_port else None)
     shown = f"[{host}]" if ":" in host else host
     con.print(f"aeromap: serving {root.resolve()} on http://{shown}:{port}/", highlight=False, soft_wrap=True)
     if token:

@@ -9,7 +9,6 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
-from aeromap.cli.common import reported_errors
 from aeromap.pipeline.stats import flight_stats
 from aeromap.timebase import format_gps
 
@@ -17,8 +16,7 @@ from aeromap.timebase import format_gps
 def stats_cmd(flight: Path = typer.Argument(..., help="Flight folder (with raw/)."),
               as_json: bool = typer.Option(False, "--json", help="Print one JSON object.")):
     """After landing: records, valid records, rates and the valid-interval matching of a flight."""
-    with reported_errors():
-        s = flight_stats(flight)
+    s = flight_stats(flight)
     if as_json:
         typer.echo(json.dumps(s))
         return

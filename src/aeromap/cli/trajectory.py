@@ -8,7 +8,7 @@ from pathlib import Path
 import typer
 from rich.console import Console
 
-from aeromap.cli.common import choice, number, reported_errors
+from aeromap.cli.common import choice, number
 from aeromap.errors import ConfigError
 from aeromap.nav.config import parse_time_offset
 from aeromap.pipeline import trajectory as traj
@@ -84,28 +84,27 @@ def trajectory_cmd(flight: Path = typer.Argument(..., help="Flight folder."),
     if out is not None and table_kind(out) not in ("parquet", "csv"):
         raise ConfigError(f"--out {out}: allowed: a .parquet or .csv file")
     overrides = {}
-    with reported_errors():
-        for key, value in (("filter", filter), ("heading", heading), ("gnss", gnss),
-                           ("smooth", False if no_smooth else None), ("outages", outages), ("rate_hz", rate),
-                           ("attitude", attitude), ("zupt", zupt), ("nhc", nhc), ("noise", noise),
-                           ("time_offset", parse_time_offset(time_offset)), ("time_scale", time_scale),
-                           ("predict_rate_hz", predict_rate)):
-            if value is not None:
-                overrides[key] = value
-        f = Flight(flight)
-        section = load_config(f.path, overrides={"trajectory": overrides}).section("trajectory")
-        if out is None:
-            made = products.trajectory(f, section, force=force)
-            path = made.files[0]
-            m = json.loads(Path(str(path) + ".json").read_text())
-            how = "reused: inputs, options and code unchanged (--force to recompute)" if made.reused else \
-                f"{m['wall_time_s'] + m.get('write_time_s', 0.0):.2f} s"
-        else:
-            product = traj.compute(f, **products.compute_options(section))
-            path = traj.write(product, out)
-            product.close()
-            m = product.meta
-            how = f"{m['wall_time_s'] + m.get('write_time_s', 0.0):.2f} s"
+    for key, value in (("filter", filter), ("heading", heading), ("gnss", gnss),
+                       ("smooth", False if no_smooth else None), ("outages", outages), ("rate_hz", rate),
+                       ("attitude", attitude), ("zupt", zupt), ("nhc", nhc), ("noise", noise),
+                       ("time_offset", parse_time_offset(time_offset)), ("time_scale", time_scale),
+                       ("predict_rate_hz", predict_rate)):
+        if value is not None:
+            overrides[key] = value
+    f = Flight(flight)
+    section = load_config(f.path, overrides={"trajectory": overrides}).section("trajectory")
+    if out is None:
+        made = products.trajectory(f, section, force=force)
+        path = made.files[0]
+        m = json.loads(Path(str(path) + ".json").read_text())
+        how = "reused: inputs, options and code unchanged (--force to recompute)" if made.reused else \
+            f"{m['wall_time_s'] + m.get('write_time_s', 0.0):.2f} s"
+    else:
+        product = traj.compute(f, **products.compute_options(section))
+        path = traj.write(product, out)
+        product.close()
+        m = product.meta
+        how = f"{m['wall_time_s'] + m.get('write_time_s', 0.0):.2f} s"
     con = Console()
     notice = m.get("platform", {}).get("notice")
     if notice:

@@ -135,11 +135,12 @@ def _described_schema(schema, metadata: dict, fields: dict):
         info = {**STANDARD_FIELDS.get(f.name, {}), **fields.get(f.name, {})}
         meta = {k: (v if isinstance(v, str) else json.dumps(v)) for k, v in info.items()}
         described.append(f.with_metadata(meta) if meta else f)
-    file_meta = {k: json.dumps(v, default=_json_default) for k, v in metadata.items()}
+    file_meta = {k: json.dumps(v, default=json_default) for k, v in metadata.items()}
     return pa.schema(described, metadata=file_meta)
 
 
-def _json_default(v):
+def json_default(v):
+    """``json.dumps(default=...)`` for numpy scalars and arrays and paths."""
     if isinstance(v, (np.floating, np.integer, np.bool_)):
         return v.item()
     if isinstance(v, np.ndarray):

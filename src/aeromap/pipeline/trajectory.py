@@ -53,7 +53,7 @@ from aeromap.nav.strapdown import apply_position_correction, radii
 from aeromap.pipeline.files import temp_path as staged_path
 from aeromap.pipeline.navdata import GnssTable, ImuTable
 from aeromap.pipeline.spill import DiskNodeStore
-from aeromap.pipeline.tables import TableWriter, origin_metadata, table_kind, write_table
+from aeromap.pipeline.tables import TableWriter, json_default, origin_metadata, table_kind, write_table
 from aeromap.rig import Rig
 
 FILTERS = ("kf12", "kf18", "ins")
@@ -710,15 +710,7 @@ def compute_from_tables(imu: ImuTable, gnss: GnssTable, rig: Rig, origin, *, fli
 
 
 def _jsonable(d):
-    if isinstance(d, dict):
-        return {str(k): _jsonable(v) for k, v in d.items()}
-    if isinstance(d, (list, tuple)):
-        return [_jsonable(v) for v in d]
-    if isinstance(d, (np.floating, np.integer)):
-        return d.item()
-    if isinstance(d, np.ndarray):
-        return d.tolist()
-    return d
+    return json.loads(json.dumps(d, default=json_default))
 
 
 def sidecars(out: Path) -> tuple[Path, Path]:
