@@ -12,7 +12,7 @@ Per log, with defaults only (``aeromap import ulog|dataflash LOG --out F`` then
 3. GNSS withheld in 10-s windows (``15:20:10:10``) and 5-s windows (``15:20:5:10``), scored on
    the held-out epochs of any quality (``--held-out any``): forward-only and ins + RTS
    horizontal RMS beside the same windows' baseline (the GNSS left in, interpolated across
-   each gap).
+   each gap), and the forward pass's outage NEES with its 95 % band.
 
 Logs without a GNSS-aided flight are listed with the reason they cannot be measured.
 """
@@ -62,6 +62,14 @@ def _fmt(v, goal=None) -> str:
     return f"{v:.3f}{mark}"
 
 
+def _nees(o: dict) -> str:
+    band = o.get("forward_nees_band")
+    if o.get("forward_nees") is None or not band:
+        return "-"
+    inside = "ok" if band[0] <= o["forward_nees"] <= band[1] else "MISS"
+    return f"{o['forward_nees']:.2f} ({band[0]:.2f}-{band[1]:.2f}) {inside}"
+
+
 def measure(log: Path, tmp: Path) -> dict:
     flight = tmp / log.stem
     run = import_ulog if log.suffix.lower() == ".ulg" else import_dataflash
@@ -102,7 +110,8 @@ def measure(log: Path, tmp: Path) -> dict:
             continue
         out[f"out{length}"] = {"windows": len(f["windows"]), "epochs": f["held_out_epochs"],
                                "forward_h": f["outage_h_rmse_m"], "smoothed_h": m["outage_h_rmse_m"],
-                               "baseline_h": f["baseline_h_rmse_m"], "quality": f["held_out_by_quality"]}
+                               "baseline_h": f["baseline_h_rmse_m"], "quality": f["held_out_by_quality"],
+                               "forward_nees": f.get("outage_nees_mean"), "forward_nees_band": f.get("outage_nees_band95")}
     return out
 
 
@@ -126,14 +135,14 @@ def report(rows: list) -> None:
                   f"{_fmt(r['kf18_h'])} / {_fmt(r['kf18_v'])}, {_fmt(r['kf18_roll'])} | {r['crash']} | "
                   f"{r['yaw_resets']} |")
     print("\n## GNSS withheld (held-out epochs of any quality), horizontal RMS m")
-    print("| log | windows | epochs | forward | ins + RTS | baseline (interpolated) | qualities |")
-    print("|---|---|---|---|---|---|---|")
+    print("| log | windows | epochs | forward | ins + RTS | baseline (interpolated) | forward NEES (band) | qualities |")
+    print("|---|---|---|---|---|---|---|---|")
     for r in rows:
         for length, goal_f, goal_s in ((10, 3.0, 0.5), (5, 1.0, None)):
             o = r.get(f"out{length}")
             if isinstance(o, dict):
                 print(f"| {r['log']} {length}-s | {o['windows']} | {o['epochs']} | {_fmt(o['forward_h'], goal_f)} | "
-                      f"{_fmt(o['smoothed_h'], goal_s)} | {_fmt(o['baseline_h'])} | {o['quality']} |")
+                      f"{_fmt(o['smoothed_h'], goal_s)} | {_fmt(o['baseline_h'])} | {_nees(o)} | {o['quality']} |")
             elif o:
                 print(f"| {r['log']} {length}-s | - | - | not measurable: {o} | | | |")
     for r in rows:

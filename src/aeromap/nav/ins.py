@@ -75,6 +75,7 @@ from aeromap.nav.strapdown import (apply_position_correction, euler_dcm, gravity
                                    rates, rodrigues, rotation_terms, skew)
 
 BG, BA, GE = GYRO_BIAS, ACC_BIAS, GNSS_ERR
+N_INS = GNSS_ERR  # the INS's own error states come first, the GNSS error after them
 ACCEL_WINDOW_S = 0.2  # the acceleration in a velocity's time-offset Jacobian: mean specific force over this, centred
 
 
@@ -173,8 +174,9 @@ def transition(C, f_ned, pos, vel, dt, cfg, err_var, err_time, restart):
     per body axis (``cfg.gyro_psd``, ``cfg.accel_psd``: (rad/s)²/Hz, (m/s²)²/Hz), rotated into
     NED; the biases walk (``cfg.gyro_walk_psd``, ``cfg.accel_walk_psd``); τ drifts at the constant ρ;
     the GNSS error decays by a = e^(−dt/T) (``err_time``, s) and gains ``err_var``·(1 − a²), or
-    starts afresh (a = 0: ``restart``, or no correlated part)."""
-    F = np.zeros((N_ERR, N_ERR))
+    starts afresh (a = 0: ``restart``, or no correlated part). The INS's own states (the first
+    :data:`N_INS`) are built alone: the GNSS error's transition is diagonal and uncoupled."""
+    F = np.zeros((N_INS, N_INS))
     w_ie, w_en = rates(pos[0], pos[2], vel)
     for a in range(3):
         F[POS + a, VEL + a] = 1.0
@@ -187,8 +189,8 @@ def transition(C, f_ned, pos, vel, dt, cfg, err_var, err_time, restart):
     F[ATT:ATT + 3, BG:BG + 3] = C
     F[TIME_OFF, TIME_RATE] = 1.0
     Fd = F * dt
-    Phi = np.eye(N_ERR) + Fd + 0.5 * Fd @ Fd
-    Qc = np.zeros((N_ERR, N_ERR))
+    A = np.eye(N_INS) + Fd + 0.5 * Fd @ Fd
+    Qc = np.zeros((N_INS, N_INS))
     for a in range(3):
         for b in range(3):
             qa = 0.0
@@ -200,12 +202,33 @@ def transition(C, f_ned, pos, vel, dt, cfg, err_var, err_time, restart):
             Qc[ATT + a, ATT + b] = qg
         Qc[BG + a, BG + a] = cfg.gyro_walk_psd
         Qc[BA + a, BA + a] = cfg.accel_walk_psd
-    Qd = 0.5 * (Phi @ Qc @ Phi.T + Qc) * dt
+    Phi = np.zeros((N_ERR, N_ERR))
+    Qd = np.zeros((N_ERR, N_ERR))
+    Phi[:N_INS, :N_INS] = A
+    Qd[:N_INS, :N_INS] = 0.5 * (A @ Qc @ A.T + Qc) * dt
     for a in range(3):
         decay = 0.0 if restart or err_var[a] <= 0.0 else np.exp(-dt / err_time[a])
         Phi[GE + a, GE + a] = decay
         Qd[GE + a, GE + a] = err_var[a] * (1.0 - decay * decay)
     return Phi, Qd
+
+
+@njit(cache=True)
+def propagate(P, Phi, Qd):
+    """P ← Φ P Φᵀ + Q_d in place, in blocks: Φ is the INS's block and the GNSS error's diagonal."""
+    A = np.ascontiguousarray(Phi[:N_INS, :N_INS])
+    P11 = np.ascontiguousarray(P[:N_INS, :N_INS])
+    P12 = np.ascontiguousarray(P[:N_INS, N_INS:])
+    P22 = P[N_INS:, N_INS:].copy()
+    P[:N_INS, :N_INS] = A @ P11 @ A.T + Qd[:N_INS, :N_INS]
+    AP12 = A @ P12
+    for b in range(N_ERR - N_INS):
+        d_b = Phi[N_INS + b, N_INS + b]
+        for i in range(N_INS):
+            P[i, N_INS + b] = AP12[i, b] * d_b
+            P[N_INS + b, i] = AP12[i, b] * d_b
+        for a in range(N_ERR - N_INS):
+            P[N_INS + a, N_INS + b] = Phi[N_INS + a, N_INS + a] * P22[a, b] * d_b + Qd[N_INS + a, N_INS + b]
 
 
 @njit(cache=True)
@@ -585,7 +608,7 @@ def forward(cfg, imu, gnss, st, ep, nodes, i_end, gains):
                 carry[CARRY_ERR_TIME + a] = gnss.err_time[j, a]
         Phi, Qd = transition(C, f_mean, pos, vel, dt_sum, cfg, carry[CARRY_ERR_VAR:CARRY_ERR_VAR + 3],
                              carry[CARRY_ERR_TIME:CARRY_ERR_TIME + 3], restart)
-        P[:, :] = Phi @ P @ Phi.T + Qd
+        propagate(P, Phi, Qd)
         toff[0] += toff[1] * dt_sum
         for a in range(3):
             gb[a] *= Phi[GE + a, GE + a]
@@ -594,7 +617,7 @@ def forward(cfg, imu, gnss, st, ep, nodes, i_end, gains):
         nodes.Pm[written] = P
         prior[:, :] = P  # float64: a reset's gain below starts from it, not from the float32 store
         if gains:  # G_{k-1} = P⁺_{k-1} Φᵀ (P⁻_k)⁻¹, computed here in float64 (the stores hold float32)
-            nodes.gain[written] = _cholesky_solve(_cholesky(_fixed_states_to_one(P)), Phi @ st.P_prev).T
+            nodes.gain[written] = smoother_gain(P, Phi, st.P_prev)
         _blocks(P, nodes.cov_prior[written])
         dx = np.zeros(N_ERR)
         jump = np.zeros(6)  # position, velocity variances added by resets at this node
@@ -633,7 +656,7 @@ def forward(cfg, imu, gnss, st, ep, nodes, i_end, gains):
             nodes.Pm[written] = prior
             _blocks(prior, nodes.cov_prior[written])
             if gains:
-                nodes.gain[written] = _cholesky_solve(_cholesky(_fixed_states_to_one(prior)), Phi @ st.P_prev).T
+                nodes.gain[written] = smoother_gain(prior, Phi, st.P_prev)
         if imu.stationary[i]:
             stationary_update(P, dx, pos, vel, C, bg, w_mean + bg, cfg.zupt_var, cfg.zaru_var, cfg.gyro_psd, dt_sum,
                               cfg.gate_rest)
@@ -790,10 +813,28 @@ def _fixed_states_to_one(P):
     """P with 1 on the diagonal of states held fixed (zero variance: a time offset given by the
     caller): invertible, and the smoother's gain is unchanged (their rows and columns of P⁺Φᵀ are 0)."""
     Q = P.copy()
-    for e in range(N_ERR):
+    for e in range(Q.shape[0]):
         if Q[e, e] <= 0.0:
             Q[e, e] = 1.0
     return Q
+
+
+@njit(cache=True)
+def smoother_gain(P_prior, Phi, P_post_prev):
+    """G_{k-1} = P⁺_{k-1} Φᵀ (P⁻_k)⁻¹ (float64). Without a GNSS error process (its variances 0:
+    RTK-only data) the INS's block alone, which is the same gain."""
+    white = True
+    for a in range(N_ERR - N_INS):
+        if P_prior[N_INS + a, N_INS + a] > 0.0 or P_post_prev[N_INS + a, N_INS + a] > 0.0:
+            white = False
+    if not white:
+        return _cholesky_solve(_cholesky(_fixed_states_to_one(P_prior)), Phi @ P_post_prev).T
+    G = np.zeros((N_ERR, N_ERR))
+    A = np.ascontiguousarray(Phi[:N_INS, :N_INS])
+    B = A @ np.ascontiguousarray(P_post_prev[:N_INS, :N_INS])
+    G[:N_INS, :N_INS] = _cholesky_solve(_cholesky(_fixed_states_to_one(np.ascontiguousarray(P_prior[:N_INS, :N_INS]))),
+                                        B).T
+    return G
 
 
 @njit(cache=True)
@@ -810,7 +851,7 @@ def _backward_chunk(k_lo, Pm, Pp, gain, dx, ds_out, cov_out, err_cov_out, nxt_ds
         Pp_k = Pp[r].astype(np.float64)
         if has_next[0]:
             ds = dx[k] + nxt_gain @ nxt_ds
-            Ps = Pp_k + nxt_gain @ (nxt_Ps - nxt_Pm) @ nxt_gain.T
+            Ps = _smoothed_covariance(Pp_k, nxt_gain, nxt_Ps, nxt_Pm)
         else:
             ds = dx[k].copy()
             Ps = Pp_k
@@ -822,6 +863,24 @@ def _backward_chunk(k_lo, Pm, Pp, gain, dx, ds_out, cov_out, err_cov_out, nxt_ds
         nxt_Pm[:, :] = Pm[r].astype(np.float64)
         nxt_gain[:, :] = gain[r].astype(np.float64)
         has_next[0] = True
+
+
+@njit(cache=True)
+def _smoothed_covariance(Pp, G, Ps_next, Pm_next):
+    """P^s_k = P⁺_k + G_k (P^s_{k+1} − P⁻_{k+1}) G_kᵀ; on the INS's block alone where the gain has no
+    GNSS error part (RTK-only data: the same result)."""
+    white = True
+    for a in range(N_INS, N_ERR):
+        for b in range(N_ERR):
+            if G[a, b] != 0.0 or G[b, a] != 0.0:
+                white = False
+    if not white:
+        return Pp + G @ (Ps_next - Pm_next) @ G.T
+    G11 = np.ascontiguousarray(G[:N_INS, :N_INS])
+    D = np.ascontiguousarray(Ps_next[:N_INS, :N_INS] - Pm_next[:N_INS, :N_INS])
+    Ps = Pp.copy()
+    Ps[:N_INS, :N_INS] += G11 @ D @ G11.T
+    return Ps
 
 
 class Smoothed(NamedTuple):
@@ -975,7 +1034,7 @@ class StreamingIns:
         if self._dt > 0:
             Phi, Qd = transition(self.C, self._fn / self._dt, self.pos, self.vel, self._dt, self.cfg, np.zeros(3),
                                  np.ones(3), False)
-            self.P[:, :] = Phi @ self.P @ Phi.T + Qd
+            propagate(self.P, Phi, Qd)
         self._fn[:] = 0.0
         self._dt = 0.0
 
