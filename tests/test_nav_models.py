@@ -152,7 +152,7 @@ def test_filter_carries_a_gauss_markov_gnss_error_as_a_state():
 
             P = gnss_errors.start_covariance(P, slice(POS, POS + 3), slice(GNSS_ERR, GNSS_ERR + 3), white[0],
                                              err_var[0])
-        fp = ins.ForwardPass(kcfg, imu, g, _start(P), np.zeros(m, np.int64), keep_nodes=True)
+        fp = ins.ForwardPass(kcfg, imu, g, _start(P), np.zeros(m, np.int64), keep_nodes=True, details=True)
         fp.advance()
         nodes = fp.nodes()
         pos_err = frames.geodetic_to_ned(nodes.nominal[:, 0], nodes.nominal[:, 1], nodes.nominal[:, 2], LAT, LON, H)

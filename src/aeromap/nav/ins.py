@@ -116,6 +116,7 @@ class EpochResults(NamedTuple):
     imu_index: np.ndarray  # (m,) int64: the node's IMU sample, -1 if not processed
     vel_nis: np.ndarray  # (m,)
     vel_flag: np.ndarray  # (m,) int64: the velocity's flag (accepted, outlier, reset; -1 not used)
+    # the details (length 0 unless asked for: a bank of passes would hold them all)
     vel_ant: np.ndarray  # (m, 3) the INS's antenna velocity NED (m/s) at the epoch's node, before its updates
     node: np.ndarray  # (m,) int64: the node the epoch was due at (withheld epochs too), -1 none
     err: np.ndarray  # (m, 3) the GNSS error estimate b̂ (NED m) after that node's updates
@@ -573,6 +574,7 @@ def forward(cfg, imu, gnss, st, ep, nodes, i_end, gains):
             for a in range(3):
                 carry[CARRY_ERR_TIME + a] = gnss.err_time[j, a]
     has_att = cfg.att_rows > 0 and len(imu.att_rpy) == n
+    details = len(ep.node) == m
     half = max(1, int(0.5 * ACCEL_WINDOW_S * (n - 1) / max(t[n - 1] - t[0], 1e-9)))
     f_mean = np.empty(3)
     w_mean = np.empty(3)
@@ -635,13 +637,15 @@ def forward(cfg, imu, gnss, st, ep, nodes, i_end, gains):
         st.counts[COUNT_VEL_EPOCH] = jv
         j_first = j
         while j < m and gnss.t[j] - toff[0] <= t[i]:
-            ep.node[j] = st.counts[COUNT_NODE]
+            if details:
+                ep.node[j] = st.counts[COUNT_NODE]
             if gnss.use[j]:
                 dtau = t[i] - (gnss.t[j] - toff[0])
                 innov, nis, logdet, flag, vel_ant = gnss_epoch(
                     P, dx, pos, vel, C, gb, w_mean, gnss.llh[j], gnss.var[j], gnss.var_update[j], dtau, cfg.lever,
                     gnss.quality[j], gnss.t[j], cfg.gate, cfg.reset_after, st.run, jump[:3])
-                ep.vel_ant[j] = vel_ant
+                if details:
+                    ep.vel_ant[j] = vel_ant
                 ep.innov[j] = innov
                 ep.nis[j] = nis
                 ep.flag[j] = flag
@@ -673,7 +677,7 @@ def forward(cfg, imu, gnss, st, ep, nodes, i_end, gains):
         _blocks(P, nodes.cov_post[written])
         apply_correction(pos, vel, C, bg, ba, toff, gb, dx)
         _store_nominal(st, nodes.nominal[written])
-        for k in range(j_first, j):
+        for k in range(j_first, j if details else j_first):
             for a in range(3):
                 ep.err[k, a] = gb[a]
             _fix_error_block(P, ep.err_cov[k])
@@ -729,25 +733,27 @@ class InsInit:
                            np.array([self.i0], np.int64))
 
 
-def new_epoch_results(gnss: GnssArrays, preset_flags) -> EpochResults:
+def new_epoch_results(gnss: GnssArrays, preset_flags, details: bool = False) -> EpochResults:
     m = len(gnss.t)
+    d = m if details else 0
     return EpochResults(np.full((m, 3), np.nan), np.full(m, np.nan), np.asarray(preset_flags, np.int64).copy(),
                         np.full(m, -1, np.int64), np.full(m, np.nan), np.full(m, -1, np.int64),
-                        np.full((m, 3), np.nan), np.full(m, -1, np.int64), np.full((m, 3), np.nan),
-                        np.full((m, 6), np.nan))
+                        np.full((d, 3), np.nan), np.full(d, -1, np.int64), np.full((d, 3), np.nan),
+                        np.full((d, 6), np.nan))
 
 
 class ForwardPass:
     """The forward filter over a flight's arrays, advanced in calls of bounded memory.
 
     ``keep_nodes``: keep each node's light part (for outputs and the smoother) and send its
-    matrices to ``store``; else nodes are dropped (alignment hypotheses, health checks)."""
+    matrices to ``store``; else nodes are dropped (alignment hypotheses, health checks).
+    ``details``: record the epochs' antenna velocity, node and GNSS error estimate."""
 
     def __init__(self, cfg, imu: ImuArrays, gnss: GnssArrays, init: InsInit, preset_flags, *, keep_nodes: bool = True,
-                 store: NodeStore | None = None, capacity: int = 4096):
+                 store: NodeStore | None = None, capacity: int = 4096, details: bool = False):
         self.cfg, self.imu, self.gnss, self.init = cfg, imu, gnss, init
         self.state = init.state()
-        self.epochs = new_epoch_results(gnss, preset_flags)
+        self.epochs = new_epoch_results(gnss, preset_flags, details)
         self.keep_nodes = keep_nodes
         self.store = (store if store is not None else NodeStore()) if keep_nodes else None
         self._buf = new_node_buffer(capacity)

@@ -153,7 +153,7 @@ def with_gnss_error_model(cfg: InsConfig, gnss: GnssTable, arrays: ins.ImuArrays
         return meas, base, None, {"model": "white", "why": why}
     start = with_heading(base, heading["yaw"], max(heading["sd"] or 0.0, cfg.yaw_sd0), cfg.lever_gnss_body)
     kcfg = cfg.kernel(_attitude_rows(cfg, len(arrays.att_rpy) > 0, heading), att_sd, vel_lag)
-    fp = ins.ForwardPass(kcfg, arrays, meas, start, flags0, keep_nodes=False)
+    fp = ins.ForwardPass(kcfg, arrays, meas, start, flags0, keep_nodes=False, details=True)
     fp.advance(int(np.searchsorted(arrays.t, arrays.t[base.i0] + GNSS_MODEL_SPAN_S)))
     total = np.where(use[:, None], reported_sd(gnss, cfg) ** 2, np.nan)
     white, corr, times, report = gnss_errors.model(meas.t, meas.llh, fp.epochs.vel_ant, use, meas.quality, total)
@@ -439,7 +439,7 @@ def solve_ins(imu: ImuTable, gnss: GnssTable, cfg: InsConfig, *, withheld=None, 
             start = replace(start, P=_inflate(start.P, scale))
         kcfg = cfg.kernel(_attitude_rows(cfg, imu.rpy is not None, heading), att_sd, vel_lag["lag"])
         store = store_factory()
-        fp = ins.ForwardPass(kcfg, arrays, meas, start, flags0, keep_nodes=True, store=store)
+        fp = ins.ForwardPass(kcfg, arrays, meas, start, flags0, keep_nodes=True, store=store, details=True)
         fp.advance()
         verdict = health.assess(meas.t, fp.epochs.flag, fp.epochs.nis, fp.epochs.vel_nis, fp.epochs.vel_flag,
                                 cfg.gate_chi2)
@@ -461,7 +461,7 @@ def solve_ins(imu: ImuTable, gnss: GnssTable, cfg: InsConfig, *, withheld=None, 
         store.close()  # the data do not show a drift: the simpler model, run again without it
         start = replace(start, P=_fix_state(start.P, TIME_RATE))
         store = store_factory()
-        fp = ins.ForwardPass(kcfg, arrays, meas, start, flags0, keep_nodes=True, store=store)
+        fp = ins.ForwardPass(kcfg, arrays, meas, start, flags0, keep_nodes=True, store=store, details=True)
         fp.advance()
         verdict = health.assess(meas.t, fp.epochs.flag, fp.epochs.nis, fp.epochs.vel_nis, fp.epochs.vel_flag,
                                 cfg.gate_chi2)
