@@ -82,6 +82,26 @@ def test_no_error_changes_nothing_beyond_its_sd():
     assert np.all(np.abs(cal.x[:3]) <= 3 * cal.sd[:3])
 
 
+def test_an_attitude_error_the_trajectory_keeps_is_not_written_into_the_rig():
+    """The trajectory's roll and pitch are off by 0.02 deg for the whole flight (its stated attitude
+    sd: 0.02 deg), the mounting is right. The points cannot tell that from a boresight error: the
+    adjustment alone finds it many of its own sds away from zero; the angles' sd, with the
+    trajectory's attitude error shared by the lines, covers it, and the rig keeps its values."""
+    t, s, line, traj, spans, rig = S.points(S.CROSS, seed=3, traj_seed=4)
+    traj.rpy[:, :2] += np.radians(0.02)
+    cal = calibrate_mounting(t, s, line, traj, rig.C_sensor_to_body, np.asarray(rig.lever_arm_m), point_noise_m=0.02,
+                             max_horizontal_planes=300, max_rounds=2)
+    found = np.degrees(cal.estimate[:2])
+    assert np.all((found < -0.01) & (found > -0.025)), found  # the adjustment takes the trajectory's error up
+    assert np.all(np.abs(cal.estimate[:2]) > 3 * cal.sd_adjustment[:2])  # beyond the adjustment's own sd
+    assert np.all(np.abs(cal.estimate[:2]) <= 3 * cal.sd[:2])  # not beyond the sd with the trajectory's error
+    assert np.all(cal.sd[:3] > cal.sd_adjustment[:3]) and np.all(cal.attitude_variance > 0)
+    assert {"roll", "pitch"} <= set(cal.not_significant) and np.all(cal.x[:2] == 0.0)
+    # a mounting error the same size as the trajectory's sd shared by six lines is kept
+    big, truth = _calibrate(S.CROSS, (0.06, -0.06, 0.1, 0, 0, 0), seed=3, traj_seed=4)
+    assert not big.not_significant and np.all(np.abs(big.x[:3] - truth[:3]) <= 3 * big.sd[:3])
+
+
 def test_lever_arm_and_time_offset_from_cross_lines_at_two_heights():
     """Cross headings separate the horizontal lever arm from the angles, lines flown both ways the time
     offset from the lever arm. The vertical lever arm shifts level lines alike: only the aircraft's tilt

@@ -28,6 +28,19 @@ rig file's value and the rest adjusted again without it. One the data place many
 the rig's value is kept with its (large) sd: holding it at a value the data reject would push
 its error into every other parameter. Pairs of parameters
 correlated beyond 0.9 are reported as trading off.
+
+The trajectory's attitude error. An attitude error the trajectory keeps while several lines are
+flown turns their points exactly as a boresight error does: no adjustment along that trajectory
+can tell the two apart, so the angles' standard deviations carry it on top of what the
+adjustment sees (:func:`shared_attitude_variance`): the variance of the lines' mean attitude
+error, weighted as the adjustment weights the lines, with the trajectory's own attitude sd and
+its error taken as independent from one line to the next (the filter sees its attitude in the
+turns between lines). The fully shared bound (one error for the whole flight) is the
+trajectory's sd itself; the caller reports it beside. An angle whose estimate lies within
+:data:`SIGNIFICANT` of these standard deviations of the rig file's value is held at the rig
+file's value (reported as not significant, with its estimate): the flight does not show a
+mounting error there that the trajectory's own attitude error could not make, and writing it
+into the rig would carry this flight's trajectory error into every later one.
 """
 
 from __future__ import annotations
@@ -170,10 +183,13 @@ DROP_ORDER = ("lever_z", "lever_y", "lever_x", "time_offset", "yaw", "pitch", "r
 
 @dataclass
 class MountingCalibration:
-    """What a calibration found: ``x`` (:data:`PARAMETERS`, relative to the rig file), its covariance,
-    which parameters were asked for, estimated, or found not determined (and why), the trade-offs,
-    each parameter's 1-sigma displacement of the points (m), the last adjustment and its planes,
-    and one summary per round."""
+    """What a calibration found: ``x`` (:data:`PARAMETERS`, relative to the rig file: what the
+    calibrated rig changes), its covariance ``cov`` (the adjustment's, ``cov_adjustment``, plus the
+    trajectory's attitude error shared by the lines, ``attitude_variance`` (3,) rad^2 on the
+    angles), ``estimate`` (x before the angles that are not significant were held at the rig
+    file's value, see ``not_significant``), which parameters were asked for, estimated, or found
+    not determined (and why), the trade-offs, each parameter's 1-sigma displacement of the points
+    (m), the last adjustment and its planes, and one summary per round."""
 
     x: np.ndarray
     cov: np.ndarray
@@ -184,11 +200,19 @@ class MountingCalibration:
     displacement_sd_m: np.ndarray
     adjustment: Adjustment
     planes: Planes
+    cov_adjustment: np.ndarray
+    attitude_variance: np.ndarray
+    estimate: np.ndarray
+    not_significant: dict = field(default_factory=dict)
     rounds: list = field(default_factory=list)
 
     @property
     def sd(self) -> np.ndarray:
         return np.sqrt(np.maximum(np.diag(self.cov), 0.0))
+
+    @property
+    def sd_adjustment(self) -> np.ndarray:
+        return np.sqrt(np.maximum(np.diag(self.cov_adjustment), 0.0))
 
 
 def requested_mask(estimate) -> np.ndarray:
@@ -309,7 +333,9 @@ def calibrate_mounting(t, xyz_sensor, line, traj: Trajectory, C_rig, lever_rig, 
             adj = adjust(planes, model, columns, x_full, wanted, prior_information=prior, clusters=group_line,
                          group_variance=shared, max_iterations=10 if first else 30)
             disp_sd, tradeoffs, corr = separability(adj, n_mount)
-            sd_all = np.sqrt(np.maximum(np.diag(honest_covariance(adj, n_mount)), 0.0))
+            att_var = shared_attitude_variance(mount, adj, planes, att_sd[sub], shared, group_line, len(line_ids))
+            sd_all = np.sqrt(np.maximum(np.diag(with_attitude(honest_covariance(adj, n_mount), att_var,
+                                                              adj.estimated)), 0.0))
             significant = np.abs(adj.x[:n_mount]) > SIGNIFICANT * sd_all  # the data say: not the rig's value
             bad = [j for j in range(n_mount) if wanted[j] and not disp_sd[j] <= adj.sigma_point
                    and not significant[j]]
@@ -342,6 +368,7 @@ def calibrate_mounting(t, xyz_sensor, line, traj: Trajectory, C_rig, lever_rig, 
                 adj = adjust(planes, model, columns, x_full, wanted, prior_information=prior, clusters=group_line,
                              group_variance=shared)
                 disp_sd, tradeoffs, corr = separability(adj, n_mount)
+                att_var = shared_attitude_variance(mount, adj, planes, att_sd[sub], shared, group_line, len(line_ids))
                 break
         est = adj.estimated[:n_mount]
         cov = honest_covariance(adj, n_mount)
@@ -352,15 +379,79 @@ def calibrate_mounting(t, xyz_sensor, line, traj: Trajectory, C_rig, lever_rig, 
                        "planes_by_kind": {k: int((planes.kind == i).sum()) for i, k in enumerate(KINDS)},
                        "estimated": [PARAMETERS[j] for j in np.flatnonzero(est)],
                        "x": x.tolist(), "sd": np.sqrt(np.diag(cov)).tolist(),
-                       "sd_model": adj.sd[:n_mount].tolist(),
+                       "sd_model": adj.sd[:n_mount].tolist(), "sd_trajectory_attitude": np.sqrt(att_var).tolist(),
                        "sd_robust": np.sqrt(np.diag(adj.cov_robust))[:n_mount].tolist(),
                        "sigma_point_m": adj.sigma_point, "sigma_group_m": adj.sigma_group, "sigma0": adj.sigma0,
                        "iterations": adj.iterations, "converged": adj.converged})
         if not first and (not wanted[:n_mount].any() or np.all(moved <= 0.2 * np.maximum(sd_now, 1e-15))):
             break
-    return MountingCalibration(x=x, cov=cov, requested=requested, estimated=adj.estimated[:n_mount].copy(),
-                               not_determined=not_determined, tradeoffs=tradeoffs,
-                               displacement_sd_m=disp_sd[:n_mount], adjustment=adj, planes=planes, rounds=rounds)
+    estimate = x.copy()
+    cov_total = with_attitude(cov, att_var, adj.estimated)
+    sd_total = np.sqrt(np.diag(cov_total))
+    hold = [j for j in range(3) if adj.estimated[j] and abs(x[j]) <= SIGNIFICANT * sd_total[j]]
+    not_significant = {PARAMETERS[j]: (f"not significant: {np.degrees(x[j]):+.4f} deg, within {SIGNIFICANT:g} sd "
+                                       f"({np.degrees(sd_total[j]):.4f} deg, the trajectory's own attitude error "
+                                       f"included) of the rig file's value; held at the rig file's value")
+                       for j in hold}
+    disp_sd = disp_sd[:n_mount].copy()
+    if hold:  # the others adjusted again with these at the rig's value
+        start = adj.x.copy()
+        start[hold] = 0.0
+        wanted[hold] = False
+        adj = adjust(planes, model, columns, start, wanted, prior_information=prior, clusters=group_line,
+                     group_variance=shared)
+        kept = adj.estimated[:n_mount]
+        disp_sd[kept] = separability(adj, n_mount)[0][:n_mount][kept]
+        cov = honest_covariance(adj, n_mount)
+        cov_total = with_attitude(cov, shared_attitude_variance(mount, adj, planes, att_sd[sub], shared, group_line,
+                                                                len(line_ids)), adj.estimated)
+        for target in (cov, cov_total):  # a held angle keeps the sd its estimate had, uncorrelated
+            target[hold, :] = target[:, hold] = 0.0
+        cov[hold, hold] = sd_total[hold] ** 2 - att_var[hold]
+        cov_total[hold, hold] = sd_total[hold] ** 2
+        x = adj.x[:n_mount].copy()
+    return MountingCalibration(x=x, cov=cov_total, requested=requested,
+                               estimated=adj.estimated[:n_mount] | np.isin(np.arange(n_mount), hold),
+                               not_determined=not_determined, tradeoffs=tradeoffs, displacement_sd_m=disp_sd,
+                               adjustment=adj, planes=planes, cov_adjustment=cov, attitude_variance=att_var,
+                               estimate=estimate, not_significant=not_significant, rounds=rounds)
+
+
+def shared_attitude_variance(mount: MountingModel, adj: Adjustment, planes: Planes, att_sd: np.ndarray,
+                             group_variance: np.ndarray, group_line: np.ndarray, n_lines: int) -> np.ndarray:
+    """Variance (3,) rad^2 that the trajectory's attitude error shared by the flight lines gives the
+    roll, pitch and yaw found: sum_l w_l^2 sd_l^2 per angle, sd_l the trajectory's attitude sd at
+    line l's plane points (``att_sd`` (m, 3) rad, about the body axes), w_l line l's share of the
+    information on that angle (its groups' n . dp/dangle, weighted as the adjustment weighted them,
+    each group's shared offset taken out: sum a J^2 - c (sum a J)^2, Sherman-Morrison).
+
+    An attitude error kept over a line turns its points as a boresight would: the angles found are
+    the lines' information-weighted mean of (boresight + that line's attitude error). Taken as
+    independent from line to line, that mean's variance is this; one error for the whole flight
+    would give the trajectory's sd itself (the upper bound)."""
+    x = adj.x[:len(PARAMETERS)]
+    _, J = mount(x, adj.plane_normal[planes.plane_of_point])
+    a = adj.weight / adj.sigma_point ** 2
+    starts = planes.group_start[:-1]
+    sum_a = np.add.reduceat(a, starts)
+    sum_aj = np.add.reduceat(a[:, None] * J[:, :3], starts)
+    sum_aj2 = np.add.reduceat(a[:, None] * J[:, :3] ** 2, starts)
+    s2 = adj.sigma_group ** 2 + group_variance
+    info = adj.group_weight[:, None] * (sum_aj2 - (s2 / (1.0 + s2 * sum_a))[:, None] * sum_aj ** 2)
+    per_line = np.stack([np.bincount(group_line, weights=info[:, k], minlength=n_lines) for k in range(3)], 1)
+    line_of_point = group_line[planes.group_of_point]
+    line_var = _unit_mean(att_sd ** 2, line_of_point, n_lines)
+    share = per_line / np.maximum(per_line.sum(0), 1e-300)
+    return np.sum(share ** 2 * line_var, axis=0)
+
+
+def with_attitude(cov: np.ndarray, attitude_variance: np.ndarray, estimated: np.ndarray) -> np.ndarray:
+    """``cov`` of the mounting parameters with the trajectory's shared attitude variance (3,) added
+    to the estimated angles."""
+    out = cov.copy()
+    angles = np.flatnonzero(np.asarray(estimated[:3], bool))
+    out[angles, angles] += attitude_variance[angles]
+    return out
 
 
 def attitude_variance(mount: MountingModel, x, planes: Planes, att_sd: np.ndarray) -> np.ndarray:

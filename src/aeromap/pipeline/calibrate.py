@@ -193,7 +193,7 @@ def _value(cal, j, scale=1.0):
 def _summary(flight, source, which, estimate, cal, strips: StripCorrections, summaries, thickness, planes, n_packets,
              n_valid, n_points, out, report_dir) -> dict:
     deg = float(np.degrees(1.0))
-    sd = cal.sd
+    sd, sd_adj = cal.sd, cal.sd_adjustment
     table = []
     for j, name in enumerate(PARAMETERS):
         if not cal.requested[j]:
@@ -201,14 +201,21 @@ def _summary(flight, source, which, estimate, cal, strips: StripCorrections, sum
         unit_scale, unit = (deg, "deg") if j < 3 else (1.0, "m" if j < 6 else "s")
         table.append({"parameter": name, "unit": unit, "estimated": bool(cal.estimated[j]),
                       "value": _value(cal, j, unit_scale), "sd": float(sd[j] * unit_scale) if cal.estimated[j] else None,
+                      "sd_adjustment": float(sd_adj[j] * unit_scale) if cal.estimated[j] else None,
+                      "estimate": float(cal.estimate[j] * unit_scale) if cal.estimated[j] else None,
                       "displacement_sd_m": float(cal.displacement_sd_m[j]) if cal.estimated[j] else None,
-                      "note": cal.not_determined.get(name, "")})
+                      "note": cal.not_determined.get(name, cal.not_significant.get(name, ""))})
     est = np.flatnonzero(cal.estimated)
     d = np.sqrt(np.diag(cal.cov)[est])
     corr = cal.cov[np.ix_(est, est)] / np.outer(d, d) if len(est) else np.zeros((0, 0))
     s = {"flight": str(flight.resolve()), "trajectory": source, "trajectory_kind": which, "estimate": list(estimate),
          "boresight_deg": [_value(cal, j, deg) for j in range(3)],
-         "boresight_sd_deg": [float(sd[j] * deg) if cal.estimated[j] else None for j in range(3)]}
+         "boresight_sd_deg": [float(sd[j] * deg) if cal.estimated[j] else None for j in range(3)],
+         "boresight_estimate_deg": [float(cal.estimate[j] * deg) if cal.estimated[j] else None for j in range(3)],
+         "boresight_sd_adjustment_deg": [float(sd_adj[j] * deg) if cal.estimated[j] else None for j in range(3)],
+         "boresight_sd_trajectory_deg": [float(np.sqrt(cal.attitude_variance[j]) * deg) if cal.estimated[j] else None
+                                         for j in range(3)],
+         "not_significant": dict(cal.not_significant)}
     if "lever" in estimate:
         s["lever_arm_error_m"] = [_value(cal, j) for j in range(3, 6)]
         s["lever_arm_sd_m"] = [float(sd[j]) if cal.estimated[j] else None for j in range(3, 6)]

@@ -29,17 +29,23 @@ def markdown(s: dict) -> str:
            f"Trajectory: {s['trajectory']}. Estimated: {', '.join(s['estimate'])}. "
            f"{s['points']['returns']} returns from {s['points']['packets_decoded']} of {s['points']['packets_valid']} "
            f"valid packets; {s['planes']['count']} planes ({kinds}).", "",
-           "## Mounting (relative to the rig file)", "", "| parameter | value | sd | 1-sigma point shift | note |",
-           "|---|---|---|---|---|"]
+           "## Mounting (relative to the rig file)", "",
+           "| parameter | value | sd | sd of the adjustment alone | 1-sigma point shift | note |",
+           "|---|---|---|---|---|---|"]
     for row in s["parameters"]:
         value = "not determined" if row["value"] is None else f"{row['value']:+.5f} {row['unit']}"
-        sd = "-" if row["sd"] is None else f"{row['sd']:.5f}"
-        out.append(f"| {row['parameter']} | {value} | {sd} | {_cm(row['displacement_sd_m'])} cm | {row['note']} |")
+        sd, sd_adj = ("-" if row[k] is None else f"{row[k]:.5f}" for k in ("sd", "sd_adjustment"))
+        out.append(f"| {row['parameter']} | {value} | {sd} | {sd_adj} | {_cm(row['displacement_sd_m'])} cm | "
+                   f"{row['note']} |")
     att = s.get("trajectory_attitude_sd_deg")
     if att is not None:
         out += ["", "The trajectory's own attitude sd at the plane points: roll {:.4f}, pitch {:.4f}, yaw {:.4f} deg. "
-                "An attitude error the trajectory keeps over many lines turns the points as a boresight error does; "
-                "the sd above leaves it out (docs/calibration.md).".format(*att)]
+                "An attitude error the trajectory keeps over many lines turns the points as a boresight error does: "
+                "the angles' sd includes it, taken as independent from line to line (the sd of the adjustment alone "
+                "leaves it out; fully shared by the flight it would be this sd itself; docs/calibration.md)."
+                .format(*att)]
+    for warning in s.get("warnings", []):
+        out += ["", f"Warning: {warning}"]
     if s["tradeoffs"]:
         out += ["", "Correlated beyond 0.9: " + "; ".join(f"{t['a']} / {t['b']} ({t['correlation']:+.2f})"
                                                          for t in s["tradeoffs"])]
