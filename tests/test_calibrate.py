@@ -3,6 +3,9 @@ known planes, exact trajectories), separability of what a geometry cannot tell, 
 end to end on a short simulated flight with cross lines."""
 
 import json
+import os
+import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -252,9 +255,16 @@ def test_calibrate_command_end_to_end(cross_flight, tmp_path):
 
     key_before = report_key()
     rig_out = tmp_path / "rig.toml"
+    flight_strips = cross_flight / "products/strip_adjustment.json"
+    strips_before = flight_strips.read_bytes() if flight_strips.exists() else None
     r = runner.invoke(app, ["calibrate", str(cross_flight), "--out", str(rig_out), "--packets", "4000", "--json"])
     assert r.exit_code == 0, r.output
     s = json.loads(r.output)
+    # a rig written elsewhere takes its strip adjustment along; the flight's (its own rig's) stays as it was
+    assert s["strip_adjustment"] == str(tmp_path / "rig.strip_adjustment.json") and Path(s["strip_adjustment"]).is_file()
+    assert (flight_strips.read_bytes() if flight_strips.exists() else None) == strips_before
+    assert s["warnings"] == [] and s["trajectory_attitude_sd_source"] == "the trajectory's own"
+    assert np.all(np.array(s["boresight_sd_deg"]) > np.array(s["boresight_sd_adjustment_deg"]))
     truth = load_flight_toml(cross_flight / "truth/rig.toml")
     err = np.array(s["boresight_deg"]) - np.array([0.5, -0.3, 1.0])
     # a 76-s flight of four lines along an INS trajectory: a few hundredths of a degree (the 10-minute
@@ -302,6 +312,37 @@ def test_calibrate_refuses_outputs_over_the_flights_inputs_before_any_work(cross
         r = runner.invoke(app, ["calibrate", str(cross_flight), *args])
         assert r.exit_code == 2 and words in " ".join(r.output.split()), r.output
     assert (cross_flight / "flight.toml").read_bytes() == before and not (cross_flight / "raw/lidar.toml").exists()
+
+
+def test_calibrate_warns_of_a_truncated_capture_and_of_a_trajectory_without_attitude_sd(cross_flight, tmp_path):
+    """A capture cut off mid-record and a kf12 trajectory (the IMU filter's attitude, no honest sd): the
+    calibration says how many packets it could use and what was skipped, and which attitude sd it
+    took; its own rig (no --out) gets the flight's strip adjustment."""
+    flight = tmp_path / "flight"
+    shutil.copytree(cross_flight, flight, ignore=shutil.ignore_patterns("calibration", "*.las*"))
+    pcap = flight / "raw/lidar.pcap"
+    os.truncate(pcap, pcap.stat().st_size - 500)
+    r = runner.invoke(app, ["calibrate", str(flight), "--packets", "1500", "--trajectory", "kf12", "--json"])
+    assert r.exit_code == 0, r.output
+    s = json.loads(r.output)
+    assert s["lidar_capture"]["skipped"].get("truncated") == 1 and s["lidar_capture"]["data_packets"] > 1500
+    damaged = [w for w in s["warnings"] if "lidar.pcap" in w]
+    assert len(damaged) == 1 and "truncated 1" in damaged[0] and f"{s['lidar_capture']['data_packets']} data " \
+        "packets" in damaged[0]
+    assert s["trajectory_attitude_sd_source"].startswith("default") and \
+        any("--trajectory kf12" in w and "attitude sd" in w for w in s["warnings"])
+    assert np.allclose(s["trajectory_attitude_sd_deg"], 0.25)  # not the linear KF's stated sd
+    assert s["strip_adjustment"] == str(flight / "products/strip_adjustment.json") and \
+        (flight / "products/strip_adjustment.json").is_file()
+    assert "Warning:" in (flight / "products/calibration/report.md").read_text()
+
+
+def test_calibrate_packets_capped_before_any_work(cross_flight):
+    from aeromap.pipeline.calibrate import MAX_PACKETS
+
+    r = runner.invoke(app, ["calibrate", str(cross_flight), "--packets", str(MAX_PACKETS + 1)])
+    assert r.exit_code == 2 and f"--packets {MAX_PACKETS + 1}" in r.output and f"1 to {MAX_PACKETS}" in \
+        " ".join(r.output.split()), r.output
 
 
 def test_offset_summary_counts_a_line_pair_once_whichever_line_came_first():

@@ -9,7 +9,7 @@ import typer
 from rich.console import Console
 
 from aeromap.cli.common import number
-from aeromap.pipeline.calibrate import DEFAULT_PACKETS, calibrate, parse_estimate
+from aeromap.pipeline.calibrate import DEFAULT_PACKETS, MAX_PACKETS, calibrate, parse_estimate
 
 
 def calibrate_cmd(flight: Path = typer.Argument(..., help="Flight folder with raw/lidar.pcap and its trajectory."),
@@ -23,7 +23,7 @@ def calibrate_cmd(flight: Path = typer.Argument(..., help="Flight folder with ra
                   drift: bool = typer.Option(False, "--drift", help="Strip adjustment with a drift per line "
                                                                    "(default: an offset per line)."),
                   packets: int = typer.Option(DEFAULT_PACKETS, parser=number(integer=True, gt=0),
-                                              help="Lidar data packets to sample (random, valid)."),
+                                              help=f"Lidar data packets to sample (random, valid; at most {MAX_PACKETS})."),
                   report: Path = typer.Option(None, help="Report folder (default: FLIGHT/products/calibration)."),
                   as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON.")):
     """Boresight self-calibration (and on request lever arm and time offset) from planes seen by
@@ -40,7 +40,9 @@ def calibrate_cmd(flight: Path = typer.Argument(..., help="Flight folder with ra
         if row["value"] is None:
             con.print(f"  {row['parameter']:<12} [yellow]{row['note']}[/yellow]", highlight=False)
         else:
-            con.print(f"  {row['parameter']:<12} {row['value']:+.5f} ± {row['sd']:.5f} {row['unit']}", highlight=False)
+            note = f" [yellow]{row['note']}[/yellow]" if row["note"] else ""
+            con.print(f"  {row['parameter']:<12} {row['value']:+.5f} ± {row['sd']:.5f} {row['unit']}{note}",
+                      highlight=False)
     for t in s["tradeoffs"]:
         con.print(f"  [yellow]{t['a']} and {t['b']} trade off (correlation {t['correlation']:+.2f})[/yellow]")
 
@@ -51,3 +53,5 @@ def calibrate_cmd(flight: Path = typer.Argument(..., help="Flight folder with ra
               f"{cm(s['strip_offset_rmse_after_m'])}, + strip adjustment {cm(s['strip_offset_rmse_after_strip_adjust_m'])}",
               highlight=False)
     con.print(f"wrote {s['rig']}, {s['strip_adjustment']}, {s['report']}/report.md", highlight=False)
+    for warning in s["warnings"]:
+        con.print(f"[yellow]warning: {warning}[/yellow]", highlight=False)

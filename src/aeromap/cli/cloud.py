@@ -43,7 +43,10 @@ def cloud_cmd(source: Path = typer.Argument(..., help="Flight folder, or a bare 
               rig: Path = typer.Option(None, help="Rig file whose lidar mounting and time offset to use instead "
                                                   "of the flight's (e.g. FLIGHT/products/rig_calibrated.toml)."),
               strip_adjust: bool = typer.Option(False, "--strip-adjust", help="Apply the per-line strip "
-                                                "corrections of aeromap calibrate (products/strip_adjustment.json).")):
+                                                "corrections aeromap calibrate computed with --rig (products/"
+                                                                  "strip_adjustment.json for the flight's own "
+                                                                  "calibrated rig, RIG.strip_adjustment.json beside "
+                                                                  "any other).")):
     """Georeference valid lidar returns along a trajectory and write LAS/LAZ with its CRS
     (a bare capture: in the sensor frame or with a static pose)."""
     check_range_pair(min_range, max_range)

@@ -114,11 +114,13 @@ class Trajectory:
         """(position sd (n, 3) m NED, attitude sd (n, 3) rad: roll, pitch, yaw, i.e. about the body
         axes) at times ``t``; the defaults where the trajectory has none."""
         t = np.asarray(t, np.float64)
-        if self.pos_sd is None or self.rpy_sd is None:
-            return np.full((len(t), 3), default_pos_m), np.full((len(t), 3), default_att_rad)
-        pos = np.stack([np.interp(t, self.t_gps, self.pos_sd[:, k]) for k in range(3)], 1)
-        rpy = np.stack([np.interp(t, self.t_gps, self.rpy_sd[:, k]) for k in range(3)], 1)
-        return pos, rpy
+
+        def at(sd, default):
+            if sd is None:
+                return np.full((len(t), 3), default)
+            return np.stack([np.interp(t, self.t_gps, sd[:, k]) for k in range(3)], 1)
+
+        return at(self.pos_sd, default_pos_m), at(self.rpy_sd, default_att_rad)
 
 
 class MountingModel:

@@ -25,7 +25,9 @@ from aeromap.cloud.planes import KINDS, find_planes
 from aeromap.cloud.strips import (StripCorrections, adjust_strips, line_spans, offset_summary, plane_thickness,
                                   strip_offsets)
 from aeromap.errors import ConfigError
+from aeromap.formats.skips import SkipCounts
 from aeromap.pipeline import products
+from aeromap.pipeline import trajectory as trajectories
 from aeromap.pipeline.calibration_report import REPORT_DIR, write_report
 from aeromap.pipeline.config import load_config
 from aeromap.pipeline.files import atomic_path
@@ -34,6 +36,8 @@ from aeromap.pipeline.lidar import LidarCapture, decode_capture
 from aeromap.rig import Rig
 
 DEFAULT_PACKETS = 20_000  # data packets decoded (~3 M returns): planes enough, a few seconds
+MAX_PACKETS = 100_000  # ~5x the default's memory; more adds little: the planes are subsampled
+AHRS_ATTITUDE_SD_DEG = 0.25  # attitude sd taken for a trajectory whose attitude is the IMU filter's (MEMS AHRS class)
 ESTIMATES = tuple(GROUPS)
 STRIP_FILE = "strip_adjustment.json"
 
@@ -51,21 +55,65 @@ def lidar_points(flight: Flight, capture: LidarCapture, rig: Rig, traj, *, packe
                  seed: int = 0, t_u: float = 0.05):
     """Returns of a random subset of about ``packets`` valid data packets of the flight's
     ``capture`` inside the trajectory: (t: lidar time + the rig's time offset (GPS s), xyz_sensor
-    (n, 3), packets decoded, packets valid)."""
+    (n, 3), data packets in the capture, packets decoded, packets valid, what the capture's readers
+    skipped (:class:`SkipCounts`))."""
     lidar_time = products.lidar_time(flight, t_u)
     valid = lidar_time.validity.valid
     rng = np.random.default_rng(seed)
     chosen = valid & (rng.random(len(valid)) < packets / max(int(valid.sum()), 1))
     t, xyz = [], []
-    for cols, _ in decode_capture(capture, time_ref="nmea", min_range=rig.lidar.min_range_m,
-                                  max_range=rig.lidar.max_range_m, select_packets=chosen, ref=lidar_time.ref):
+    skipped = SkipCounts()
+    for cols, summary in decode_capture(capture, time_ref="nmea", min_range=rig.lidar.min_range_m,
+                                        max_range=rig.lidar.max_range_m, select_packets=chosen, ref=lidar_time.ref):
         tt = cols["t_gps"] + rig.lidar.time_offset_s
         inside = (tt >= traj.t_gps[0] + 0.5) & (tt <= traj.t_gps[-1] - 0.5)
         t.append(tt[inside])
         xyz.append(np.stack([cols["x"], cols["y"], cols["z"]], 1)[inside].astype(np.float64))
+        skipped = summary.skipped  # the decoders' and, once the capture is read through, its reader's
     if not t or not sum(len(v) for v in t):
         raise ConfigError(f"{flight.path}: no valid lidar return inside the trajectory's time span")
-    return np.concatenate(t), np.concatenate(xyz), int(chosen.sum()), int(valid.sum())
+    return (np.concatenate(t), np.concatenate(xyz), int(len(valid)), int(chosen.sum()), int(valid.sum()),
+            skipped)
+
+
+def capture_warning(capture: LidarCapture, n_data: int, n_valid: int, skipped: SkipCounts) -> str | None:
+    """A warning when the capture's readers skipped records (a truncated or damaged capture): how
+    many data packets were usable and what was skipped; None when nothing was (other traffic on
+    the network is no damage)."""
+    damage = {k: v for k, v in skipped.as_dict().items() if k != "other_packet"}
+    if not damage:
+        return None
+    what = ", ".join(f"{k.replace('_', ' ')} {v}" for k, v in damage.items())
+    return (f"{capture.path}: damaged or truncated capture: {n_data} data packets read ({n_valid} with valid "
+            f"lidar time, sampled from), skipped: {what}")
+
+
+def attitude_sd_of(which: str, tr) -> tuple[np.ndarray | None, str, str | None]:
+    """The attitude sd (n, 3) rad to calibrate along trajectory ``tr`` (``--trajectory which``), where it
+    comes from, and a warning when it is a stated default. Only an INS filter's own attitude sd (the
+    ins product, or a trajectory file with sd columns that no linear KF wrote) says how well the
+    attitude is known. Raw and kf12/kf18 attitude is the IMU filter's: its error is unmeasured and
+    slowly varying and goes into the boresight found; it is taken as :data:`AHRS_ATTITUDE_SD_DEG`."""
+    if which == "truth":
+        return tr.rpy_sd, "truth (exact; the adjustment's default weights)", None
+    made_by = which if which in products.TRAJECTORIES else _filter_of_file(Path(which))
+    if tr.rpy_sd is not None and made_by not in ("raw", "kf12", "kf18"):
+        return tr.rpy_sd, "the trajectory's own", None
+    why = (f"its attitude is the IMU filter's ({made_by})" if made_by in ("raw", "kf12", "kf18")
+           else "it has no attitude sd columns (sd_roll, sd_pitch, sd_yaw)")
+    return (np.full((len(tr.t_gps), 3), np.radians(AHRS_ATTITUDE_SD_DEG)), f"default {AHRS_ATTITUDE_SD_DEG} deg",
+            f"--trajectory {which}: {why} and states no honest attitude sd; taken as {AHRS_ATTITUDE_SD_DEG} deg "
+            f"(a MEMS AHRS's class), which the angles' sd include; calibrate along ins (the default) for angles "
+            f"the trajectory's attitude does not limit")
+
+
+def _filter_of_file(path: Path) -> str | None:
+    """The filter that wrote a trajectory file, from its JSON sidecar (None when unknown)."""
+    sidecar = trajectories.sidecars(path)[1]
+    try:
+        return json.loads(sidecar.read_text()).get("filter") if sidecar.is_file() else None
+    except (ValueError, AttributeError, OSError):
+        return None
 
 
 def _line_sd(traj: Trajectory, spans: dict, default: float) -> dict:
@@ -96,24 +144,32 @@ def calibrate(flight, *, estimate=("boresight",), out=None, trajectory: str = "i
     ``FLIGHT/products/rig_calibrated.toml``), ``products/strip_adjustment.json`` and the report
     (``report_dir``, default ``FLIGHT/products/calibration/``). Returns the summary."""
     started = time.perf_counter()
+    if not 0 < packets <= MAX_PACKETS:
+        raise ConfigError(f"--packets {packets}: allowed 1 to {MAX_PACKETS} (each data packet holds up to 384 returns; "
+                          f"the working memory grows with them, and more packets add little: the planes are "
+                          f"subsampled)")
     if not (Path(flight) / "flight.toml").exists():
         raise ConfigError(f"{flight}: not a flight folder (no flight.toml)")
     estimate = parse_estimate(estimate if isinstance(estimate, str) else ",".join(estimate))
     fl = Flight.open(flight)
     flight, rig = fl.path, fl.rig
-    out = Path(out) if out else fl.products / "rig_calibrated.toml"
+    out = Path(out) if out else default_rig_path(flight)
     report_dir = Path(report_dir) if report_dir else flight / REPORT_DIR
     _check_outputs(flight, out, report_dir)  # before any work: a wrong path is said at once
     capture = LidarCapture(fl.raw("lidar.pcap"), data_port=rig.lidar.data_port,  # a bad capture: said first
                            position_port=rig.lidar.position_port)
     tr = products.resolve_trajectory(fl, trajectory, load_config(flight))
-    traj = Trajectory(tr.t_gps, tr.pos_ned, tr.rpy, tr.pos_sd, tr.rpy_sd)
+    rpy_sd, attitude_source, attitude_warning = attitude_sd_of(trajectory, tr)
+    warnings = [attitude_warning] if attitude_warning else []
+    traj = Trajectory(tr.t_gps, tr.pos_ned, tr.rpy, tr.pos_sd, rpy_sd)
     lines_traj = flight_lines(tr.t_gps, tr.pos_ned)
     spans = line_spans(tr.t_gps, lines_traj)
     if len(spans) < 2:
         raise ConfigError(f"{flight}: {len(spans)} flight line(s): a calibration needs overlapping lines")
     clock = {"trajectory": time.perf_counter() - started}
-    t, xyz, n_packets, n_valid = lidar_points(fl, capture, rig, traj, packets=packets, seed=seed)
+    t, xyz, n_data, n_packets, n_valid, skipped = lidar_points(fl, capture, rig, traj, packets=packets, seed=seed)
+    damaged = capture_warning(capture, n_data, n_valid, skipped)
+    warnings += [damaged] if damaged else []
     line = lines_traj[np.clip(np.searchsorted(tr.t_gps, t), 0, len(lines_traj) - 1)]
     clock["points"] = time.perf_counter() - started - clock["trajectory"]
     mounting = rig.lidar.mounting
@@ -143,18 +199,37 @@ def calibrate(flight, *, estimate=("boresight",), out=None, trajectory: str = "i
         raise ConfigError(f"{flight}: no boresight angle is determined by this flight "
                           f"({'; '.join(f'{k}: {v}' for k, v in cal.not_determined.items())}); nothing written")
     new_rig = calibrated_rig(rig, cal.x, flight)
-    folder = fl.products
     summary = _summary(flight, tr.label, trajectory, estimate, cal, strips, summaries, thickness, planes,
                        n_packets, n_valid, len(t), out, report_dir)
     summary["trajectory_attitude_sd_deg"] = _attitude_sd_deg(traj, t[cal.planes.point])
+    summary["trajectory_attitude_sd_source"] = attitude_source
+    summary["lidar_capture"] = {"data_packets": n_data, "packets_valid": n_valid, "packets_decoded": n_packets,
+                                "skipped": skipped.as_dict()}
+    summary["warnings"] = warnings
+    strip_file = strip_file_for(flight, out)
     _write_rig(out, new_rig, summary)
-    _write_strips(folder / STRIP_FILE, flight, tr, new_rig, strips, drift, out)
-    summary["strip_adjustment"] = str(folder / STRIP_FILE)
+    _write_strips(strip_file, flight, tr, new_rig, strips, drift, out)
+    summary["strip_adjustment"] = str(strip_file)
     clock["write"] = time.perf_counter() - started - sum(clock.values())
     summary["stage_seconds"] = {k: round(v, 3) for k, v in clock.items()}
     summary["wall_time_s"] = round(time.perf_counter() - started, 3)
     write_report(report_dir, summary, offsets, figures=figures)
     return summary
+
+
+def default_rig_path(flight: Path) -> Path:
+    return Path(flight) / "products" / "rig_calibrated.toml"
+
+
+def strip_file_for(flight: Path, rig_path) -> Path:
+    """Where the strip adjustment computed with the calibrated rig ``rig_path`` lives: the flight's
+    ``products/strip_adjustment.json`` for the flight's own calibrated rig (or no rig file given),
+    else beside that rig file (``RIG.strip_adjustment.json``). A calibration that writes its rig
+    elsewhere leaves the flight's strip adjustment as it was: that one belongs to the flight's rig."""
+    if rig_path is None or Path(rig_path).resolve() == default_rig_path(flight).resolve():
+        return Path(flight) / "products" / STRIP_FILE
+    rig_path = Path(rig_path)
+    return rig_path.with_name(rig_path.stem + "." + STRIP_FILE)
 
 
 def _check_outputs(flight: Path, out: Path, report_dir: Path) -> None:
@@ -287,12 +362,15 @@ def _write_strips(path: Path, flight: Path, traj, rig: Rig, strips: StripCorrect
         tmp.write_text(json.dumps(doc, indent=1))
 
 
-def load_strip_adjustment(flight: Path, rig: Rig, traj) -> StripCorrections:
-    """The flight's strip corrections, checked against the trajectory (its content key) and the lidar
+def load_strip_adjustment(flight: Path, rig: Rig, traj, rig_path=None) -> StripCorrections:
+    """The strip corrections computed with the calibrated rig file ``rig_path`` (:func:`strip_file_for`;
+    the flight's own when None), checked against the trajectory (its content key) and the lidar
     mounting the cloud is built with: a strip adjustment is only valid for those it was computed with."""
-    path = Path(flight) / "products" / STRIP_FILE
+    path = strip_file_for(flight, rig_path)
     if not path.is_file():
-        raise ConfigError(f"--strip-adjust: {path} does not exist; run aeromap calibrate {flight} first")
+        raise ConfigError(f"--strip-adjust: {path} does not exist; run aeromap calibrate {flight} first (a calibration "
+                          f"that wrote its rig elsewhere, --out RIG, wrote RIG.strip_adjustment.json beside it: give "
+                          f"that rig with --rig)")
     damaged = ConfigError(f"--strip-adjust: {path} is not the strip adjustment aeromap calibrate writes (damaged?); "
                           f"run aeromap calibrate {flight} again")
     try:

@@ -164,8 +164,9 @@ def build_cloud(source, out, *, trajectory="ins", crs: str | None = None, t_u: f
     geoid, through PROJ's grid); ``las_version``: 1.4 (point format 6) or 1.2 (point format 3,
     GeoTIFF keys); ``wkt``: WKT1 (LAS 1.4 R15, as PDAL writes) or WKT2. ``rig``: a rig file (or
     :class:`Rig`) whose lidar mounting and time offset replace the flight's (the one ``aeromap
-    calibrate`` wrote); ``strip_adjust``: add the flight's per-line strip corrections
-    (``products/strip_adjustment.json``, :func:`aeromap.pipeline.calibrate.load_strip_adjustment`)."""
+    calibrate`` wrote); ``strip_adjust``: add the per-line strip corrections computed with that rig
+    (``products/strip_adjustment.json`` for the flight's own calibrated rig, ``RIG.strip_adjustment.json``
+    beside any other: :func:`aeromap.pipeline.calibrate.load_strip_adjustment`)."""
     source, out = Path(source) if not isinstance(source, Flight) else source, Path(out)
     if out.suffix.lower() not in (".las", ".laz"):
         raise ConfigError(f"{out}: the cloud is written as .las or .laz")
@@ -184,6 +185,7 @@ def build_cloud(source, out, *, trajectory="ins", crs: str | None = None, t_u: f
     if isinstance(source, Path) and not (source / "flight.toml").exists():
         raise ConfigError(f"{source}: neither a flight folder (flight.toml) nor a capture file")
     flight = Flight.open(source)
+    rig_file = rig if isinstance(rig, (str, Path)) else None  # its strip adjustment lies beside it
     rig, mounting_from = lidar_rig(flight, rig)
     if crs not in (None, "utm", "ned"):  # checked before a trajectory may be computed
         from pyproj import CRS
@@ -198,7 +200,7 @@ def build_cloud(source, out, *, trajectory="ins", crs: str | None = None, t_u: f
     if strip_adjust:
         from aeromap.pipeline.calibrate import load_strip_adjustment
 
-        corrections = load_strip_adjustment(flight.path, rig, traj)
+        corrections = load_strip_adjustment(flight.path, rig, traj, rig_path=rig_file)
     origin = traj.origin
     target = output_target(crs, origin, vertical=vertical, wkt=wkt, las_version=las_version)
     to_crs = NedToCrs(target.crs, origin, 0.2 * target.scales) if target.crs is not None else None
