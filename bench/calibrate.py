@@ -1,6 +1,6 @@
 """Benchmark: boresight self-calibration of a simulated 10-minute cross-line survey.
 
-Run: ``python bench/calibrate.py [--duration 600] [--flight FOLDER] [--zero-duration 300]``
+Run: ``python bench/calibrate.py [--duration 600] [--flight FOLDER] [--zero-duration 300 | --zero-flight F]``
 
 Simulates the ``cross-survey`` mission (lines along north at 30 m, across at 45 m, gable-roofed
 houses) with the lidar's true mounting turned by (0.5, -0.3, 1.0) deg from the rig file's (or
@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import resource
 import sys
 import tempfile
 import time
@@ -58,10 +59,12 @@ def trajectory(flight: Path) -> None:
 
 def angles(s: dict, truth) -> None:
     err = np.array(s["boresight_deg"]) - np.asarray(truth)
-    sd = np.array(s["boresight_sd_deg"])
-    for name, e, d, f, t in zip(("roll", "pitch", "yaw"), err, sd, s["boresight_deg"], truth):
+    sd, sd_adj, sd_traj = (np.array(s[k]) for k in ("boresight_sd_deg", "boresight_sd_adjustment_deg",
+                                                    "boresight_sd_trajectory_deg"))
+    for name, e, d, da, dt, f, t in zip(("roll", "pitch", "yaw"), err, sd, sd_adj, sd_traj, s["boresight_deg"], truth):
         flag = "ok" if abs(e) <= 0.01 and abs(e) <= 3 * d else "MISSED"
-        print(f"[angles] {name:<5} found {f:+.5f} true {t:+.5f} error {e:+.5f} deg sd {d:.5f} ({e / d:+.1f} sd) "
+        print(f"[angles] {name:<5} found {f:+.5f} true {t:+.5f} error {e:+.5f} deg sd {d:.5f} ({e / d:+.1f} sd; "
+              f"adjustment alone {da:.5f}: {e / da:+.1f} sd; trajectory attitude {dt:.5f}) "
               f"goal |error| <= 0.01 and <= 3 sd: {flag}")
 
 
@@ -104,6 +107,8 @@ def main():
     ap.add_argument("--duration", type=float, default=600.0)
     ap.add_argument("--flight", type=Path, help="an existing cross-survey flight folder (truth/rig.toml)")
     ap.add_argument("--zero-duration", type=float, default=0.0, help="also calibrate a flight without error")
+    ap.add_argument("--zero-flight", type=Path, help="an existing flight without mounting error (instead of simulating "
+                                                     "one for --zero-duration)")
     ap.add_argument("--seed", type=int, default=7)
     ap.add_argument("--also-truth", action="store_true", help="also calibrate along the true trajectory")
     args = ap.parse_args()
@@ -119,6 +124,8 @@ def main():
         t0 = time.perf_counter()
         s = calibrate(flight, out=tmp / "rig_calibrated.toml", report_dir=tmp / "report")
         wall = time.perf_counter() - t0
+        print(f"[memory] peak resident {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2 ** 20:.2f} GiB after "
+              f"the calibration ({s['points']['packets_decoded']} packets, {s['points']['returns']} returns)")
         print(f"[time] calibrate {duration:.0f} s flight: {wall:.1f} s on 2 cores (stages {s['stage_seconds']}); "
               f"goal <= 60 s for 600 s: {'ok' if wall * 600 / duration <= 60 else 'MISSED'}")
         print(f"[data] {s['points']['returns']} returns from {s['points']['packets_decoded']} of "
@@ -143,20 +150,23 @@ def main():
         ratio = cal_cloud["dist_rmse_m"] / true_cloud["dist_rmse_m"]
         print(f"[cloud] calibrated / true mounting RMS = {ratio:.3f} (goal <= 1.1: {'ok' if ratio <= 1.1 else 'MISSED'}); "
               f"with strip adjustment {cal_strip['dist_rmse_m'] / true_cloud['dist_rmse_m']:.3f}")
-        if args.also_truth:  # last: it rewrites the flight's strip adjustment
+        if args.also_truth:
             along = calibrate(flight, out=tmp / "rig_truth.toml", report_dir=tmp / "report_truth", trajectory="truth",
                               figures=False)
             print("[angles] along the true trajectory:")
             angles(along, truth)
-        if args.zero_duration:
-            zero = tmp / "zero"
-            simulate(zero, args.zero_duration, (0.0, 0.0, 0.0), args.seed + 1)
+        if args.zero_duration or args.zero_flight:
+            zero = args.zero_flight or tmp / "zero"
+            if args.zero_flight is None:
+                simulate(zero, args.zero_duration, (0.0, 0.0, 0.0), args.seed + 1)
             trajectory(zero)
             z = calibrate(zero, out=tmp / "zero_rig.toml", report_dir=tmp / "zero_report")
             attitude_error(zero, z)
-            for name, f, d in zip(("roll", "pitch", "yaw"), z["boresight_deg"], z["boresight_sd_deg"]):
-                print(f"[no error] {name:<5} found {f:+.5f} deg sd {d:.5f} ({f / d:+.1f} sd; goal within 3 sd: "
-                      f"{'ok' if abs(f) <= 3 * d else 'MISSED'})")
+            for name, f, e, d, da in zip(("roll", "pitch", "yaw"), z["boresight_deg"], z["boresight_estimate_deg"],
+                                         z["boresight_sd_deg"], z["boresight_sd_adjustment_deg"]):
+                print(f"[no error] {name:<5} rig changed by {f:+.5f} deg (estimate {e:+.5f}, sd {d:.5f}: {e / d:+.1f} sd; "
+                      f"adjustment alone {da:.5f}: {e / da:+.1f} sd; goal: the change within 3 sd: "
+                      f"{'ok' if abs(f) <= 3 * d else 'MISSED'}){' held: not significant' if name in z['not_significant'] else ''}")
         print(json.dumps({k: s[k] for k in ("boresight_deg", "boresight_sd_deg", "strip_offset_rmse_before_m",
                                              "strip_offset_rmse_after_m", "strip_offset_rmse_after_strip_adjust_m")}))
 

@@ -15,7 +15,7 @@ import synthetic_lidar as S
 from aeromap import frames
 from aeromap.cli.main import app
 from aeromap.cloud import plane_adjustment
-from aeromap.cloud.boresight import MountingModel, calibrate_mounting, euler_derivatives
+from aeromap.cloud.boresight import MountingModel, attitude_correlation_time, calibrate_mounting, euler_derivatives
 from aeromap.cloud.planes import find_planes
 from aeromap.cloud.strips import StripCorrections, adjust_strips, offset_summary, strip_offsets
 from aeromap.pipeline.cloud_accuracy import evaluate_cloud
@@ -26,10 +26,11 @@ from aeromap.sim.scene import Scene, distance_to_scene, gable_house
 runner = CliRunner()
 
 
-def _calibrate(lines, err=(0.0,) * 6, time_offset=0.0, estimate=("boresight",), **kw):
+def _calibrate(lines, err=(0.0,) * 6, time_offset=0.0, estimate=("boresight",), attitude_correlation_s=None, **kw):
     t, s, line, traj, spans, rig = S.points(lines, mount_error=err, time_offset=time_offset, **kw)
     cal = calibrate_mounting(t, s, line, traj, rig.C_sensor_to_body, np.asarray(rig.lever_arm_m), point_noise_m=0.02,
-                             estimate=estimate, max_horizontal_planes=300, max_rounds=2)
+                             estimate=estimate, max_horizontal_planes=300, max_rounds=2,
+                             attitude_correlation_s=attitude_correlation_s)
     return cal, np.r_[np.radians(err[:3]), err[3:], time_offset]
 
 
@@ -103,6 +104,35 @@ def test_an_attitude_error_the_trajectory_keeps_is_not_written_into_the_rig():
     # a mounting error the same size as the trajectory's sd shared by six lines is kept
     big, truth = _calibrate(S.CROSS, (0.06, -0.06, 0.1, 0, 0, 0), seed=3, traj_seed=4)
     assert not big.not_significant and np.all(np.abs(big.x[:3] - truth[:3]) <= 3 * big.sd[:3])
+
+
+def test_attitude_error_shared_between_the_bounds_its_correlation_time_sets():
+    """One attitude error for the whole flight (tau = inf): the angles carry the trajectory's sd itself;
+    lines independent (tau = 0): the information-weighted mean over six lines, between sd^2 / 6 and
+    sd^2; the trajectory's own sd series gives a time in between."""
+    sd2 = np.radians(0.02) ** 2  # synthetic_lidar's stated attitude sd
+    shared, _ = _calibrate(S.CROSS, (0.5, -0.3, 1.0, 0, 0, 0), attitude_correlation_s=np.inf)
+    independent, _ = _calibrate(S.CROSS, (0.5, -0.3, 1.0, 0, 0, 0), attitude_correlation_s=0.0)
+    assert np.allclose(shared.attitude_variance, sd2, rtol=1e-9)
+    assert np.all(independent.attitude_variance >= sd2 / 6 * (1 - 1e-9)) and \
+        np.all(independent.attitude_variance < 0.5 * sd2)
+    assert np.allclose(shared.sd ** 2 - shared.sd_adjustment ** 2, np.r_[shared.attitude_variance, np.zeros(4)])
+
+
+def test_attitude_correlation_time_from_the_sd_series():
+    """An sd that fluctuates as a first-order process of 5-s time constant gives about 5 s; one that
+    does not vary gives nothing to tell (0)."""
+    rng = np.random.default_rng(0)
+    n, dt, tau = 20000, 0.1, 5.0
+    a = np.exp(-dt / tau)
+    x = np.zeros((n, 3))
+    e = rng.normal(size=(n, 3)) * np.sqrt(1 - a * a)
+    for i in range(1, n):
+        x[i] = a * x[i - 1] + e[i]
+    t = 1000.0 + dt * np.arange(n)
+    found = attitude_correlation_time(t, np.radians(0.02) * (1 + 0.1 * x))
+    assert np.all(np.abs(found - tau) < 0.25 * tau), found
+    assert np.all(attitude_correlation_time(t, np.full((n, 3), 1e-4)) == 0.0)
 
 
 def test_lever_arm_and_time_offset_from_cross_lines_at_two_heights():

@@ -204,6 +204,7 @@ class MountingCalibration:
     planes: Planes
     cov_adjustment: np.ndarray
     attitude_variance: np.ndarray
+    attitude_correlation_s: np.ndarray
     estimate: np.ndarray
     not_significant: dict = field(default_factory=dict)
     rounds: list = field(default_factory=list)
@@ -271,7 +272,7 @@ def calibrate_mounting(t, xyz_sensor, line, traj: Trajectory, C_rig, lever_rig, 
                        point_noise_m: float = 0.03, default_pos_sd: float = 0.05,
                        default_att_sd: float = np.radians(0.02), cell: float = 3.0, glimpse_s: float = 1.0,
                        max_points_per_line: int = 30, max_horizontal_planes: int = 1000, max_rounds: int = 5,
-                       seed: int = 0) -> MountingCalibration:
+                       attitude_correlation_s=None, seed: int = 0) -> MountingCalibration:
     """Boresight (and on request lever arm and time offset) of a lidar from its points (sensor frame,
     lidar times with the rig's time offset applied, flight line per point) along ``traj``.
 
@@ -288,6 +289,10 @@ def calibrate_mounting(t, xyz_sensor, line, traj: Trajectory, C_rig, lever_rig, 
     model's and the flight-line cluster-robust ones (:func:`aeromap.cloud.plane_adjustment.adjust`),
     which see what the model still misses. ``point_noise_m``: the lidar's range noise (rig),
     which sets the plane tolerances after the first round. ``x`` is relative to ``C_rig``/``lever_rig``.
+    ``attitude_correlation_s`` (3,) s: the trajectory's attitude error correlation time for
+    :func:`shared_attitude_variance` (default: :func:`attitude_correlation_time` of its sd series;
+    inf: one error for the whole flight); a trajectory that states no attitude sd is taken as exact
+    there (``default_att_sd`` only weights the glimpses).
     """
     from aeromap.cloud.strips import TrajectoryCorrections
 
@@ -296,6 +301,9 @@ def calibrate_mounting(t, xyz_sensor, line, traj: Trajectory, C_rig, lever_rig, 
     line = np.asarray(line, np.int64)
     glimpse = segments(t, line, glimpse_s)
     pos_sd, att_sd = traj.sd_at(t, default_pos_sd, default_att_sd)
+    att_sd_stated = att_sd if traj.rpy_sd is not None else np.zeros_like(att_sd)  # none stated: an exact attitude
+    tau_att = attitude_correlation_time(traj.t_gps, traj.rpy_sd) if attitude_correlation_s is None else \
+        np.broadcast_to(np.asarray(attitude_correlation_s, np.float64), (3,))
     requested = requested_mask(estimate)
     everything = MountingModel(t, xyz_sensor, traj, C_rig, lever_rig)
     n_mount = len(PARAMETERS)
@@ -335,7 +343,8 @@ def calibrate_mounting(t, xyz_sensor, line, traj: Trajectory, C_rig, lever_rig, 
             adj = adjust(planes, model, columns, x_full, wanted, prior_information=prior, clusters=group_line,
                          group_variance=shared, max_iterations=10 if first else 30)
             disp_sd, tradeoffs, corr = separability(adj, n_mount)
-            att_var = shared_attitude_variance(mount, adj, planes, att_sd[sub], shared, group_line, len(line_ids))
+            att_var = shared_attitude_variance(mount, adj, planes, att_sd_stated[sub], shared, group_line,
+                                               len(line_ids), tau_att)
             sd_all = np.sqrt(np.maximum(np.diag(with_attitude(honest_covariance(adj, n_mount), att_var,
                                                               adj.estimated)), 0.0))
             significant = np.abs(adj.x[:n_mount]) > SIGNIFICANT * sd_all  # the data say: not the rig's value
@@ -370,7 +379,8 @@ def calibrate_mounting(t, xyz_sensor, line, traj: Trajectory, C_rig, lever_rig, 
                 adj = adjust(planes, model, columns, x_full, wanted, prior_information=prior, clusters=group_line,
                              group_variance=shared)
                 disp_sd, tradeoffs, corr = separability(adj, n_mount)
-                att_var = shared_attitude_variance(mount, adj, planes, att_sd[sub], shared, group_line, len(line_ids))
+                att_var = shared_attitude_variance(mount, adj, planes, att_sd_stated[sub], shared, group_line,
+                                               len(line_ids), tau_att)
                 break
         est = adj.estimated[:n_mount]
         cov = honest_covariance(adj, n_mount)
@@ -405,32 +415,40 @@ def calibrate_mounting(t, xyz_sensor, line, traj: Trajectory, C_rig, lever_rig, 
         kept = adj.estimated[:n_mount]
         disp_sd[kept] = separability(adj, n_mount)[0][:n_mount][kept]
         cov = honest_covariance(adj, n_mount)
-        cov_total = with_attitude(cov, shared_attitude_variance(mount, adj, planes, att_sd[sub], shared, group_line,
-                                                                len(line_ids)), adj.estimated)
+        att_kept = shared_attitude_variance(mount, adj, planes, att_sd_stated[sub], shared, group_line, len(line_ids),
+                                            tau_att)
+        cov_total = with_attitude(cov, att_kept, adj.estimated)
         for target in (cov, cov_total):  # a held angle keeps the sd its estimate had, uncorrelated
             target[hold, :] = target[:, hold] = 0.0
         cov[hold, hold] = sd_total[hold] ** 2 - att_var[hold]
         cov_total[hold, hold] = sd_total[hold] ** 2
+        att_var = np.where(np.isin(np.arange(3), hold), att_var, att_kept)
         x = adj.x[:n_mount].copy()
     return MountingCalibration(x=x, cov=cov_total, requested=requested,
                                estimated=adj.estimated[:n_mount] | np.isin(np.arange(n_mount), hold),
                                not_determined=not_determined, tradeoffs=tradeoffs, displacement_sd_m=disp_sd,
                                adjustment=adj, planes=planes, cov_adjustment=cov, attitude_variance=att_var,
+                               attitude_correlation_s=np.asarray(tau_att, np.float64).copy(),
                                estimate=estimate, not_significant=not_significant, rounds=rounds)
 
 
 def shared_attitude_variance(mount: MountingModel, adj: Adjustment, planes: Planes, att_sd: np.ndarray,
-                             group_variance: np.ndarray, group_line: np.ndarray, n_lines: int) -> np.ndarray:
+                             group_variance: np.ndarray, group_line: np.ndarray, n_lines: int,
+                             correlation_s) -> np.ndarray:
     """Variance (3,) rad^2 that the trajectory's attitude error shared by the flight lines gives the
-    roll, pitch and yaw found: sum_l w_l^2 sd_l^2 per angle, sd_l the trajectory's attitude sd at
-    line l's plane points (``att_sd`` (m, 3) rad, about the body axes), w_l line l's share of the
-    information on that angle (its groups' n . dp/dangle, weighted as the adjustment weighted them,
-    each group's shared offset taken out: sum a J^2 - c (sum a J)^2, Sherman-Morrison).
+    roll, pitch and yaw found: sum_l sum_m w_l w_m sd_l sd_m rho_lm per angle, sd_l the trajectory's
+    attitude sd at line l's plane points (``att_sd`` (m, 3) rad, about the body axes), w_l line l's
+    share of the information on that angle (its groups' n . dp/dangle, weighted as the adjustment
+    weighted them, each group's shared offset taken out: sum a J^2 - c (sum a J)^2,
+    Sherman-Morrison), rho_lm = exp(-|t_l - t_m| / tau) between the lines' mean times with the
+    error's correlation time tau (``correlation_s`` (3,) s; inf: one error for the whole flight).
 
     An attitude error kept over a line turns its points as a boresight would: the angles found are
-    the lines' information-weighted mean of (boresight + that line's attitude error). Taken as
-    independent from line to line, that mean's variance is this; one error for the whole flight
-    would give the trajectory's sd itself (the upper bound)."""
+    the lines' information-weighted mean of (boresight + that line's attitude error), and this is
+    that mean's variance. Within a line the error is taken as kept (the conservative side: the
+    trajectory's error keeps a slowly varying part beyond its correlation time); lines further
+    apart than tau are nearly independent (sum_l w_l^2 sd_l^2); an infinite tau gives the
+    trajectory's sd itself, the upper bound."""
     x = adj.x[:len(PARAMETERS)]
     _, J = mount(x, adj.plane_normal[planes.plane_of_point])
     a = adj.weight / adj.sigma_point ** 2
@@ -444,7 +462,44 @@ def shared_attitude_variance(mount: MountingModel, adj: Adjustment, planes: Plan
     line_of_point = group_line[planes.group_of_point]
     line_var = _unit_mean(att_sd ** 2, line_of_point, n_lines)
     share = per_line / np.maximum(per_line.sum(0), 1e-300)
-    return np.sum(share ** 2 * line_var, axis=0)
+    line_t = _unit_mean(mount.t, line_of_point, n_lines)
+    gap = np.abs(line_t[:, None] - line_t[None, :])
+    out = np.empty(3)
+    for k in range(3):
+        rho = np.ones_like(gap) if np.isinf(correlation_s[k]) else np.exp(-gap / max(correlation_s[k], 1e-9))
+        ws = share[:, k] * np.sqrt(line_var[:, k])
+        out[k] = ws @ rho @ ws
+    return out
+
+
+def attitude_correlation_time(t_gps: np.ndarray, rpy_sd: np.ndarray | None, step_s: float = 0.1) -> np.ndarray:
+    """Correlation time (3,) s of the trajectory's roll, pitch and yaw errors, from its own attitude sd
+    series (``rpy_sd`` (n, 3) rad at ``t_gps``): the lag at which the autocorrelation of the sd's
+    fluctuation falls below 1/e. A filter's error evolves with the same closed-loop dynamics,
+    (I - K H) Phi, that let its covariance relax after the information changes (a turn, an
+    acceleration, an outage), so the sd's memory is the error's. Zero where the sd does not vary
+    (nothing to tell: the lines are then taken as independent); the series' span where it never
+    falls (as good as one error for the whole flight)."""
+    if rpy_sd is None or len(t_gps) < 3:
+        return np.zeros(3)
+    grid = np.arange(t_gps[0], t_gps[-1], step_s)
+    out = np.zeros(3)
+    for k in range(3):
+        v = np.interp(grid, t_gps, rpy_sd[:, k])
+        if len(v) < 3 or np.ptp(v) <= 1e-9 * max(float(np.abs(v).max()), 1e-300):
+            continue
+        v = v - v.mean()
+        power = float(v @ v)
+        n = 1 << int(np.ceil(np.log2(2 * len(v))))
+        f = np.fft.rfft(v, n)
+        acf = np.fft.irfft(f * np.conj(f), n)[:len(v)] / power
+        below = np.flatnonzero(acf < np.exp(-1.0))
+        if not len(below):
+            out[k] = grid[-1] - grid[0]
+            continue
+        i = int(below[0])  # between lags i - 1 and i: linear interpolation
+        out[k] = step_s * (i - 1 + (acf[i - 1] - np.exp(-1.0)) / max(acf[i - 1] - acf[i], 1e-12))
+    return out
 
 
 def with_attitude(cov: np.ndarray, attitude_variance: np.ndarray, estimated: np.ndarray) -> np.ndarray:

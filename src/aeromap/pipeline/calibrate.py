@@ -88,23 +88,26 @@ def capture_warning(capture: LidarCapture, n_data: int, n_valid: int, skipped: S
             f"lidar time, sampled from), skipped: {what}")
 
 
-def attitude_sd_of(which: str, tr) -> tuple[np.ndarray | None, str, str | None]:
-    """The attitude sd (n, 3) rad to calibrate along trajectory ``tr`` (``--trajectory which``), where it
-    comes from, and a warning when it is a stated default. Only an INS filter's own attitude sd (the
-    ins product, or a trajectory file with sd columns that no linear KF wrote) says how well the
-    attitude is known. Raw and kf12/kf18 attitude is the IMU filter's: its error is unmeasured and
-    slowly varying and goes into the boresight found; it is taken as :data:`AHRS_ATTITUDE_SD_DEG`."""
+def attitude_sd_of(which: str, tr) -> tuple[np.ndarray | None, float | None, str, str | None]:
+    """The attitude sd (n, 3) rad to calibrate along trajectory ``tr`` (``--trajectory which``), its
+    error's correlation time (None: from the sd series), where they come from, and a warning when
+    they are a stated default. Only an INS filter's own attitude sd (the ins product, or a
+    trajectory file with sd columns that no linear KF wrote) says how well the attitude is known.
+    Raw and kf12/kf18 attitude is the IMU filter's: its error is unmeasured and slowly varying
+    and goes into the boresight found; it is taken as :data:`AHRS_ATTITUDE_SD_DEG`, one error for
+    the whole flight."""
     if which == "truth":
-        return tr.rpy_sd, "truth (exact; the adjustment's default weights)", None
+        return tr.rpy_sd, None, "truth (exact: no attitude error; the adjustment's default sd weights glimpses)", None
     made_by = which if which in products.TRAJECTORIES else _filter_of_file(Path(which))
     if tr.rpy_sd is not None and made_by not in ("raw", "kf12", "kf18"):
-        return tr.rpy_sd, "the trajectory's own", None
+        return tr.rpy_sd, None, "the trajectory's own", None
     why = (f"its attitude is the IMU filter's ({made_by})" if made_by in ("raw", "kf12", "kf18")
            else "it has no attitude sd columns (sd_roll, sd_pitch, sd_yaw)")
-    return (np.full((len(tr.t_gps), 3), np.radians(AHRS_ATTITUDE_SD_DEG)), f"default {AHRS_ATTITUDE_SD_DEG} deg",
+    return (np.full((len(tr.t_gps), 3), np.radians(AHRS_ATTITUDE_SD_DEG)), np.inf,
+            f"default {AHRS_ATTITUDE_SD_DEG} deg, shared by the flight",
             f"--trajectory {which}: {why} and states no honest attitude sd; taken as {AHRS_ATTITUDE_SD_DEG} deg "
-            f"(a MEMS AHRS's class), which the angles' sd include; calibrate along ins (the default) for angles "
-            f"the trajectory's attitude does not limit")
+            f"(a MEMS AHRS's class) for the whole flight, which the angles' sd include; calibrate along ins (the "
+            f"default) for angles the trajectory's attitude does not limit")
 
 
 def _filter_of_file(path: Path) -> str | None:
@@ -159,7 +162,7 @@ def calibrate(flight, *, estimate=("boresight",), out=None, trajectory: str = "i
     capture = LidarCapture(fl.raw("lidar.pcap"), data_port=rig.lidar.data_port,  # a bad capture: said first
                            position_port=rig.lidar.position_port)
     tr = products.resolve_trajectory(fl, trajectory, load_config(flight))
-    rpy_sd, attitude_source, attitude_warning = attitude_sd_of(trajectory, tr)
+    rpy_sd, attitude_tau, attitude_source, attitude_warning = attitude_sd_of(trajectory, tr)
     warnings = [attitude_warning] if attitude_warning else []
     traj = Trajectory(tr.t_gps, tr.pos_ned, tr.rpy, tr.pos_sd, rpy_sd)
     lines_traj = flight_lines(tr.t_gps, tr.pos_ned)
@@ -177,7 +180,7 @@ def calibrate(flight, *, estimate=("boresight",), out=None, trajectory: str = "i
     noise = rig.lidar.range_noise_sd_m
     try:
         cal = calibrate_mounting(t, xyz, line, traj, C_rig, lever_rig, estimate=estimate, point_noise_m=noise,
-                                 seed=seed)
+                                 attitude_correlation_s=attitude_tau, seed=seed)
     except ValueError as e:
         raise ConfigError(f"{flight}: {e}") from None
     clock["mounting"] = time.perf_counter() - started - sum(clock.values())
@@ -203,6 +206,8 @@ def calibrate(flight, *, estimate=("boresight",), out=None, trajectory: str = "i
                        n_packets, n_valid, len(t), out, report_dir)
     summary["trajectory_attitude_sd_deg"] = _attitude_sd_deg(traj, t[cal.planes.point])
     summary["trajectory_attitude_sd_source"] = attitude_source
+    summary["trajectory_attitude_correlation_s"] = [None if np.isinf(v) else float(v)
+                                                    for v in cal.attitude_correlation_s]
     summary["lidar_capture"] = {"data_packets": n_data, "packets_valid": n_valid, "packets_decoded": n_packets,
                                 "skipped": skipped.as_dict()}
     summary["warnings"] = warnings
@@ -252,10 +257,10 @@ def _check_outputs(flight: Path, out: Path, report_dir: Path) -> None:
 
 
 def _attitude_sd_deg(traj: Trajectory, t) -> list | None:
-    """The trajectory's own attitude sd (roll, pitch, yaw; deg) averaged over times ``t``, or None.
-    An attitude error the trajectory keeps over many lines turns every point as a boresight error
-    does: the flight cannot tell the two apart, so the boresight's sd leaves it out and this says
-    how large it may be (fully shared: this much; independent per line: this over sqrt(lines))."""
+    """The trajectory's attitude sd (roll, pitch, yaw; deg) averaged over times ``t``, or None. An
+    attitude error the trajectory keeps over many lines turns every point as a boresight error
+    does; the angles' sd carry it as the flight's lines share it (boresight_sd_trajectory_deg);
+    one error for the whole flight would be this much (the upper bound)."""
     if traj.rpy_sd is None:
         return None
     return np.degrees(traj.sd_at(t, 0.0, 0.0)[1].mean(0)).tolist()
