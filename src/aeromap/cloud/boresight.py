@@ -33,10 +33,11 @@ The trajectory's attitude error. An attitude error the trajectory keeps while se
 flown turns their points exactly as a boresight error does: no adjustment along that trajectory
 can tell the two apart, so the angles' standard deviations carry it on top of what the
 adjustment sees (:func:`shared_attitude_variance`): the variance of the lines' mean attitude
-error, weighted as the adjustment weights the lines, with the trajectory's own attitude sd and
-its error taken as independent from one line to the next (the filter sees its attitude in the
-turns between lines). The fully shared bound (one error for the whole flight) is the
-trajectory's sd itself; the caller reports it beside. An angle whose estimate lies within
+error, weighted as the adjustment weights the lines, from the trajectory's own attitude sd, the
+error kept within each line and correlated between lines by the correlation time the
+trajectory's sd series shows (:func:`attitude_correlation_time`; a few seconds for an INS, so
+lines flown a quarter of a minute apart are nearly independent). The fully shared bound (one
+error for the whole flight) is the trajectory's sd itself; the caller reports it beside. An angle whose estimate lies within
 :data:`SIGNIFICANT` of these standard deviations of the rig file's value is held at the rig
 file's value (reported as not significant, with its estimate): the flight does not show a
 mounting error there that the trajectory's own attitude error could not make, and writing it
