@@ -272,7 +272,17 @@ def platforms(tmp: Path) -> None:
               f"NEES fwd {f['nees_mean']:.2f} RTS {sm['nees_mean']:.2f} (band {sm['nees_band95'][0]:.2f}-"
               f"{sm['nees_band95'][1]:.2f}); outages h RMS fwd {fo['outage_h_rmse_m']:.3f} RTS "
               f"{so['outage_h_rmse_m']:.3f} m, NEES fwd {fo['outage_nees_mean']:.2f} RTS {so['outage_nees_mean']:.2f} "
-              f"(band {fo['outage_nees_band95'][0]:.2f}-{fo['outage_nees_band95'][1]:.2f})")
+              f"(band {fo['outage_nees_band95'][0]:.2f}-{fo['outage_nees_band95'][1]:.2f}); noise: {_matching(m)}")
+
+
+def _matching(meta: dict) -> str:
+    """The variance matching's factors (sd) in one phrase."""
+    vm = meta["noise_used"].get("variance_matching") or {}
+    if "accel_scale" not in vm:  # an older tree (--baseline): one factor
+        return f"one factor {np.sqrt(vm['scale']):.2f}" if vm.get("scale") else "not matched"
+    fit = vm.get("fit") or {}
+    return (f"{vm['method']}: accel x{np.sqrt(vm['accel_scale']):.2f}, gyro x{np.sqrt(vm['gyro_scale']):.2f} (sd) over "
+            f"{vm['gaps']} gaps; fit: {fit.get('reason', '')}")
 
 
 def run_kf_gins(binary: Path, flight: Path, tmp: Path, spec, yaw_deg: float) -> tuple[dict, float]:
@@ -488,14 +498,24 @@ def main():
     ap.add_argument("--gnss-imu", help="GNSS_IMU checkout with data/drive_0708/imu_1934_sf.csv")
     ap.add_argument("--hours", type=float, default=1.0)
     ap.add_argument("--skip-end-to-end", action="store_true", help="skip the 1-h simulated flights (slow)")
+    ap.add_argument("--only", default="speed,end-to-end,drive,platforms,filterpy",
+                    help="comma-separated sections to run (speed, end-to-end, drive, platforms, filterpy)")
     args = ap.parse_args()
-    speed_one_hour(args.hours)
+    sections = set(args.only.split(","))
+    unknown = sections - {"speed", "end-to-end", "drive", "platforms", "filterpy"}
+    if unknown:
+        ap.error(f"--only: unknown sections {sorted(unknown)}")
+    if "speed" in sections:
+        speed_one_hour(args.hours)
     with tempfile.TemporaryDirectory() as tmp:
-        if not args.skip_end_to_end:
+        if "end-to-end" in sections and not args.skip_end_to_end:
             end_to_end(Path(tmp), args.baseline)
-        drive(Path(tmp), args.kf_gins, args.gnss_imu)
-        platforms(Path(tmp))
-        filterpy_comparison(Path(tmp))
+        if "drive" in sections:
+            drive(Path(tmp), args.kf_gins, args.gnss_imu)
+        if "platforms" in sections:
+            platforms(Path(tmp))
+        if "filterpy" in sections:
+            filterpy_comparison(Path(tmp))
 
 
 if __name__ == "__main__":

@@ -52,9 +52,11 @@ def in_motion(x: np.ndarray, moving: np.ndarray) -> np.ndarray:
 
 
 CV_GAP_S = 10.0  # self-withheld GNSS gaps of the variance-matching pass
+GAP_LEADS_S = (2.0, 4.0, 6.0, 8.0, 10.0)  # s after the last GNSS epoch where a gap's prediction error is scored
 CV_EVERY_S = 30.0  # gap spacing on flights long enough for CV_WANTED_GAPS at it
 CV_WANTED_GAPS = 8  # a short flight's gaps come closer (down to one gap of GNSS between two) to get these
 CV_MAX_GAPS = 40
+CV_COVERAGE = 0.9  # fraction of a gap (and of the gap's length before it) the usable GNSS must cover
 CHI2_3_MEDIAN = 2.3660  # median of the chi-square distribution with 3 degrees of freedom
 
 
@@ -64,22 +66,33 @@ def gap_schedule(t_gnss, use, moving_at_gnss, start: float) -> tuple[np.ndarray,
     too short for :data:`CV_WANTED_GAPS` at that spacing (never closer than one gap's length of
     GNSS between two gaps, for the filter to settle again), at most :data:`CV_MAX_GAPS`, kept only
     where the platform moved through most of the gap (at rest the prediction error says nothing
-    about the IMU's noise)."""
+    about the IMU's noise) and where the GNSS is usable through the gap and the gap's length
+    before it (:data:`CV_COVERAGE`): a gap that runs into an outage or a withheld window would
+    measure a longer prediction than it assumes. A gap that does not qualify slides on by a tenth
+    of its length until one does."""
     t_gnss = np.asarray(t_gnss, np.float64)
     use = np.asarray(use, bool)
+    moving_at_gnss = np.asarray(moving_at_gnss, bool)
     hide = np.zeros(len(t_gnss), bool)
-    after = []
+    after: list = []
     span = max(0.0, t_gnss[-1] - start)
     every = float(np.clip(span / CV_WANTED_GAPS, 2.0 * CV_GAP_S, CV_EVERY_S))
-    for a in start + every * np.arange(int(span / every) + 1):
-        inside = use & (t_gnss >= a) & (t_gnss < a + CV_GAP_S)
-        following = np.flatnonzero(use & (t_gnss >= a + CV_GAP_S))
-        if inside.sum() < 2 or not len(following) or np.mean(moving_at_gnss[inside]) < 0.5:
+    interval = float(np.median(np.diff(t_gnss))) if len(t_gnss) > 1 else 1.0
+    usable_t = t_gnss[use]
+    next_usable = np.minimum.accumulate(np.where(use, np.arange(len(t_gnss)), len(t_gnss))[::-1])[::-1]
+    a = start
+    while a + CV_GAP_S <= t_gnss[-1] and len(after) < CV_MAX_GAPS:
+        i0, i1 = np.searchsorted(t_gnss, [a, a + CV_GAP_S])
+        inside = i0 + np.flatnonzero(use[i0:i1])
+        lo, hi = np.searchsorted(usable_t, [a - CV_GAP_S, a + CV_GAP_S])
+        covered = (hi - lo) * interval >= CV_COVERAGE * 2.0 * CV_GAP_S
+        following = next_usable[i1] if i1 < len(t_gnss) else len(t_gnss)
+        if len(inside) < 2 or following == len(t_gnss) or not covered or np.mean(moving_at_gnss[inside]) < 0.5:
+            a += 0.1 * CV_GAP_S
             continue
-        hide |= inside
-        after.append(following[0])
-        if len(after) == CV_MAX_GAPS:
-            break
+        hide[inside] = True
+        after.append(int(following))
+        a += every
     return hide, np.asarray(after, np.int64)
 
 
@@ -93,3 +106,130 @@ def process_noise_scale(nis_after_gaps) -> tuple[float, int]:
     if len(nis) < 5:
         return 1.0, len(nis)
     return float(np.median(nis) / CHI2_3_MEDIAN), len(nis)
+
+
+def gap_probes(t_gnss, use, hide, leads=GAP_LEADS_S) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Epochs inside the self-withheld gaps at which to score the prediction: (epoch index, gap
+    number, lead number), in epoch order. Per gap (a run of hidden epochs between usable ones),
+    the hidden epoch nearest to each of ``leads`` (s since the last usable epoch before the gap),
+    within half the leads' spacing; gaps that lack one of the leads are left out."""
+    t_gnss = np.asarray(t_gnss, np.float64)
+    use, hide = np.asarray(use, bool), np.asarray(hide, bool)
+    leads = np.asarray(leads, np.float64)
+    hidden = np.flatnonzero(hide)
+    empty = np.zeros(0, np.int64)
+    if not len(hidden):
+        return empty, empty, empty
+    seen = np.cumsum(use & ~hide)
+    last_seen = np.maximum.accumulate(np.where(use & ~hide, np.arange(len(t_gnss)), -1))
+    gap = np.concatenate([[0], np.cumsum(np.diff(seen[hidden]) > 0)])
+    before = last_seen[hidden]
+    lead = np.where(before >= 0, t_gnss[hidden] - t_gnss[np.maximum(before, 0)], np.nan)
+    tolerance = 0.5 * (np.min(np.diff(leads)) if len(leads) > 1 else leads[0])
+    epochs, gaps, lead_ids = [], [], []
+    for g in range(int(gap[-1]) + 1):
+        mine = np.flatnonzero(gap == g)
+        if before[mine[0]] < 0:
+            continue
+        miss = np.abs(lead[mine][None, :] - leads[:, None])
+        pick = np.argmin(miss, axis=1)
+        if np.any(miss[np.arange(len(leads)), pick] > tolerance):
+            continue
+        epochs.append(hidden[mine[pick]])
+        gaps.append(np.full(len(leads), g))
+        lead_ids.append(np.arange(len(leads)))
+    if not epochs:
+        return empty, empty, empty
+    return np.concatenate(epochs), np.concatenate(gaps), np.concatenate(lead_ids)
+
+
+SCALE_GRID_LOG2 = np.arange(-6.0, 6.0001, 0.25)  # variance factors searched per matching pass: 1/64 .. 64
+PRIOR_SD_LOG2 = 2.0  # each sensor's factor is within 4x (in variance, 1 sd) of the one for both, a priori
+FIT_BOOTSTRAPS = 64
+TWO_FACTOR_CHI2 = 5.99  # chi-square, 2 dof, p = 0.95: the two factors must fit the growth this much better
+
+
+def _grid_nis(innov, S_rest, S_accel, S_gyro, factors, chunk: int = 128) -> np.ndarray:
+    """NIS of each probe (p) for each pair of variance factors (q, 2): (q, p); inf where the
+    predicted covariance is not positive definite."""
+    out = np.empty((len(factors), len(innov)))
+    for k in range(0, len(factors), chunk):
+        f = factors[k:k + chunk]
+        S = S_rest[None] + f[:, 0, None, None, None] * S_accel[None] + f[:, 1, None, None, None] * S_gyro[None]
+        ok = np.linalg.eigvalsh(S)[..., 0] > 0
+        S = np.where(ok[..., None, None], S, np.eye(S.shape[-1]))
+        y = np.linalg.solve(S, np.broadcast_to(innov, S.shape[:-1])[..., None])[..., 0]
+        out[k:k + chunk] = np.where(ok, np.einsum("qpi,pi->qp", y, innov), np.inf)
+    return out
+
+
+def fit_noise_scales(innov, S_rest, S_accel, S_gyro, gap, lead, *, seed: int = 0) -> dict:
+    """Separate variance factors for the accelerometer's and the gyro's white noise, from the
+    prediction errors at several lead times inside the GNSS gaps.
+
+    Per probe (an epoch hidden in a gap): the innovation ``innov`` (p, k) and the parts of its
+    predicted covariance (p, k, k): the accelerometer noise's share (``S_accel``: velocity random
+    walk, position variance growing ~t³), the gyro's (``S_gyro``: angle random walk, through the
+    tilt ~t⁵) and the rest (``S_rest``: the GNSS noise, the bias walks, ...). With factors (a, g)
+    the predicted covariance is S_rest + a·S_accel + g·S_gyro. The misfit at a lead is the log of
+    the median NIS over the gaps (robust to a GNSS jump) over the chi-square median, in units of
+    its sampling sd; summed over the leads, it gives one factor ``common`` for both (a = g) and
+    the pair, drawn towards ``common`` by a prior of :data:`PRIOR_SD_LOG2` (a sensor the gaps say
+    little about keeps about the common factor), both found on a grid of :data:`SCALE_GRID_LOG2`.
+    The pair is ``usable`` when it fits the growth better than ``common`` by more than
+    :data:`TWO_FACTOR_CHI2` and lies inside the grid; else ``reason`` says why. The bootstrap sds
+    (gaps resampled, log2) tell how well each factor is known."""
+    innov = np.asarray(innov, np.float64)
+    gap, lead = np.asarray(gap, np.int64), np.asarray(lead, np.int64)
+    n_leads = int(lead.max()) + 1 if len(lead) else 0
+    gaps = np.unique(gap)
+    out = {"accel": 1.0, "gyro": 1.0, "common": 1.0, "accel_sd_log2": None, "gyro_sd_log2": None,
+           "gaps": int(len(gaps)), "misfit_common": None, "misfit_two": None, "usable": False, "reason": ""}
+    if len(gaps) < 5 or n_leads < 2:
+        out["reason"] = f"{len(gaps)} complete gaps with {n_leads} lead times: too few to fit"
+        return out
+    from scipy.stats import chi2
+
+    dof = innov.shape[1]
+    median = float(chi2.median(dof))
+    log_sd = 1.0 / (2.0 * float(chi2.pdf(median, dof)) * median * np.sqrt(len(gaps)))  # of a log median
+    order = np.lexsort((lead, gap))
+    innov, S_rest, S_accel, S_gyro = innov[order], S_rest[order], S_accel[order], S_gyro[order]
+    ga, gg = np.meshgrid(SCALE_GRID_LOG2, SCALE_GRID_LOG2, indexing="ij")
+    grid = np.column_stack([ga.ravel(), gg.ravel()])
+    nis = _grid_nis(innov, S_rest, S_accel, S_gyro, 2.0 ** grid).reshape(len(grid), len(gaps), n_leads)
+    diagonal = grid[:, 0] == grid[:, 1]
+
+    def fit(sample):
+        with np.errstate(divide="ignore", invalid="ignore"):
+            data = np.sum((np.log(np.median(sample, axis=1) / median) / log_sd) ** 2, axis=-1)
+        data = np.where(np.isfinite(data), data, np.inf)
+        k_common = np.flatnonzero(diagonal)[int(np.argmin(data[diagonal]))]
+        prior = np.sum((grid - grid[k_common]) ** 2, axis=1) / PRIOR_SD_LOG2 ** 2
+        k_two = int(np.argmin(data + prior))
+        return k_common, k_two, data
+
+    k_common, k_two, data = fit(nis)
+    rng = np.random.default_rng(seed)
+    boot = np.array([grid[fit(nis[:, pick])[1]] for pick in rng.integers(0, len(gaps), (FIT_BOOTSTRAPS, len(gaps)))])
+    sd = boot.std(axis=0)
+    best = grid[k_two]
+    gain = float(data[k_common] - data[k_two])
+    out.update(accel=float(2.0 ** best[0]), gyro=float(2.0 ** best[1]), common=float(2.0 ** grid[k_common, 0]),
+               accel_sd_log2=float(sd[0]), gyro_sd_log2=float(sd[1]), misfit_common=float(data[k_common]),
+               misfit_two=float(data[k_two]))
+    step = SCALE_GRID_LOG2[1] - SCALE_GRID_LOG2[0]
+    if np.any(np.abs(best) >= SCALE_GRID_LOG2[-1] - step):
+        out["reason"] = (f"the best factors (accel {2.0 ** best[0]:.3g}, gyro {2.0 ** best[1]:.3g}) are at the "
+                         f"edge of the searched range")
+    elif gain <= TWO_FACTOR_CHI2:
+        out["reason"] = (f"two factors (accel {2.0 ** best[0]:.2f}, gyro {2.0 ** best[1]:.2f}) fit the growth over "
+                         f"{n_leads} lead times no better than one (misfit {data[k_two]:.1f} against "
+                         f"{data[k_common]:.1f}; {TWO_FACTOR_CHI2:g} needed)")
+    else:
+        out["usable"] = True
+        out["reason"] = (f"fitted to the growth over {n_leads} lead times in {len(gaps)} gaps (misfit "
+                         f"{data[k_two]:.1f} against {data[k_common]:.1f} with one factor; bootstrap sd "
+                         f"x{2.0 ** sd[0]:.2f}, x{2.0 ** sd[1]:.2f})")
+    return out
+

@@ -48,8 +48,8 @@ from aeromap.formats import rtklib_pos
 from aeromap.nav import align, gnss_timing, health, ins, linear_kf
 from aeromap.nav import noise as imu_noise
 from aeromap.nav.config import InsConfig, build_config
-from aeromap.nav.states import COV_ATT, COV_POS, TIME_OFF, TIME_RATE, initial_covariance
-from aeromap.nav.strapdown import apply_position_correction, radii
+from aeromap.nav.states import ATT, COV_ATT, COV_POS, POS, TIME_OFF, TIME_RATE, VEL, initial_covariance
+from aeromap.nav.strapdown import apply_position_correction, radii, skew
 from aeromap.pipeline.files import temp_path as staged_path
 from aeromap.pipeline.navdata import GnssTable, ImuTable
 from aeromap.pipeline.spill import DiskNodeStore
@@ -59,6 +59,7 @@ from aeromap.rig import Rig
 FILTERS = ("kf12", "kf18", "ins")
 TIME_SCALES = ("gnss", "imu")
 REINIT_ATTEMPTS = 2
+SHARE_STEP = 0.5  # the side passes' noise factor: a share is the secant of the predicted covariance over [0.5, 1]
 MATCH_ITERATIONS = 2  # passes of variance matching (the predicted variance is not quite proportional)
 DRIFT_SIGNIFICANCE = 3.0  # a time-offset drift smaller than this many of its sds is dropped (the simpler model)
 
@@ -163,38 +164,105 @@ def match_noise(cfg: InsConfig, used: dict, arrays: ins.ImuArrays, meas: ins.Gns
                 heading: dict, rest, rate: float, att_sd: float, vel_lag: float) -> tuple[InsConfig, dict]:
     """Variance matching: a forward pass with GNSS gaps of its own (:func:`aeromap.nav.noise.gap_schedule`)
     measures how far the prediction over a gap is from what the filter expects, and scales the IMU
-    noise by that (:func:`aeromap.nav.noise.process_noise_scale`), between the rig's values (a sensor
-    is no better than its data sheet) and the in-motion estimate scaled as measured."""
+    noise by that, between the rig's values (a sensor is no better than its data sheet) and the
+    in-motion estimate scaled as measured. The accelerometer's and the gyro's noise get factors of
+    their own, fitted to the prediction errors at several lead times inside the gaps
+    (:func:`aeromap.nav.noise.fit_noise_scales`, with the shares of the predicted covariance from
+    :func:`_probe_gaps`); where that fit cannot tell the two apart, one factor for both from the
+    first epoch after each gap (:func:`aeromap.nav.noise.process_noise_scale`)."""
     k = np.clip(np.searchsorted(arrays.t, meas.t - base.time_offset), 0, len(arrays.t) - 1)
     hide, after = imu_noise.gap_schedule(meas.t, meas.use, ~np.asarray(rest, bool)[k],
                                          float(arrays.t[base.i0]) + base.time_offset + 60.0)
+    meas_gaps = meas._replace(use=meas.use & ~hide)
+    probes = imu_noise.gap_probes(meas.t, meas.use, hide)
     root = np.sqrt(rate)
     rig_g, rig_a = np.asarray(used["rig_gyro_sd"]) / root, np.asarray(used["rig_accel_sd"]) / root
     g0 = np.broadcast_to(np.asarray(cfg.gyro_arw, np.float64), 3)
     a0 = np.broadcast_to(np.asarray(cfg.accel_vrw, np.float64), 3)
-    scale, gaps, g, a = 1.0, len(after), g0, a0
-    drift_significant = None
+    scale_g = scale_a = 1.0
+    gaps, g, a = len(after), g0, a0
+    drift_significant, fit = None, None
     i_end = int(np.searchsorted(arrays.t, meas.t[after[-1]] - base.time_offset)) + 1 if len(after) else 0
     for _ in range(MATCH_ITERATIONS if gaps >= 5 else 0):
         trial = replace(cfg, gyro_arw=tuple(g), accel_vrw=tuple(a))
         start = with_heading(base, heading["yaw"], max(heading["sd"] or 0.0, cfg.yaw_sd0), cfg.lever_gnss_body)
         kcfg = trial.kernel(_attitude_rows(cfg, len(arrays.att_rpy) > 0, heading), att_sd, vel_lag)
-        fp = ins.ForwardPass(kcfg, arrays, meas._replace(use=meas.use & ~hide), start,
-                             np.where(hide, ins.WITHHELD, flags0), keep_nodes=False)
+        fp, shares = _probe_gaps(kcfg, arrays, meas_gaps, start, np.where(hide, ins.WITHHELD, flags0), probes[0])
         fp.advance(i_end)  # the span of the gaps only
         step, gaps = imu_noise.process_noise_scale(fp.epochs.nis[after])
+        fit = imu_noise.fit_noise_scales(*shares, probes[1], probes[2])
         drift_significant = _drift_significant(fp)
-        scale *= step
-        g, a = np.maximum(g0 * np.sqrt(scale), rig_g), np.maximum(a0 * np.sqrt(scale), rig_a)
+        step_a, step_g = (fit["accel"], fit["gyro"]) if fit["usable"] else (step, step)
+        scale_a, scale_g = scale_a * step_a, scale_g * step_g
+        g, a = np.maximum(g0 * np.sqrt(scale_g), rig_g), np.maximum(a0 * np.sqrt(scale_a), rig_a)
     cfg = replace(cfg, gyro_arw=tuple(g), accel_vrw=tuple(a))
-    used = {**used, "variance_matching": {"gaps": gaps, "gap_s": imu_noise.CV_GAP_S, "scale": scale,
+    two = fit is not None and fit["usable"]
+    used = {**used, "variance_matching": {"gaps": gaps, "gap_s": imu_noise.CV_GAP_S,
+                                          "scale": None if two else scale_a, "accel_scale": scale_a,
+                                          "gyro_scale": scale_g, "method": "accel and gyro" if two else "one factor",
+                                          "lead_times_s": list(imu_noise.GAP_LEADS_S), "fit": fit,
                                           "drift_significant": drift_significant},
             "gyro_sd": (g * root).tolist(), "accel_sd": (a * root).tolist(), "gyro_arw": g.tolist(),
             "accel_vrw": a.tolist()}
-    if gaps >= 5:
-        used["source"] += (f"; scaled by {np.sqrt(scale):.2f} (sd) to match the prediction errors over {gaps} "
-                           f"GNSS gaps of {imu_noise.CV_GAP_S:g} s")
+    if gaps >= 5 and not two:
+        used["source"] += (f"; scaled by {np.sqrt(scale_a):.2f} (sd) to match the prediction errors over {gaps} "
+                           f"GNSS gaps of {imu_noise.CV_GAP_S:g} s ({fit['reason']})")
+    elif gaps >= 5:
+        used["source"] += (f"; accelerometers scaled by {np.sqrt(scale_a):.2f}, gyros by {np.sqrt(scale_g):.2f} (sd) "
+                           f"to match the growth of the prediction errors at {len(imu_noise.GAP_LEADS_S)} lead times "
+                           f"in {gaps} GNSS gaps of {imu_noise.CV_GAP_S:g} s ({fit['reason']})")
     return cfg, used
+
+
+def _probe_gaps(kcfg, arrays: ins.ImuArrays, meas: ins.GnssArrays, start: ins.InsInit, flags,
+                probe_epochs) -> tuple[ins.ForwardPass, tuple]:
+    """A forward pass stopped at each probe epoch (hidden in a gap): the innovation it would see
+    and the parts of its predicted covariance (NED, (p, 3) and three (p, 3, 3)): the rest, the
+    accelerometer noise's share and the gyro noise's, each share being what the pass's predicted
+    covariance loses when that noise is zero from the gap's start on (two side passes forked from
+    the pass at the gap's first hidden epoch and run to its last probe). Returns the pass
+    (advanced to the last probe) and (innovation, rest, accel share, gyro share)."""
+    fp = ins.ForwardPass(kcfg, arrays, meas, start, flags, keep_nodes=False)
+    quiet = [ins.ForwardPass(kcfg._replace(accel_psd=SHARE_STEP * kcfg.accel_psd), arrays, meas, start, flags,
+                             keep_nodes=False),
+             ins.ForwardPass(kcfg._replace(gyro_psd=SHARE_STEP * kcfg.gyro_psd), arrays, meas, start, flags,
+                             keep_nodes=False)]
+    p = len(probe_epochs)
+    innov, S = np.zeros((p, 3)), np.zeros((3, p, 3, 3))
+    previous = -1
+    for n, j in enumerate(probe_epochs):
+        seen = np.flatnonzero(meas.use[previous + 1:j])
+        if n == 0 or len(seen):  # a new gap: the side passes start from the pass a gap's length before it
+            first = previous + 1 + (int(seen[-1]) + 1 if len(seen) else 0)
+            fp.advance(int(np.searchsorted(arrays.t, meas.t[first] - imu_noise.CV_GAP_S - fp.state.toff[0])))
+            for side in quiet:
+                side.state = fp.state.copy()
+        i = int(np.searchsorted(arrays.t, meas.t[j] - fp.state.toff[0]))
+        for pas in (fp, *quiet):
+            pas.advance(i + 1)
+        innov[n], H = _position_model(fp.state, arrays, meas, j, kcfg.lever)
+        for k, pas in enumerate((fp, *quiet)):
+            S[k, n] = H @ pas.state.P @ H.T + np.diag(meas.var[j])
+        previous = j
+    accel, gyro = (S[0] - S[1]) / (1.0 - SHARE_STEP), (S[0] - S[2]) / (1.0 - SHARE_STEP)
+    return fp, (innov, S[0] - accel - gyro, accel, gyro)
+
+
+def _position_model(st: ins.FilterState, arrays: ins.ImuArrays, meas: ins.GnssArrays, j: int,
+                    lever_body) -> tuple[np.ndarray, np.ndarray]:
+    """(innovation NED m, H (3, N_ERR)) of GNSS epoch ``j``'s antenna position against the pass's
+    state now, as :func:`aeromap.nav.ins.gnss_epoch` forms them."""
+    i = int(st.sample[0])
+    omega = arrays.gyro[i] - st.bg
+    lever_ned = st.C @ lever_body
+    vel_ant = st.vel + st.C @ np.cross(omega, lever_body)
+    dtau = arrays.t[i] - (meas.t[j] - st.toff[0])
+    H = np.zeros((3, len(st.P)))
+    H[:, POS:POS + 3] = np.eye(3)
+    H[:, VEL:VEL + 3] = -dtau * np.eye(3)
+    H[:, ATT:ATT + 3] = skew(lever_ned)
+    H[:, TIME_OFF] = -vel_ant
+    return ins.ned_offset(meas.llh[j], st.pos) - (lever_ned - vel_ant * dtau), H
 
 
 def _drift_significant(fp: ins.ForwardPass) -> bool | None:
