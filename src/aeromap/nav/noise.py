@@ -145,21 +145,24 @@ def gap_probes(t_gnss, use, hide, leads=GAP_LEADS_S) -> tuple[np.ndarray, np.nda
 
 SCALE_GRID_LOG2 = np.arange(-6.0, 6.0001, 0.25)  # variance factors searched per matching pass: 1/64 .. 64
 PRIOR_SD_LOG2 = 2.0  # each sensor's factor is within 4x (in variance, 1 sd) of the one for both, a priori
-FIT_BOOTSTRAPS = 64
+FIT_BOOTSTRAPS = 32
 TWO_FACTOR_CHI2 = 5.99  # chi-square, 2 dof, p = 0.95: the two factors must fit the growth this much better
 
 
-def _grid_nis(innov, S_rest, S_accel, S_gyro, factors, chunk: int = 128) -> np.ndarray:
+def _grid_nis(innov, S_rest, S_accel, S_gyro, factors, chunk: int = 256) -> np.ndarray:
     """NIS of each probe (p) for each pair of variance factors (q, 2): (q, p); inf where the
-    predicted covariance is not positive definite."""
+    predicted covariance is not positive definite (a leading minor ≤ 0)."""
+    k = innov.shape[1]
     out = np.empty((len(factors), len(innov)))
-    for k in range(0, len(factors), chunk):
-        f = factors[k:k + chunk]
+    for c in range(0, len(factors), chunk):
+        f = factors[c:c + chunk]
         S = S_rest[None] + f[:, 0, None, None, None] * S_accel[None] + f[:, 1, None, None, None] * S_gyro[None]
-        ok = np.linalg.eigvalsh(S)[..., 0] > 0
-        S = np.where(ok[..., None, None], S, np.eye(S.shape[-1]))
+        ok = np.ones(S.shape[:2], bool)
+        for m in range(1, k + 1):
+            ok &= np.linalg.det(S[..., :m, :m]) > 0
+        S[~ok] = np.eye(k)
         y = np.linalg.solve(S, np.broadcast_to(innov, S.shape[:-1])[..., None])[..., 0]
-        out[k:k + chunk] = np.where(ok, np.einsum("qpi,pi->qp", y, innov), np.inf)
+        out[c:c + chunk] = np.where(ok, np.einsum("qpi,pi->qp", y, innov), np.inf)
     return out
 
 
@@ -198,20 +201,21 @@ def fit_noise_scales(innov, S_rest, S_accel, S_gyro, gap, lead, *, seed: int = 0
     ga, gg = np.meshgrid(SCALE_GRID_LOG2, SCALE_GRID_LOG2, indexing="ij")
     grid = np.column_stack([ga.ravel(), gg.ravel()])
     nis = _grid_nis(innov, S_rest, S_accel, S_gyro, 2.0 ** grid).reshape(len(grid), len(gaps), n_leads)
-    diagonal = grid[:, 0] == grid[:, 1]
 
-    def fit(sample):
+    def fit(sample, grid):
+        """(index of the common factor, of the pair, misfit per grid point) of probes' NIS on ``grid``."""
         with np.errstate(divide="ignore", invalid="ignore"):
             data = np.sum((np.log(np.median(sample, axis=1) / median) / log_sd) ** 2, axis=-1)
         data = np.where(np.isfinite(data), data, np.inf)
-        k_common = np.flatnonzero(diagonal)[int(np.argmin(data[diagonal]))]
+        on_diagonal = np.flatnonzero(grid[:, 0] == grid[:, 1])
+        k_common = on_diagonal[int(np.argmin(data[on_diagonal]))]
         prior = np.sum((grid - grid[k_common]) ** 2, axis=1) / PRIOR_SD_LOG2 ** 2
-        k_two = int(np.argmin(data + prior))
-        return k_common, k_two, data
+        return k_common, int(np.argmin(data + prior)), data
 
-    k_common, k_two, data = fit(nis)
-    rng = np.random.default_rng(seed)
-    boot = np.array([grid[fit(nis[:, pick])[1]] for pick in rng.integers(0, len(gaps), (FIT_BOOTSTRAPS, len(gaps)))])
+    k_common, k_two, data = fit(nis, grid)
+    coarse = np.flatnonzero(np.all(np.isin(grid, SCALE_GRID_LOG2[::2]), axis=1))  # for the bootstrap sds only
+    picks = np.random.default_rng(seed).integers(0, len(gaps), (FIT_BOOTSTRAPS, len(gaps)))
+    boot = np.array([grid[coarse][fit(nis[coarse][:, pick], grid[coarse])[1]] for pick in picks])
     sd = boot.std(axis=0)
     best = grid[k_two]
     gain = float(data[k_common] - data[k_two])
