@@ -191,11 +191,12 @@ def fit_noise_scales(innov, S_rest, S_accel, S_gyro, gap, lead, *, seed: int = 0
     if len(gaps) < 5 or n_leads < 2:
         out["reason"] = f"{len(gaps)} complete gaps with {n_leads} lead times: too few to fit"
         return out
-    from scipy.stats import chi2
+    from scipy.special import gammaincinv, gammaln
 
-    dof = innov.shape[1]
-    median = float(chi2.median(dof))
-    log_sd = 1.0 / (2.0 * float(chi2.pdf(median, dof)) * median * np.sqrt(len(gaps)))  # of a log median
+    half = innov.shape[1] / 2.0
+    median = float(2.0 * gammaincinv(half, 0.5))  # of chi-square with k dof, and its density there:
+    density = float(np.exp((half - 1.0) * np.log(median) - median / 2.0 - half * np.log(2.0) - gammaln(half)))
+    log_sd = 1.0 / (2.0 * density * median * np.sqrt(len(gaps)))  # sampling sd of the log of a median
     order = np.lexsort((lead, gap))
     innov, S_rest, S_accel, S_gyro = innov[order], S_rest[order], S_accel[order], S_gyro[order]
     ga, gg = np.meshgrid(SCALE_GRID_LOG2, SCALE_GRID_LOG2, indexing="ij")

@@ -183,16 +183,21 @@ def match_noise(cfg: InsConfig, used: dict, arrays: ins.ImuArrays, meas: ins.Gns
     gaps, g, a = len(after), g0, a0
     drift_significant, fit = None, None
     i_end = int(np.searchsorted(arrays.t, meas.t[after[-1]] - base.time_offset)) + 1 if len(after) else 0
-    for _ in range(MATCH_ITERATIONS if gaps >= 5 else 0):
+    iterations = MATCH_ITERATIONS if gaps >= 5 else 0
+    for iteration in range(iterations):
         trial = replace(cfg, gyro_arw=tuple(g), accel_vrw=tuple(a))
         start = with_heading(base, heading["yaw"], max(heading["sd"] or 0.0, cfg.yaw_sd0), cfg.lever_gnss_body)
         kcfg = trial.kernel(_attitude_rows(cfg, len(arrays.att_rpy) > 0, heading), att_sd, vel_lag)
-        fp, shares = _probe_gaps(kcfg, arrays, meas_gaps, start, np.where(hide, ins.WITHHELD, flags0), probes[0])
+        flags = np.where(hide, ins.WITHHELD, flags0)
+        if iteration == iterations - 1:  # the last pass, near the common level: is a split better?
+            fp, shares = _probe_gaps(kcfg, arrays, meas_gaps, start, flags, probes[0])
+        else:
+            fp, shares = ins.ForwardPass(kcfg, arrays, meas_gaps, start, flags, keep_nodes=False), None
         fp.advance(i_end)  # the span of the gaps only
         step, gaps = imu_noise.process_noise_scale(fp.epochs.nis[after])
-        fit = imu_noise.fit_noise_scales(*shares, probes[1], probes[2])
         drift_significant = _drift_significant(fp)
-        step_a, step_g = (fit["accel"], fit["gyro"]) if fit["usable"] else (step, step)
+        fit = imu_noise.fit_noise_scales(*shares, probes[1], probes[2]) if shares else None
+        step_a, step_g = (fit["accel"], fit["gyro"]) if fit and fit["usable"] else (step, step)
         scale_a, scale_g = scale_a * step_a, scale_g * step_g
         g, a = np.maximum(g0 * np.sqrt(scale_g), rig_g), np.maximum(a0 * np.sqrt(scale_a), rig_a)
     cfg = replace(cfg, gyro_arw=tuple(g), accel_vrw=tuple(a))
