@@ -115,3 +115,12 @@ def test_gap_probes_take_each_lead_and_skip_gaps_without_them():
     assert np.all(gap == 0) and list(lead) == list(range(len(LEADS)))
     assert np.allclose(t[epochs] - 49.8, LEADS, atol=0.11)
     assert hide[epochs].all()
+
+
+def test_gaps_adjoin_withheld_windows_only_when_no_room_is_left():
+    """GNSS withheld 10 s out of every 20 (an outage test of a short autopilot log): no clean gap
+    fits, so the gaps come at the fixed spacing, next to the windows, rather than not at all."""
+    t = np.arange(0.0, 260.0, 0.2)
+    use = (t % 20.0) < 10.0
+    hide, after = imu_noise.gap_schedule(t, use, np.ones(len(t), bool), 60.0)
+    assert len(after) >= imu_noise.CV_MIN_GAPS and use[hide].all()

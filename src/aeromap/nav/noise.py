@@ -56,6 +56,7 @@ GAP_LEADS_S = (2.0, 4.0, 6.0, 8.0, 10.0)  # s after the last GNSS epoch where a 
 CV_EVERY_S = 30.0  # gap spacing on flights long enough for CV_WANTED_GAPS at it
 CV_WANTED_GAPS = 8  # a short flight's gaps come closer (down to one gap of GNSS between two) to get these
 CV_MAX_GAPS = 40
+CV_MIN_GAPS = 5  # fewer gaps than this are not matched
 CV_COVERAGE = 0.9  # fraction of a gap (and of the gap's length before it) the usable GNSS must cover
 CHI2_3_MEDIAN = 2.3660  # median of the chi-square distribution with 3 degrees of freedom
 
@@ -66,10 +67,21 @@ def gap_schedule(t_gnss, use, moving_at_gnss, start: float) -> tuple[np.ndarray,
     too short for :data:`CV_WANTED_GAPS` at that spacing (never closer than one gap's length of
     GNSS between two gaps, for the filter to settle again), at most :data:`CV_MAX_GAPS`, kept only
     where the platform moved through most of the gap (at rest the prediction error says nothing
-    about the IMU's noise) and where the GNSS is usable through the gap and the gap's length
-    before it (:data:`CV_COVERAGE`): a gap that runs into an outage or a withheld window would
-    measure a longer prediction than it assumes. A gap that does not qualify slides on by a tenth
-    of its length until one does."""
+    about the IMU's noise).
+
+    Clean gaps first: the GNSS usable through the gap and the gap's length before it
+    (:data:`CV_COVERAGE`), a gap that does not qualify sliding on by a tenth of its length. A gap
+    that runs into an outage or a withheld window predicts over longer than it assumes (its NIS
+    still tests the noise, at another time scale): such gaps are taken, at the fixed spacing, only
+    when the data leave room for fewer than :data:`CV_MIN_GAPS` clean ones (GNSS withheld in short
+    windows close together)."""
+    hide, after = _gaps(t_gnss, use, moving_at_gnss, start, clean=True)
+    if len(after) < CV_MIN_GAPS:
+        hide, after = _gaps(t_gnss, use, moving_at_gnss, start, clean=False)
+    return hide, after
+
+
+def _gaps(t_gnss, use, moving_at_gnss, start: float, clean: bool) -> tuple[np.ndarray, np.ndarray]:
     t_gnss = np.asarray(t_gnss, np.float64)
     use = np.asarray(use, bool)
     moving_at_gnss = np.asarray(moving_at_gnss, bool)
@@ -85,10 +97,10 @@ def gap_schedule(t_gnss, use, moving_at_gnss, start: float) -> tuple[np.ndarray,
         i0, i1 = np.searchsorted(t_gnss, [a, a + CV_GAP_S])
         inside = i0 + np.flatnonzero(use[i0:i1])
         lo, hi = np.searchsorted(usable_t, [a - CV_GAP_S, a + CV_GAP_S])
-        covered = (hi - lo) * interval >= CV_COVERAGE * 2.0 * CV_GAP_S
+        covered = not clean or (hi - lo) * interval >= CV_COVERAGE * 2.0 * CV_GAP_S
         following = next_usable[i1] if i1 < len(t_gnss) else len(t_gnss)
         if len(inside) < 2 or following == len(t_gnss) or not covered or np.mean(moving_at_gnss[inside]) < 0.5:
-            a += 0.1 * CV_GAP_S
+            a += 0.1 * CV_GAP_S if clean else every
             continue
         hide[inside] = True
         after.append(int(following))
@@ -103,7 +115,7 @@ def process_noise_scale(nis_after_gaps) -> tuple[float, int]:
     (the variance grows with the process noise over a gap much longer than the GNSS interval)."""
     nis = np.asarray(nis_after_gaps, np.float64)
     nis = nis[np.isfinite(nis)]
-    if len(nis) < 5:
+    if len(nis) < CV_MIN_GAPS:
         return 1.0, len(nis)
     return float(np.median(nis) / CHI2_3_MEDIAN), len(nis)
 
@@ -188,7 +200,7 @@ def fit_noise_scales(innov, S_rest, S_accel, S_gyro, gap, lead, *, seed: int = 0
     gaps = np.unique(gap)
     out = {"accel": 1.0, "gyro": 1.0, "common": 1.0, "accel_sd_log2": None, "gyro_sd_log2": None,
            "gaps": int(len(gaps)), "misfit_common": None, "misfit_two": None, "usable": False, "reason": ""}
-    if len(gaps) < 5 or n_leads < 2:
+    if len(gaps) < CV_MIN_GAPS or n_leads < 2:
         out["reason"] = f"{len(gaps)} complete gaps with {n_leads} lead times: too few to fit"
         return out
     from scipy.special import gammaincinv, gammaln

@@ -183,7 +183,7 @@ def match_noise(cfg: InsConfig, used: dict, arrays: ins.ImuArrays, meas: ins.Gns
     gaps, g, a = len(after), g0, a0
     drift_significant, fit = None, None
     i_end = int(np.searchsorted(arrays.t, meas.t[after[-1]] - base.time_offset)) + 1 if len(after) else 0
-    iterations = MATCH_ITERATIONS if gaps >= 5 else 0
+    iterations = MATCH_ITERATIONS if gaps >= imu_noise.CV_MIN_GAPS else 0
     for iteration in range(iterations):
         trial = replace(cfg, gyro_arw=tuple(g), accel_vrw=tuple(a))
         start = with_heading(base, heading["yaw"], max(heading["sd"] or 0.0, cfg.yaw_sd0), cfg.lever_gnss_body)
@@ -209,10 +209,10 @@ def match_noise(cfg: InsConfig, used: dict, arrays: ins.ImuArrays, meas: ins.Gns
                                           "drift_significant": drift_significant},
             "gyro_sd": (g * root).tolist(), "accel_sd": (a * root).tolist(), "gyro_arw": g.tolist(),
             "accel_vrw": a.tolist()}
-    if gaps >= 5 and not two:
+    if gaps >= imu_noise.CV_MIN_GAPS and not two:
         used["source"] += (f"; scaled by {np.sqrt(scale_a):.2f} (sd) to match the prediction errors over {gaps} "
                            f"GNSS gaps of {imu_noise.CV_GAP_S:g} s ({fit['reason']})")
-    elif gaps >= 5:
+    elif gaps >= imu_noise.CV_MIN_GAPS:
         used["source"] += (f"; accelerometers scaled by {np.sqrt(scale_a):.2f}, gyros by {np.sqrt(scale_g):.2f} (sd) "
                            f"to match the growth of the prediction errors at {len(imu_noise.GAP_LEADS_S)} lead times "
                            f"in {gaps} GNSS gaps of {imu_noise.CV_GAP_S:g} s ({fit['reason']})")
