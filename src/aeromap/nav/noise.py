@@ -82,6 +82,7 @@ def gap_schedule(t_gnss, use, moving_at_gnss, start: float) -> tuple[np.ndarray,
 
 
 def _gaps(t_gnss, use, moving_at_gnss, start: float, clean: bool) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`gap_schedule`'s layout, clean (sliding) or at the fixed spacing."""
     t_gnss = np.asarray(t_gnss, np.float64)
     use = np.asarray(use, bool)
     moving_at_gnss = np.asarray(moving_at_gnss, bool)
@@ -249,4 +250,3 @@ def fit_noise_scales(innov, S_rest, S_accel, S_gyro, gap, lead, *, seed: int = 0
                          f"{data[k_two]:.1f} against {data[k_common]:.1f} with one factor; bootstrap sd "
                          f"x{2.0 ** sd[0]:.2f}, x{2.0 ** sd[1]:.2f})")
     return out
-
