@@ -84,8 +84,11 @@ def effective_samples(x) -> float:
     return float(n / (1.0 + 2.0 * total))
 
 
-def against_truth(traj: dict, meta: dict, truth: dict, flight: Path | None, yaw_from_gps: float | None = None) -> dict:
-    """Scores against a truth table; ``yaw_from_gps`` limits the yaw scores to later times."""
+def against_truth(traj: dict, meta: dict, truth: dict, flight: Path | None, yaw_from_gps: float | None = None,
+                  imu_clock_meta: dict | None = None) -> dict:
+    """Scores against a truth table; ``yaw_from_gps`` limits the yaw scores to later times;
+    ``imu_clock_meta`` (the trajectory's JSON, for a reference logged on the IMU's clock and moved
+    onto the trajectory's) moves the flight's raw IMU attitude by the same time offset."""
     origin = tuple(meta.get("origin_lat_lon_rad_h_m") or (truth["lat"][0], truth["lon"][0], truth["h"][0]))
     t = traj["t_gps"]
     inside = (t >= truth["t_gps"][0]) & (t <= truth["t_gps"][-1])
@@ -129,7 +132,7 @@ def against_truth(traj: dict, meta: dict, truth: dict, flight: Path | None, yaw_
                    nees_effective_samples=n_eff, nees_band95=nees_band(3, n_eff), nees_att_mean=float(np.mean(np.sum(ea ** 2, 1))),
                    nees_att_dof=3)
     if flight is not None:
-        out.update(raw_scores(flight, truth, origin, t[0], t[-1]))
+        out.update(raw_scores(flight, truth, origin, t[0], t[-1], imu_clock_meta))
         for key, raw in [("pos_rmse_3d_m", "raw_gnss_pos_rmse_3d_m"), ("pos_rmse_h_m", "raw_gnss_pos_rmse_h_m"),
                          ("roll_rmse_deg", "raw_imu_roll_rmse_deg"), ("pitch_rmse_deg", "raw_imu_pitch_rmse_deg"),
                          ("yaw_rmse_deg", "raw_imu_yaw_rmse_deg")]:
@@ -138,8 +141,9 @@ def against_truth(traj: dict, meta: dict, truth: dict, flight: Path | None, yaw_
     return out
 
 
-def raw_scores(flight: Path, truth: dict, origin, t0: float, t1: float) -> dict:
-    """The raw GNSS (moved to the body origin with the true attitude) and raw IMU attitude."""
+def raw_scores(flight: Path, truth: dict, origin, t0: float, t1: float, imu_clock_meta: dict | None = None) -> dict:
+    """The raw GNSS (moved to the body origin with the true attitude) and raw IMU attitude (on the
+    truth's clock: moved by the trajectory's time offset when ``imu_clock_meta`` is given)."""
     rig, _ = load_flight_toml(Path(flight) / "flight.toml")
     out = {}
     series = {}
@@ -160,9 +164,10 @@ def raw_scores(flight: Path, truth: dict, origin, t0: float, t1: float) -> dict:
         series.update(gnss_t=g.t[sel], gnss_n=d[:, 0], gnss_e=d[:, 1], gnss_d=d[:, 2], gnss_d_value=body[:, 2])
     imu = load_imu(flight, rig)
     if imu.rpy is not None:
-        ok = np.isfinite(imu.rpy[:, 0]) & (imu.t >= max(t0, truth["t_gps"][0])) & (imu.t <= min(t1, truth["t_gps"][-1]))
-        tru = interpolate(truth, imu.t[ok], ["roll", "pitch", "yaw"], wrap=False)
-        series.update(imu_t=imu.t[ok], imu_roll_value=imu.rpy[ok, 0])
+        t_imu = imu.t if imu_clock_meta is None else imu_to_trajectory_clock(imu.t, imu_clock_meta)
+        ok = np.isfinite(imu.rpy[:, 0]) & (t_imu >= max(t0, truth["t_gps"][0])) & (t_imu <= min(t1, truth["t_gps"][-1]))
+        tru = interpolate(truth, t_imu[ok], ["roll", "pitch", "yaw"], wrap=False)
+        series.update(imu_t=t_imu[ok], imu_roll_value=imu.rpy[ok, 0])
         for k, col in zip(("roll", "pitch", "yaw"), range(3)):
             e = np.degrees(frames.wrap_angle(imu.rpy[ok, col] - tru[k]))
             series[f"imu_{k}"] = e
@@ -290,16 +295,21 @@ def outage_nees(err_ne, est: dict, t, windows, fix_var_ne=None) -> dict:
             "outage_nees_per_window": per_window}
 
 
-def on_trajectory_clock(ref: dict, meta: dict) -> dict:
-    """A reference logged on the IMU's clock (an autopilot's estimate) moved onto the time scale of a
-    trajectory given on the GNSS's (``time_scale`` gnss): t + τ(t), with the time offset the
-    trajectory found (its JSON: offset at ``time_offset_t_ref_imu`` and drift)."""
+def imu_to_trajectory_clock(t, meta: dict) -> np.ndarray:
+    """Times on the IMU's clock (s) moved onto the time scale of a trajectory given on the GNSS's
+    (``time_scale`` gnss): t + τ(t), with the time offset the trajectory found (its JSON: offset at
+    ``time_offset_t_ref_imu`` and drift); unchanged for any other trajectory."""
+    t = np.asarray(t, np.float64)
     if meta.get("time_scale") != "gnss" or meta.get("time_offset_s") is None:
-        return ref
-    t = np.asarray(ref["t_gps"], np.float64)
+        return t
     tau = meta["time_offset_s"] + meta.get("time_offset_drift_ppm", 0.0) * 1e-6 * (
         t - meta.get("time_offset_t_ref_imu", t[0]))
-    return {**ref, "t_gps": t + tau}
+    return t + tau
+
+
+def on_trajectory_clock(ref: dict, meta: dict) -> dict:
+    """A reference logged on the IMU's clock (an autopilot's estimate) moved onto the trajectory's."""
+    return {**ref, "t_gps": imu_to_trajectory_clock(ref["t_gps"], meta)}
 
 
 def load_reference(path) -> tuple[dict, dict]:
@@ -344,7 +354,7 @@ def evaluate(traj_path, truth_path=None, *, reference=None, flight=None, outages
                   "note": "no truth: agreement with the reference's own estimate, not accuracy",
                   "yaw_compared_after_gps": yaw_from,
                   "yaw_resets": len(ref_meta.get("yaw_resets", [])),
-                  **against_truth(traj, meta, ref, flight, yaw_from)}
+                  **against_truth(traj, meta, ref, flight, yaw_from, imu_clock_meta=meta)}
         result["_traj"], result["_truth"] = traj, ref
         return result
     truth_path = Path(truth_path)

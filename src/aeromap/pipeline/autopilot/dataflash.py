@@ -91,7 +91,8 @@ class Messages:
         return self.columns(other) if n > 0 else None, other
 
 
-def _boot_s(c: dict) -> np.ndarray:
+def boot_s(c: dict) -> np.ndarray:
+    """A message's boot time (s), from TimeUS or, in old logs, TimeMS."""
     if "TimeUS" in c:
         return c["TimeUS"] * 1e-6
     if "TimeMS" in c:
@@ -99,14 +100,21 @@ def _boot_s(c: dict) -> np.ndarray:
     raise ConfigError("a message without TimeUS/TimeMS: the log is older than aeromap can place in time")
 
 
-def _imu(msgs: Messages, n: int, path) -> ImuSeries:
+LOG_BITMASK_IMU = 1 << 7  # the IMU bit of LOG_BITMASK (Copter, Plane, Rover and Sub alike)
+
+
+def _imu(msgs: Messages, n: int, params: dict, path) -> ImuSeries:
     c, name = msgs.instance("IMU", n, "IMU")
     if c is None:
         have = sorted(k for k in msgs.rows if k.startswith("IMU"))
-        raise ConfigError(f"{path}: IMU instance {n} is not in the log (it has: {', '.join(have) or 'no IMU messages'})")
+        bitmask, _ = param(params, "LOG_BITMASK")
+        why = (f"; LOG_BITMASK={int(bitmask)} leaves IMU logging (bit 7, value {LOG_BITMASK_IMU}) off"
+               if bitmask is not None and not int(bitmask) & LOG_BITMASK_IMU else "")
+        raise ConfigError(f"{path}: IMU instance {n} is not in the log (it has: "
+                          f"{', '.join(have) or 'no IMU messages'}{why})")
     gyro = np.stack([c["GyrX"], c["GyrY"], c["GyrZ"]], 1)
     acc = np.stack([c["AccX"], c["AccY"], c["AccZ"]], 1)
-    return ImuSeries(_boot_s(c), gyro, acc, name, "board (ArduPilot applied AHRS_ORIENTATION)")
+    return ImuSeries(boot_s(c), gyro, acc, name, "board (ArduPilot applied AHRS_ORIENTATION)")
 
 
 def gnss_series(msgs: Messages, n: int) -> GnssSeries | None:
@@ -141,7 +149,7 @@ def gnss_series(msgs: Messages, n: int) -> GnssSeries | None:
         if ubx is not None:
             if "Instance" in ubx:
                 ubx = {k: v[ubx["Instance"] == n] for k, v in ubx.items()}
-            k = _nearest(_boot_s(ubx), t_boot, 0.3)
+            k = _nearest(boot_s(ubx), t_boot, 0.3)
             ok = k >= 0
             sd_h[ok], sd_v[ok], sd_vel[ok] = ubx["hAcc"][k[ok]], ubx["vAcc"][k[ok]], ubx["sAcc"][k[ok]]
             acc_src = "UBX3 hAcc/vAcc/sAcc"
@@ -166,7 +174,7 @@ def _estimate(msgs: Messages, params: dict):
     att = pos = None
     c = msgs.columns("ATT")
     if c is not None:
-        att = AttitudeSeries(_boot_s(c), np.radians(np.stack([c["Roll"], c["Pitch"], c["Yaw"]], 1)), "ATT")
+        att = AttitudeSeries(boot_s(c), np.radians(np.stack([c["Roll"], c["Pitch"], c["Yaw"]], 1)), "ATT")
     ekf_type, _ = param(params, "AHRS_EKF_TYPE", default=0.0)
     order = {3: ["XKF1", "NKF1", "EKF1"], 2: ["NKF1", "XKF1", "EKF1"]}.get(int(ekf_type), ["XKF1", "NKF1", "EKF1"])
     ekf_name = next((name for name in order if msgs.columns(name) is not None), None)
@@ -175,17 +183,17 @@ def _estimate(msgs: Messages, params: dict):
         ekf, ekf_name = msgs.instance(ekf_name, 0, ekf_name)
     p = msgs.columns("POS")
     if p is not None:
-        t = _boot_s(p)
+        t = boot_s(p)
         llh = np.stack([np.radians(p["Lat"]), np.radians(p["Lng"]), p["Alt"]], 1)
         vel = np.full((len(t), 3), np.nan)
         if ekf is not None:
-            te = _boot_s(ekf)
+            te = boot_s(ekf)
             vel = np.stack([np.interp(t, te, ekf[k]) for k in ("VN", "VE", "VD")], 1)
         valid = (p["Lat"] != 0) | (p["Lng"] != 0)
         pos = PositionSeries(t, None, llh, vel, None, valid, "POS" + (f" (velocity {ekf_name})" if ekf else ""),
                              "global (POS Lat/Lng/Alt AMSL)")
     elif ekf is not None:
-        t = _boot_s(ekf)
+        t = boot_s(ekf)
         ned = np.stack([ekf["PN"], ekf["PE"], ekf["PD"]], 1)
         vel = np.stack([ekf["VN"], ekf["VE"], ekf["VD"]], 1)
         origin, src = None, "not in the log (no ORGN): fitted to the GNSS at import"
@@ -209,15 +217,17 @@ def _platform(msgs: Messages) -> Sourced:
 
 
 def gnss_delay(params: dict, n: int) -> Sourced:
-    lag, name = param(params, f"GPS{n + 1}_DELAY_MS", "GPS_DELAY_MS" if n == 0 else "GPS_DELAY_MS2")
+    lag, lag_name = param(params, f"GPS{n + 1}_DELAY_MS", "GPS_DELAY_MS" if n == 0 else "GPS_DELAY_MS2")
     if lag:
-        return Sourced(lag / 1e3, name)
+        return Sourced(lag / 1e3, lag_name)
     ekf_type, _ = param(params, "AHRS_EKF_TYPE", default=0.0)
     names = {3: ("EK3_GPS_DELAY", "EK3_POS_DELAY"), 2: ("EK2_GPS_DELAY", "EK2_POS_DELAY")}.get(int(ekf_type), ())
     value, name = param(params, *names, "EK3_GPS_DELAY", "EK2_GPS_DELAY", "EK3_POS_DELAY", "EK2_POS_DELAY",
                         "EKF_POS_DELAY")
     if value is not None:
         return Sourced(value / 1e3, name)
+    if lag_name:
+        return Sourced(0.2, f"{lag_name}=0 (the GPS driver's own lag, which the log does not give): 200 ms assumed")
     return Sourced(0.2, "no GNSS delay parameter in the log: 200 ms (ArduPilot EKF default) assumed")
 
 
@@ -227,7 +237,7 @@ def read_dataflash(path, *, imu_instance: int | None = None, gnss_instance: int 
     msgs = Messages(reader, TYPES)
     params = dict(reader.params)
     n_imu, n_gnss = imu_instance or 0, gnss_instance or 0
-    imu = _imu(msgs, n_imu, path)
+    imu = _imu(msgs, n_imu, params, path)
     gnss = gnss_series(msgs, n_gnss)
     if gnss is None and gnss_instance is not None:
         raise ConfigError(f"--gnss-instance {gnss_instance}: no such GPS in {path}")

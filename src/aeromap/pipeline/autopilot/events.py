@@ -95,13 +95,21 @@ def steps(t_att, rpy, t_imu, gyro, C_imu_to_body=None) -> list[Step]:
     return [unique[t] for t in sorted(unique)]
 
 
-def moving_since(t_gnss, vel_ned, h, speed_mps: float = 1.0, climb_m: float = 2.0) -> float | None:
-    """First time the vehicle moves: GNSS speed over ``speed_mps`` or height ``climb_m`` above its start."""
+def moving_since(t_gnss, vel_ned, h, sd_v=None, sd_vel=None, speed_mps: float = 1.0,
+                 climb_m: float = 2.0) -> float | None:
+    """First time the vehicle moves: GNSS speed over ``speed_mps`` or height ``climb_m`` away from
+    its start, each also beyond 3 sigma of the epochs' own reported sds (``sd_v`` of the height,
+    ``sd_vel`` per velocity axis, m and m/s), so a stationary receiver with a poor fix does not move."""
     t_gnss = np.asarray(t_gnss, np.float64)
     if len(t_gnss) == 0:
         return None
+    n = len(t_gnss)
+    sd_v = np.zeros(n) if sd_v is None else np.nan_to_num(np.asarray(sd_v, np.float64))
+    sd_vel = np.zeros(n) if sd_vel is None else np.nan_to_num(np.asarray(sd_vel, np.float64))
     speed = np.linalg.norm(np.nan_to_num(vel_ned), axis=1)
-    moved = (speed > speed_mps) | (np.abs(h - h[0]) > climb_m)
+    climb = np.abs(h - h[0])
+    moved = (speed > np.maximum(speed_mps, 3 * np.sqrt(2) * sd_vel)) | \
+            (climb > np.maximum(climb_m, 3 * np.hypot(sd_v, sd_v[0])))
     return float(t_gnss[np.argmax(moved)]) if moved.any() else None
 
 

@@ -78,7 +78,8 @@ def analyse(log: AutopilotLog, R_imu: np.ndarray) -> dict:
     """Resets, crash and the end of the usable flight, on the boot clock."""
     imu, att, gnss = log.imu, log.attitude, log.gnss
     fix = gnss.fix_type >= 3 if gnss is not None else None
-    t_move = events.moving_since(gnss.t_boot[fix], gnss.vel_ned[fix], gnss.h[fix]) if gnss is not None else None
+    t_move = events.moving_since(gnss.t_boot[fix], gnss.vel_ned[fix], gnss.h[fix], gnss.sd_v[fix],
+                                 gnss.sd_vel[fix]) if gnss is not None else None
     found = events.steps(att.t_boot, att.rpy, imu.t_boot, imu.gyro, R_imu) if att is not None else []
     crash = [(e.t_boot, e.source) for e in log.resets if e.kind == "crash"]
     if t_move is not None:
@@ -222,8 +223,8 @@ def _rig_from_log(log: AutopilotLog, imu_rate: float, gnss_rate: float | None, a
     sources = {"platform.kind": log.platform.source, "imu.mounting": log.imu_rotation.source,
                "imu.lever_arm_m": log.imu_lever.source, "gnss.antenna_lever_arm_m": log.antenna_lever.source,
                "imu.rate_hz": f"median rate of {log.imu.source}",
-               "imu.accel_noise_sd": f"in-flight noise of {log.imu.source} ({noise['accel'][1]})",
-               "imu.gyro_noise_sd": f"in-flight noise of {log.imu.source} ({noise['gyro'][1]})",
+               "imu.accel_noise_sd": f"noise of {log.imu.source} {noise['accel'][1]}",
+               "imu.gyro_noise_sd": f"noise of {log.imu.source} {noise['gyro'][1]}",
                "imu.euler_noise_sd": "assumed 1 deg: the log gives no sd of the autopilot's attitude",
                "imu.bias priors": "autopilot-class MEMS IMU, not in the log",
                "gnss.rate_hz": "median rate of the GNSS epochs"}
@@ -241,12 +242,16 @@ def import_autopilot_log(log: AutopilotLog, out, rig_path=None, *, name: str | N
     t_end = found["t_end"]
     imu = log.imu
     keep = _increasing(imu.t_boot)
-    keep = keep[imu.t_boot[keep] <= t_end]
+    # The flight starts when the autopilot's own attitude estimate does: the IMU before it is the
+    # autopilot booting (PX4 logs from boot; its estimator starts seconds later).
+    t_start = float(log.attitude.t_boot.min()) if log.attitude is not None and len(log.attitude.t_boot) else -np.inf
+    keep = keep[(imu.t_boot[keep] <= t_end) & (imu.t_boot[keep] >= t_start)]
     keep = keep[np.all(np.isfinite(imu.gyro[keep]), 1) & np.all(np.isfinite(imu.accel[keep]), 1)]
     if len(keep) < 2:
         raise ConfigError(f"{log.path}: fewer than two IMU samples in {imu.source} before the end of the flight")
     skipped = log.skipped
-    skipped.add("imu_not_increasing", int((imu.t_boot <= t_end).sum() - len(keep)))
+    before_estimate = int((imu.t_boot < t_start).sum())
+    skipped.add("imu_not_increasing", int(((imu.t_boot <= t_end) & (imu.t_boot >= t_start)).sum() - len(keep)))
     t_imu = fit.to_gps(imu.t_boot[keep])
     gyro, accel = imu.gyro[keep], imu.accel[keep]
     gnss_cols, gnss_info = _gnss_columns(log, t_end)
@@ -325,8 +330,11 @@ def import_autopilot_log(log: AutopilotLog, out, rig_path=None, *, name: str | N
                                              "what remains",
                        "clock_fit": fit.to_dict(), "gnss_dropped": {k: v for k, v in gnss_info.items() if k != "boot"},
                        "dropouts": log.dropouts, "skipped": skipped.as_dict(),
-                       "rest_vs_flight": "IMU noise measured while moving", "yaw_resets": yaw_resets,
-                       "crash": crash, "end_gps": end_gps},
+                       "rest_vs_flight": f"IMU noise measured {noise['accel'][1]}", "yaw_resets": yaw_resets,
+                       "crash": crash, "end_gps": end_gps,
+                       "imu_before_estimate": {"samples": before_estimate,
+                                               "why": "left out: the autopilot's attitude estimate had not "
+                                                      "started (the autopilot booting)"}},
             "rig_from": rig_sources}
     if warnings:
         meta["warnings"] = warnings

@@ -67,22 +67,21 @@ def inspect_ulog(path) -> dict:
 
 
 def inspect_dataflash(path) -> dict:
-    from aeromap.pipeline.autopilot.dataflash import (TYPES, Messages, gnss_delay, gnss_series, open_dataflash,
-                                                  truncated_tail)
+    from aeromap.pipeline.autopilot.dataflash import (TYPES, Messages, boot_s, gnss_delay, gnss_series,
+                                                      open_dataflash, truncated_tail)
 
     reader = open_dataflash(path)
     msgs = Messages(reader, TYPES)
     counts = {}
     if hasattr(reader, "counts") and hasattr(reader, "id_to_name"):
         counts = {reader.id_to_name[i]: int(c) for i, c in enumerate(reader.counts) if c and i in reader.id_to_name}
-    times = [np.asarray(c, np.float64) for name in ("IMU", "ATT", "GPS")
-             if (c := (msgs.columns(name) or {}).get("TimeUS", (msgs.columns(name) or {}).get("TimeMS"))) is not None]
-    scale = 1e-6 if msgs.columns("IMU") is not None and "TimeUS" in msgs.columns("IMU") else 1e-3
-    t_boot = np.concatenate(times) * scale if times else np.zeros(1)
     try:
         gnss = gnss_series(msgs, 0)
     except AeromapError:
         gnss = None
+    times = [boot_s(c) for name in ("IMU", "ATT") if (c := msgs.columns(name)) is not None]
+    times += [gnss.t_boot] if gnss is not None else []
+    t_boot = np.concatenate(times) if times else np.zeros(1)
     stats = _gnss_stats(gnss, gnss_delay(dict(reader.params), 0).value, path)
     span = _span(t_boot, stats)
     duration = max(span["duration_s"], 1e-9)
