@@ -279,3 +279,135 @@ def test_board_rotations_are_proper_and_named_as_their_axes_go():
     assert np.allclose(board_rotation(2, "x") @ [1, 0, 0], [0, 1, 0])  # YAW_90: sensor x points right
     with pytest.raises(ConfigError, match="AHRS_ORIENTATION = 77"):
         board_rotation(77, "AHRS_ORIENTATION")
+
+
+PX4_V3 = "autopilot/px4ulogrs_esc_status_log.ulg"
+PX4_V5 = "autopilot/robologs_test.ulg"
+PLANE_42 = "autopilot/flightdata_center_0003.bin"
+
+
+def test_ulog_real_flight_dgps_low_rate_imu_antenna_lever_and_clock(data_dir, tmp_path):
+    """PX4 on a Pixhawk 2 (2019): sensor_combined logged at 10 Hz, DGPS fixes, EKF2_GPS_POS_Y."""
+    from pyulog import ULog
+
+    summary = import_ulog(data_dir / PX4_V3, tmp_path / "f")
+    gps = ULog(str(data_dir / PX4_V3), ["vehicle_gps_position"]).get_dataset("vehicle_gps_position").data
+    rig, meta = load_flight_toml(tmp_path / "f/flight.toml")
+    g = load_gnss(tmp_path / "f", rig)
+    # UTC of 2019 + 18 leap seconds; fix type 4 (SBAS/DGPS) kept as DGPS; ellipsoidal heights as logged
+    assert np.allclose(g.t, gps["time_utc_usec"] * 1e-6 - timebase.GPS_EPOCH_UNIX + 18.0, atol=1e-3)
+    assert len(g.t) == 179 and (g.quality == rtklib_pos.Q_DGPS).all()
+    assert np.allclose(g.llh[:, 2], gps["alt_ellipsoid"] * 1e-3, atol=1e-3)
+    assert np.allclose(g.sd_ned[:, 0], gps["eph"], atol=1e-3)
+    # the IMU at its logged 10 Hz, said so; the antenna lever arm from EKF2_GPS_POS_*
+    assert 9.0 < summary["imu_rate_hz"] < 10.5 and any("logged at 9.6 Hz" in w for w in summary["warnings"])
+    assert rig.gnss.antenna.lever_arm_m == pytest.approx((0.0, 0.046, 0.0))
+    assert meta["rig_from"]["gnss.antenna_lever_arm_m"] == "EKF2_GPS_POS_X/EKF2_GPS_POS_Y/EKF2_GPS_POS_Z"
+    assert rig.platform.kind == "multicopter" and "MAV_TYPE=2" in meta["rig_from"]["platform.kind"]
+    assert meta["import"]["clock_fit"]["drift_ppm"] == pytest.approx(-9.3, abs=1.0)
+    assert meta["import"]["clock_fit"]["residual_rms_ms"] < 6
+    # the boot clock is on GPS time: the autopilot's EKF (placed through the fit and EKF2_GPS_DELAY)
+    # sits on the GNSS at zero lag, 0.2 m, and 0.8 m away a third of a second later
+    ref = read_table(tmp_path / "f/reference/autopilot.parquet")
+    ok = np.isfinite(ref["lat"])
+    ref_ned = frames.geodetic_to_ned(ref["lat"][ok], ref["lon"][ok], ref["h"][ok], *g.llh[0])
+    gnss_ned = frames.geodetic_to_ned(g.llh[:, 0], g.llh[:, 1], g.llh[:, 2], *g.llh[0])
+
+    def h_rms(lag):
+        at = np.stack([np.interp(g.t - lag, ref["t_gps"][ok], ref_ned[:, k]) for k in range(2)], 1)
+        return float(np.sqrt(np.mean(np.sum((at - gnss_ned[:, :2]) ** 2, 1))))
+
+    assert h_rms(0.0) < 0.25 < 0.6 < h_rms(0.3)
+    with pytest.raises(ConfigError, match=r"--imu-instance 0: no such IMU in the log \(it has: sensor_combined\[0\]\)"):
+        read_ulog(data_dir / PX4_V3, imu_instance=0)
+
+
+def test_ulog_two_imus_two_receivers_on_the_ground(data_dir, tmp_path):
+    """PX4 1.12 on a Pixhawk 4, 9 s on the ground: two IMUs, two GNSS topics, a late estimator."""
+    assert read_ulog(data_dir / PX4_V5, imu_instance=1).imu.source == "vehicle_imu[1]"
+    with pytest.raises(ConfigError, match=r"--imu-instance 2.*vehicle_imu\[1\]"):
+        read_ulog(data_dir / PX4_V5, imu_instance=2)
+    default, second = read_ulog(data_dir / PX4_V5), read_ulog(data_dir / PX4_V5, gnss_instance=0)
+    assert (default.gnss.source, len(default.gnss.t_gps)) == ("vehicle_gps_position[0]", 19)
+    assert (second.gnss.source, len(second.gnss.t_gps)) == ("sensor_gps[0]", 10)
+    assert np.isin(second.gnss.t_gps, default.gnss.t_gps).all()  # the same receiver's epochs, fewer logged
+    summary = import_ulog(data_dir / PX4_V5, tmp_path / "f")
+    rig, meta = load_flight_toml(tmp_path / "f/flight.toml")
+    # the estimator starts 3.4 s into the log: the flight is its span, every IMU row has an attitude
+    imu = load_imu(tmp_path / "f", rig)
+    outside = meta["import"]["imu_outside_estimate"]
+    assert outside["before"] == 625 and outside["after"] > 0 and np.isfinite(imu.rpy).all()
+    assert summary["imu_rows"] == 1737 - outside["before"] - outside["after"] and 195 < summary["imu_rate_hz"] < 205
+    # 2023: UTC + 18 s; the vehicle never moved (a 9-m height wander inside its 4.9-m epv is no climb)
+    u = default.gnss
+    assert np.allclose(u.t_gps, _utc_s(data_dir / PX4_V5) - timebase.GPS_EPOCH_UNIX + 18.0, atol=1e-3)
+    assert events.moving_since(u.t_boot, u.vel_ned, u.h, u.sd_v, u.sd_vel) is None
+    assert events.moving_since(u.t_boot, u.vel_ned, u.h) is not None
+    assert "never moved" in meta["rig_from"]["imu.accel_noise_sd"]
+    # the EKF's two heading resets at start-up are the reference's; it has no global position yet
+    side = json.loads((tmp_path / "f/reference/autopilot.parquet.json").read_text())
+    assert [r["source"] for r in side["yaw_resets"]] == ["vehicle_local_position.heading_reset_counter"] * 2
+    assert side["position"] is None and not np.isfinite(read_table(tmp_path / "f/reference/autopilot.parquet")["lat"]).any()
+
+
+def _utc_s(path):
+    from pyulog import ULog
+
+    return ULog(str(path), ["vehicle_gps_position"]).get_dataset("vehicle_gps_position").data["time_utc_usec"] * 1e-6
+
+
+def test_dataflash_modern_plane_gnss_clock_and_missing_imu(data_dir):
+    """ArduPlane 4.2.3 on an Omnibus F4 Pro: GPS/GPA with instance fields, XKF1, POS, ORGN; no IMU logged."""
+    import datetime
+
+    from aeromap.pipeline.autopilot.dataflash import TYPES, Messages, gnss_delay, gnss_series, open_dataflash
+    from aeromap.pipeline.autopilot.inspect import inspect_dataflash
+
+    with pytest.raises(ConfigError, match=r"no IMU messages; LOG_BITMASK=1029 leaves IMU logging"):
+        read_dataflash(data_dir / PLANE_42)
+    reader = open_dataflash(data_dir / PLANE_42)
+    msgs = Messages(reader, TYPES)
+    g = gnss_series(msgs, 0)
+    assert g.source == "GPS[I=0]" and g.accuracy_source == "GPA[I=0] HAcc/VAcc/SAcc"
+    assert np.isnan(g.t_gps[0]) and np.isfinite(g.t_gps[1:]).all()  # the first epoch has no week yet
+    # week 2347, 481578.0 s of week: 2025-01-03 13:46:00 UTC (18 leap seconds), worked out here by hand
+    assert g.t_gps[1] == 2347 * 604800 + 481578.0
+    utc = datetime.datetime(1980, 1, 6) + datetime.timedelta(weeks=2347, seconds=481578.0 - 18)
+    assert utc == datetime.datetime(2025, 1, 3, 13, 46, 0)
+    assert timebase.gps_to_utc(g.t_gps[1]) == pytest.approx(utc.replace(tzinfo=datetime.UTC).timestamp())
+    # boot times are the driver's own fix times (GPA SMS), accuracies GPA's
+    assert g.t_boot[1] == pytest.approx(10.174) and g.sd_h[1] == pytest.approx(2.05, abs=1e-6)
+    # this board's clock runs 1850 ppm off GPS time: the fit takes it, 6 ms residual
+    delay = gnss_delay(dict(reader.params), 0)
+    assert delay.source.startswith("GPS_DELAY_MS=0")
+    fit = fit_boot_to_gps(g, delay.value, PLANE_42)
+    assert fit.drift * 1e6 == pytest.approx(1850, abs=10) and fit.residual_rms_s < 0.01 and fit.rejected == 0
+    r = inspect_dataflash(data_dir / PLANE_42)
+    assert r["duration_s"] == pytest.approx(48.86, abs=0.01) and r["firmware"][0] == "ArduPlane V4.2.3 (55685c43)"
+    assert r["message_types"]["XKF1"]["count"] == 1034 and r["gnss"]["with_gps_time"] == 208
+
+
+def test_evaluate_reference_keeps_raw_figures_on_the_reference_clock(data_dir, tmp_path):
+    """A trajectory that found a time offset τ: the reference moves onto its clock, the raw IMU attitude
+    (logged on the reference's clock) moves with it, and the raw GNSS figure does not depend on τ."""
+    flight = tmp_path / "f"
+    import_ulog(data_dir / PX4_V3, flight)
+    ref = read_table(flight / "reference/autopilot.parquet")
+    ok = np.isfinite(ref["lat"])
+    n = int(ok.sum())
+    scores = {}
+    for tau in (0.0, -0.3):
+        traj = {**{k: np.asarray(v)[ok] for k, v in ref.items()},
+                **{k: np.ones(n) for k in ("sd_n", "sd_e", "sd_d", "sd_roll", "sd_pitch", "sd_yaw")},
+                **{k: np.zeros(n) for k in ("cov_ne", "cov_nd", "cov_ed")}}
+        traj["t_gps"] = traj["t_gps"] + tau  # the reference, on a clock τ away
+        path = tmp_path / f"t{tau}.parquet"
+        write_table(path, traj)
+        path.with_name(path.name + ".json").write_text(json.dumps(
+            {"flight": str(flight), "time_scale": "gnss", "time_offset_s": tau, "time_offset_t_ref_imu": 0.0}))
+        scores[tau] = evaluate.evaluate(path, reference=flight / "reference/autopilot.parquet")
+    for r in scores.values():
+        assert r["roll_rmse_deg"] < 1e-3 and r["pos_rmse_h_m"] < 1e-3
+        assert r["raw_imu_roll_rmse_deg"] < 1e-3  # the same stream as the reference's attitude
+    assert scores[-0.3]["raw_gnss_pos_rmse_h_m"] == pytest.approx(scores[0.0]["raw_gnss_pos_rmse_h_m"], abs=0.01)
+    assert scores[0.0]["raw_gnss_pos_rmse_h_m"] < 0.25

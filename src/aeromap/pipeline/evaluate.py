@@ -89,7 +89,8 @@ def against_truth(traj: dict, meta: dict, truth: dict, flight: Path | None, yaw_
     """Scores against a truth table; ``yaw_from_gps`` limits the yaw scores to later times;
     ``imu_clock_meta`` (the trajectory's JSON, for a reference logged on the IMU's clock and moved
     onto the trajectory's) moves the flight's raw IMU attitude by the same time offset."""
-    origin = tuple(meta.get("origin_lat_lon_rad_h_m") or (truth["lat"][0], truth["lon"][0], truth["h"][0]))
+    k0 = int(np.argmax(np.isfinite(truth["lat"])))  # a reference may start without a position
+    origin = tuple(meta.get("origin_lat_lon_rad_h_m") or (truth["lat"][k0], truth["lon"][k0], truth["h"][k0]))
     t = traj["t_gps"]
     inside = (t >= truth["t_gps"][0]) & (t <= truth["t_gps"][-1])
     if inside.sum() < 2:
@@ -142,15 +143,19 @@ def against_truth(traj: dict, meta: dict, truth: dict, flight: Path | None, yaw_
 
 
 def raw_scores(flight: Path, truth: dict, origin, t0: float, t1: float, imu_clock_meta: dict | None = None) -> dict:
-    """The raw GNSS (moved to the body origin with the true attitude) and raw IMU attitude (on the
-    truth's clock: moved by the trajectory's time offset when ``imu_clock_meta`` is given)."""
+    """The raw GNSS (moved to the body origin with the true attitude) and raw IMU attitude. With
+    ``imu_clock_meta`` (a reference logged on the IMU's clock, moved onto the trajectory's by its time
+    offset) both are compared with the reference as logged: the raw IMU attitude is on that clock,
+    and the raw GNSS is read against it at the times the reference gave, so neither figure depends
+    on the trajectory's estimate of the offset."""
     rig, _ = load_flight_toml(Path(flight) / "flight.toml")
     out = {}
     series = {}
     g = load_gnss(flight, rig)
-    sel = (g.t >= max(t0, truth["t_gps"][0])) & (g.t <= min(t1, truth["t_gps"][-1])) & (g.quality > 0)
+    t_g = g.t if imu_clock_meta is None else imu_to_trajectory_clock(g.t, imu_clock_meta)
+    sel = (t_g >= max(t0, truth["t_gps"][0])) & (t_g <= min(t1, truth["t_gps"][-1])) & (g.quality > 0)
     if sel.any():
-        tru = interpolate(truth, g.t[sel], ["lat", "lon", "h", "roll", "pitch", "yaw"], wrap=False)
+        tru = interpolate(truth, t_g[sel], ["lat", "lon", "h", "roll", "pitch", "yaw"], wrap=False)
         ant = frames.geodetic_to_ned(g.llh[sel, 0], g.llh[sel, 1], g.llh[sel, 2], *origin)
         C = frames.euler_to_dcm(tru["roll"], tru["pitch"], tru["yaw"])
         body = ant - C @ g.lever_body
@@ -161,7 +166,7 @@ def raw_scores(flight: Path, truth: dict, origin, t0: float, t1: float, imu_cloc
                 out[f"raw_gnss_pos_{stat}_{name}_m"] = v
         out["raw_gnss_pos_rmse_v_m"] = out["raw_gnss_pos_rmse_d_m"]
         out["raw_gnss_epochs"] = int(sel.sum())
-        series.update(gnss_t=g.t[sel], gnss_n=d[:, 0], gnss_e=d[:, 1], gnss_d=d[:, 2], gnss_d_value=body[:, 2])
+        series.update(gnss_t=t_g[sel], gnss_n=d[:, 0], gnss_e=d[:, 1], gnss_d=d[:, 2], gnss_d_value=body[:, 2])
     imu = load_imu(flight, rig)
     if imu.rpy is not None:
         t_imu = imu.t if imu_clock_meta is None else imu_to_trajectory_clock(imu.t, imu_clock_meta)

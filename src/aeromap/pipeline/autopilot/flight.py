@@ -242,16 +242,20 @@ def import_autopilot_log(log: AutopilotLog, out, rig_path=None, *, name: str | N
     t_end = found["t_end"]
     imu = log.imu
     keep = _increasing(imu.t_boot)
-    # The flight starts when the autopilot's own attitude estimate does: the IMU before it is the
+    # The flight is the span of the autopilot's own attitude estimate: the IMU before it is the
     # autopilot booting (PX4 logs from boot; its estimator starts seconds later).
-    t_start = float(log.attitude.t_boot.min()) if log.attitude is not None and len(log.attitude.t_boot) else -np.inf
-    keep = keep[(imu.t_boot[keep] <= t_end) & (imu.t_boot[keep] >= t_start)]
+    t_start, t_stop = -np.inf, np.inf
+    if log.attitude is not None and len(log.attitude.t_boot):
+        t_start, t_stop = float(log.attitude.t_boot.min()), float(log.attitude.t_boot.max())
+    keep = keep[(imu.t_boot[keep] <= min(t_end, t_stop)) & (imu.t_boot[keep] >= t_start)]
     keep = keep[np.all(np.isfinite(imu.gyro[keep]), 1) & np.all(np.isfinite(imu.accel[keep]), 1)]
     if len(keep) < 2:
         raise ConfigError(f"{log.path}: fewer than two IMU samples in {imu.source} before the end of the flight")
     skipped = log.skipped
-    before_estimate = int((imu.t_boot < t_start).sum())
-    skipped.add("imu_not_increasing", int(((imu.t_boot <= t_end) & (imu.t_boot >= t_start)).sum() - len(keep)))
+    outside_estimate = {"before": int((imu.t_boot < t_start).sum()),
+                        "after": int(((imu.t_boot > t_stop) & (imu.t_boot <= t_end)).sum())}
+    skipped.add("imu_not_increasing", int(((imu.t_boot <= min(t_end, t_stop)) & (imu.t_boot >= t_start)).sum()
+                                          - len(keep)))
     t_imu = fit.to_gps(imu.t_boot[keep])
     gyro, accel = imu.gyro[keep], imu.accel[keep]
     gnss_cols, gnss_info = _gnss_columns(log, t_end)
@@ -332,9 +336,10 @@ def import_autopilot_log(log: AutopilotLog, out, rig_path=None, *, name: str | N
                        "dropouts": log.dropouts, "skipped": skipped.as_dict(),
                        "rest_vs_flight": f"IMU noise measured {noise['accel'][1]}", "yaw_resets": yaw_resets,
                        "crash": crash, "end_gps": end_gps,
-                       "imu_before_estimate": {"samples": before_estimate,
-                                               "why": "left out: the autopilot's attitude estimate had not "
-                                                      "started (the autopilot booting)"}},
+                       "imu_outside_estimate": {**outside_estimate,
+                                                "why": "IMU samples left out: before or after the autopilot's "
+                                                       "attitude estimate (the autopilot booting, or logging "
+                                                       "the IMU a little longer)"}},
             "rig_from": rig_sources}
     if warnings:
         meta["warnings"] = warnings
