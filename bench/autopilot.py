@@ -20,6 +20,7 @@ Logs without a GNSS-aided flight are listed with the reason they cannot be measu
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 import tempfile
 import time
@@ -83,6 +84,8 @@ def measure(log: Path, tmp: Path) -> dict:
         out["skip"] = f"trajectory: {e}"
         return out
     r = evaluate.evaluate(smoothed, reference=ref, flight=flight)
+    found = json.loads(trajectory.sidecars(Path(smoothed))[1].read_text())
+    out["time_offset_ms"] = found["time_offset_s"] * 1e3 if found.get("time_offset_s") is not None else None
     out.update(roll=r["roll_rmse_deg"], pitch=r["pitch_rmse_deg"], yaw=r["yaw_rmse_deg"], pos_h=r["pos_rmse_h_m"],
                pos_v=r["pos_rmse_d_m"], raw_gnss_h=r.get("raw_gnss_pos_rmse_h_m"),
                raw_gnss_v=r.get("raw_gnss_pos_rmse_d_m"))
@@ -117,14 +120,14 @@ def report(rows: list) -> None:
                   f"{_fmt(r['import_s_per_10_min'], 5.0) if r['minutes'] >= 1 else '- (under a minute)'} |")
     print("\n## ins + RTS against the autopilot's EKF")
     print("| log | roll deg | pitch deg | yaw deg (after last reset) | h m | v m | raw GNSS h / v m | kf18 h / v m, "
-          "roll deg | crash cut | yaw resets |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
+          "roll deg | crash cut | yaw resets | time offset found ms |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         if "roll" in r:
             print(f"| {r['log']} | {_fmt(r['roll'], 0.5)} | {_fmt(r['pitch'], 0.5)} | {_fmt(r['yaw'], 3.0)} | "
                   f"{_fmt(r['pos_h'], 0.3)} | {_fmt(r['pos_v'], 0.3)} | {_fmt(r['raw_gnss_h'])} / {_fmt(r['raw_gnss_v'])} | "
                   f"{_fmt(r['kf18_h'])} / {_fmt(r['kf18_v'])}, {_fmt(r['kf18_roll'])} | {r['crash']} | "
-                  f"{r['yaw_resets']} |")
+                  f"{r['yaw_resets']} | {_fmt(r['time_offset_ms'])} |")
     print("\n## GNSS withheld (held-out epochs of any quality), horizontal RMS m")
     print("| log | windows | epochs | forward | ins + RTS | baseline (interpolated) | qualities |")
     print("|---|---|---|---|---|---|---|")
