@@ -411,3 +411,62 @@ def test_evaluate_reference_keeps_raw_figures_on_the_reference_clock(data_dir, t
         assert r["raw_imu_roll_rmse_deg"] < 1e-3  # the same stream as the reference's attitude
     assert scores[-0.3]["raw_gnss_pos_rmse_h_m"] == pytest.approx(scores[0.0]["raw_gnss_pos_rmse_h_m"], abs=0.01)
     assert scores[0.0]["raw_gnss_pos_rmse_h_m"] < 0.25
+
+
+COPTER_43 = "autopilot/uobflightlab_copter_20230706_101218.bin"
+
+
+@pytest.fixture(scope="module")
+def modern_copter(tmp_path_factory):
+    from pathlib import Path
+
+    out = tmp_path_factory.mktemp("copter43") / "flight"
+    return out, import_dataflash(Path(__file__).parent / "data" / COPTER_43, out)
+
+
+def test_dataflash_modern_copter_instances_lag_and_clock(modern_copter, data_dir):
+    """ArduCopter 4.3.6 on a Cube Orange: three IMUs in one message with the instance field, a u-blox F9."""
+    import datetime
+
+    from aeromap.pipeline.autopilot.dataflash import TYPES, Messages, gnss_delay, open_dataflash
+
+    reader = open_dataflash(data_dir / COPTER_43)
+    msgs = Messages(reader, TYPES)
+    imus = [msgs.instance("IMU", n, "IMU") for n in range(4)]
+    assert [name for _, name in imus] == ["IMU[I=0]", "IMU[I=1]", "IMU[I=2]", "IMU[I=3]"] and imus[3][0] is None
+    assert all(len(c["TimeUS"]) == 2450 for c, _ in imus[:3])
+    assert not np.allclose(imus[0][0]["GyrX"], imus[1][0]["GyrX"])  # each instance its own sensor
+    # GPS_DELAY_MS = 0: the u-blox driver's lag for the F9 the log names (120 ms), not a guess
+    assert any(t.startswith("u-blox 1 HW: 00190000") for t in msgs.texts())
+    assert gnss_delay(dict(reader.params), 0, msgs.texts()).value == pytest.approx(0.12)
+    out, summary = modern_copter
+    rig, meta = load_flight_toml(out / "flight.toml")
+    assert summary["imu_source"] == "IMU[I=0]" and summary["imu_rate_hz"] == pytest.approx(25.0, abs=0.1)
+    assert meta["import"]["gnss_delay_s"] == pytest.approx(0.12) and "00190000" in meta["import"]["gnss_delay_from"]
+    assert meta["import"]["skipped"]["truncated_last_message_bytes"] == 35
+    # the mounting is the board trim (AHRS_ORIENTATION 2 is applied by ArduPilot before logging)
+    trim = frames.euler_to_dcm(-0.007720008958131075, 0.030868519097566605, 0.0)
+    assert np.allclose(rig.imu.mounting.C_sensor_to_body, trim, atol=1e-6)
+    assert "AHRS_ORIENTATION=2 already applied" in meta["rig_from"]["imu.mounting"]
+    assert rig.platform.kind == "multicopter"
+    # GPS week 2269 + 378756.4 s: 2023-07-06 09:12:18.4 UTC after 18 leap seconds, worked out by hand
+    g = load_gnss(out, rig)
+    gps = msgs.instance("GPS", 0, "GPS")[0]
+    assert g.t[0] == pytest.approx(2269 * 604800 + 378756.4, abs=1e-6) and gps["GWk"][0] == 2269
+    utc = datetime.datetime(1980, 1, 6) + datetime.timedelta(weeks=2269, seconds=378756.4 - 18)
+    assert utc.strftime("%Y-%m-%d %H:%M:%S.%f")[:-5] == "2023-07-06 09:12:18.4"
+    assert len(g.t) == 490 and np.median(g.sd_ned[:, 0]) == pytest.approx(0.27, abs=0.01)
+    # the fix times (GPA SMS) against GPS time: a straight line to 0.3 ms, the Cube's clock -12 ppm
+    fit = meta["import"]["clock_fit"]
+    assert fit["residual_rms_ms"] < 1.0 and fit["drift_ppm"] == pytest.approx(-11.8, abs=1.0)
+    # with that clock and lag the EKF's position (POS) sits on the GNSS at zero lag: 6 cm, 40 cm 0.2 s away
+    ref = read_table(out / "reference/autopilot.parquet")
+    ok = np.isfinite(ref["lat"])
+    ref_ned = frames.geodetic_to_ned(ref["lat"][ok], ref["lon"][ok], ref["h"][ok], *g.llh[0])
+    gnss_ned = frames.geodetic_to_ned(g.llh[:, 0], g.llh[:, 1], g.llh[:, 2], *g.llh[0])
+
+    def h_rms(lag):
+        at = np.stack([np.interp(g.t - lag, ref["t_gps"][ok], ref_ned[:, k]) for k in range(2)], 1)
+        return float(np.sqrt(np.mean(np.sum((at - gnss_ned[:, :2]) ** 2, 1))))
+
+    assert h_rms(0.0) < 0.1 < 0.3 < min(h_rms(-0.2), h_rms(0.2))

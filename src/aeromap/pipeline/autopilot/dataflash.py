@@ -77,6 +77,10 @@ class Messages:
             out[col] = v * mult if mult is not None else v
         return out
 
+    def texts(self) -> list:
+        """The log's MSG texts (firmware, board, GNSS hardware ...), in order."""
+        return [str(m.get("Message", "")) for m in self.text.get("MSG", [])]
+
     def instance(self, name: str, n: int, numbered: str) -> tuple[dict | None, str]:
         """Instance ``n`` of a type: the instance field of a new-style message, else ``<numbered><n+1>``."""
         c = self.columns(name)
@@ -207,8 +211,7 @@ def _estimate(msgs: Messages, params: dict):
 
 
 def _platform(msgs: Messages) -> Sourced:
-    texts = [str(m.get("Message", "")) for m in msgs.text.get("MSG", [])]
-    for text in texts:
+    for text in msgs.texts():
         for key, kind in (("Copter", "multicopter"), ("Plane", "fixed_wing"), ("Rover", "ground_vehicle"),
                           ("rover", "ground_vehicle")):
             if key in text:
@@ -216,7 +219,17 @@ def _platform(msgs: Messages) -> Sourced:
     return Sourced("multicopter", "no firmware message naming the vehicle: multicopter assumed")
 
 
-def gnss_delay(params: dict, n: int) -> Sourced:
+# The lag ArduPilot's u-blox driver reports when GPS_DELAY_MS is 0 (AP_GPS_UBLOX::get_lag), by the
+# hardware version the driver logs at start ("u-blox 1 HW: 00190000 SW: ..."): 7, M8, F9, M9, M10.
+UBLOX_LAG_S = {"00070000": 0.12, "00080000": 0.12, "00190000": 0.12, "000A0000": 0.12}
+UBLOX_OTHER_LAG_S = 0.22  # u-blox 5 and 6, and a generation the driver has not identified
+DEFAULT_LAG_S = 0.2
+
+
+def gnss_delay(params: dict, n: int, texts=()) -> Sourced:
+    """The GNSS delay the autopilot assumed for receiver ``n``: GPS_DELAY_MS when set, else the
+    EKF's own delay parameter (older firmware), else the u-blox driver's lag for the hardware the
+    log's start-up messages (``texts``) name, else 200 ms."""
     lag, lag_name = param(params, f"GPS{n + 1}_DELAY_MS", "GPS_DELAY_MS" if n == 0 else "GPS_DELAY_MS2")
     if lag:
         return Sourced(lag / 1e3, lag_name)
@@ -226,9 +239,13 @@ def gnss_delay(params: dict, n: int) -> Sourced:
                         "EKF_POS_DELAY")
     if value is not None:
         return Sourced(value / 1e3, name)
-    if lag_name:
-        return Sourced(0.2, f"{lag_name}=0 (the GPS driver's own lag, which the log does not give): 200 ms assumed")
-    return Sourced(0.2, "no GNSS delay parameter in the log: 200 ms (ArduPilot EKF default) assumed")
+    zero = f"{lag_name}=0 (the GPS driver's own lag)" if lag_name else "no GNSS delay parameter in the log"
+    hw = next((t.split("HW:")[1].split()[0] for t in texts if t.startswith(f"u-blox {n + 1} HW:")), None)
+    if hw is not None:
+        lag_s = UBLOX_LAG_S.get(hw, UBLOX_OTHER_LAG_S)
+        return Sourced(lag_s, f"{zero}: {lag_s * 1e3:.0f} ms, ArduPilot's u-blox lag for hardware {hw} "
+                              f"(the log's 'u-blox {n + 1} HW' message)")
+    return Sourced(DEFAULT_LAG_S, f"{zero}, and no u-blox hardware message: 200 ms assumed")
 
 
 def read_dataflash(path, *, imu_instance: int | None = None, gnss_instance: int | None = None) -> AutopilotLog:
@@ -249,11 +266,11 @@ def read_dataflash(path, *, imu_instance: int | None = None, gnss_instance: int 
                        f"AHRS_TRIM_X={trim_x:.6g} rad, AHRS_TRIM_Y={trim_y:.6g} rad"
                        f"{'' if nx and ny else ' (absent ones 0)'}; AHRS_ORIENTATION={int(orient)} already applied "
                        f"by ArduPilot to the logged IMU")
-    info = {"firmware": [m.get("Message") for m in msgs.text.get("MSG", [])][:4]}
+    info = {"firmware": msgs.texts()[:4]}
     log = AutopilotLog(kind="dataflash", path=path, imu=imu, gnss=gnss, attitude=att, position=pos, params=params,
                        imu_rotation=rotation, imu_lever=lever_from(params, f"INS_POS{n_imu + 1}_"),
                        antenna_lever=lever_from(params, f"GPS_POS{n_gnss + 1}_", f"GPS{n_gnss + 1}_POS_"),
-                       gnss_delay_s=gnss_delay(params, n_gnss),
+                       gnss_delay_s=gnss_delay(params, n_gnss, msgs.texts()),
                        platform=_platform(msgs), info=info)
     if msgs.read_error:
         log.skipped.add("read_error_at_tail", 1)

@@ -82,13 +82,13 @@ def inspect_dataflash(path) -> dict:
     times = [boot_s(c) for name in ("IMU", "ATT") if (c := msgs.columns(name)) is not None]
     times += [gnss.t_boot] if gnss is not None else []
     t_boot = np.concatenate(times) if times else np.zeros(1)
-    stats = _gnss_stats(gnss, gnss_delay(dict(reader.params), 0).value, path)
+    stats = _gnss_stats(gnss, gnss_delay(dict(reader.params), 0, msgs.texts()).value, path)
     span = _span(t_boot, stats)
     duration = max(span["duration_s"], 1e-9)
     types = {name: {"count": c, "rate_hz": c / duration if c > 1 else None} for name, c in sorted(counts.items())}
     tail = truncated_tail(reader)
     return {"records": int(sum(counts.values())), "errors": int(tail > 0) + int(msgs.read_error is not None),
             **span, **stats, "message_types": types, "parameters": len(reader.params),
-            "firmware": [m.get("Message") for m in msgs.text.get("MSG", [])][:3],
+            "firmware": msgs.texts()[:3],
             "skipped": {**({"truncated_last_message_bytes": tail} if tail else {}),
                         **({"read_error": msgs.read_error} if msgs.read_error else {})}}
