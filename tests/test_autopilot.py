@@ -286,6 +286,21 @@ PX4_V5 = "autopilot/robologs_test.ulg"
 PLANE_42 = "autopilot/flightdata_center_0003.bin"
 
 
+def _ekf_minus_gnss_h_rms(flight, g):
+    """lag (s) -> horizontal RMS (m) of the flight's reference (the autopilot's EKF) at the GNSS
+    times less ``lag`` against the GNSS epochs ``g``: its minimum is where the two clocks agree."""
+    ref = read_table(flight / "reference/autopilot.parquet")
+    ok = np.isfinite(ref["lat"])
+    ref_ned = frames.geodetic_to_ned(ref["lat"][ok], ref["lon"][ok], ref["h"][ok], *g.llh[0])
+    gnss_ned = frames.geodetic_to_ned(g.llh[:, 0], g.llh[:, 1], g.llh[:, 2], *g.llh[0])
+
+    def h_rms(lag):
+        at = np.stack([np.interp(g.t - lag, ref["t_gps"][ok], ref_ned[:, k]) for k in range(2)], 1)
+        return float(np.sqrt(np.mean(np.sum((at - gnss_ned[:, :2]) ** 2, 1))))
+
+    return h_rms
+
+
 def test_ulog_real_flight_dgps_low_rate_imu_antenna_lever_and_clock(data_dir, tmp_path):
     """PX4 on a Pixhawk 2 (2019): sensor_combined logged at 10 Hz, DGPS fixes, EKF2_GPS_POS_Y."""
     from pyulog import ULog
@@ -308,15 +323,7 @@ def test_ulog_real_flight_dgps_low_rate_imu_antenna_lever_and_clock(data_dir, tm
     assert meta["import"]["clock_fit"]["residual_rms_ms"] < 6
     # the boot clock is on GPS time: the autopilot's EKF (placed through the fit and EKF2_GPS_DELAY)
     # sits on the GNSS at zero lag, 0.2 m, and 0.8 m away a third of a second later
-    ref = read_table(tmp_path / "f/reference/autopilot.parquet")
-    ok = np.isfinite(ref["lat"])
-    ref_ned = frames.geodetic_to_ned(ref["lat"][ok], ref["lon"][ok], ref["h"][ok], *g.llh[0])
-    gnss_ned = frames.geodetic_to_ned(g.llh[:, 0], g.llh[:, 1], g.llh[:, 2], *g.llh[0])
-
-    def h_rms(lag):
-        at = np.stack([np.interp(g.t - lag, ref["t_gps"][ok], ref_ned[:, k]) for k in range(2)], 1)
-        return float(np.sqrt(np.mean(np.sum((at - gnss_ned[:, :2]) ** 2, 1))))
-
+    h_rms = _ekf_minus_gnss_h_rms(tmp_path / "f", g)
     assert h_rms(0.0) < 0.25 < 0.6 < h_rms(0.3)
     with pytest.raises(ConfigError, match=r"--imu-instance 0: no such IMU in the log \(it has: sensor_combined\[0\]\)"):
         read_ulog(data_dir / PX4_V3, imu_instance=0)
@@ -460,13 +467,5 @@ def test_dataflash_modern_copter_instances_lag_and_clock(modern_copter, data_dir
     fit = meta["import"]["clock_fit"]
     assert fit["residual_rms_ms"] < 1.0 and fit["drift_ppm"] == pytest.approx(-11.8, abs=1.0)
     # with that clock and lag the EKF's position (POS) sits on the GNSS at zero lag: 6 cm, 40 cm 0.2 s away
-    ref = read_table(out / "reference/autopilot.parquet")
-    ok = np.isfinite(ref["lat"])
-    ref_ned = frames.geodetic_to_ned(ref["lat"][ok], ref["lon"][ok], ref["h"][ok], *g.llh[0])
-    gnss_ned = frames.geodetic_to_ned(g.llh[:, 0], g.llh[:, 1], g.llh[:, 2], *g.llh[0])
-
-    def h_rms(lag):
-        at = np.stack([np.interp(g.t - lag, ref["t_gps"][ok], ref_ned[:, k]) for k in range(2)], 1)
-        return float(np.sqrt(np.mean(np.sum((at - gnss_ned[:, :2]) ** 2, 1))))
-
+    h_rms = _ekf_minus_gnss_h_rms(out, g)
     assert h_rms(0.0) < 0.1 < 0.3 < min(h_rms(-0.2), h_rms(0.2))
