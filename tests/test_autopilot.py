@@ -469,3 +469,10 @@ def test_dataflash_modern_copter_instances_lag_and_clock(modern_copter, data_dir
     # with that clock and lag the EKF's position (POS) sits on the GNSS at zero lag: 6 cm, 40 cm 0.2 s away
     h_rms = _ekf_minus_gnss_h_rms(out, g)
     assert h_rms(0.0) < 0.1 < 0.3 < min(h_rms(-0.2), h_rms(0.2))
+    # the one yaw reset found (an attitude step the gyros did not measure) is EKF3's logged
+    # "in-flight yaw alignment complete", 9.6 s into the log
+    t_align = next(m["TimeUS"] for m in msgs.text["MSG"] if "IMU0 MAG0 in-flight yaw alignment" in m["Message"])
+    gpa = msgs.instance("GPA", 0, "GPA")[0]
+    boot_to_gps = g.t[0] - (gpa["SMS"][0] * 1e-3 - 0.12)
+    (reset,) = meta["import"]["yaw_resets"]
+    assert reset["t_gps"] == pytest.approx(t_align * 1e-6 + boot_to_gps, abs=0.5) and abs(reset["size_deg"]) > 2
