@@ -67,29 +67,28 @@ def inspect_ulog(path) -> dict:
 
 
 def inspect_dataflash(path) -> dict:
-    from aeromap.pipeline.autopilot.dataflash import (TYPES, Messages, gnss_delay, gnss_series, open_dataflash,
-                                                  truncated_tail)
+    from aeromap.pipeline.autopilot.dataflash import (TYPES, Messages, boot_s, gnss_delay, gnss_series,
+                                                      open_dataflash, truncated_tail)
 
     reader = open_dataflash(path)
     msgs = Messages(reader, TYPES)
     counts = {}
     if hasattr(reader, "counts") and hasattr(reader, "id_to_name"):
         counts = {reader.id_to_name[i]: int(c) for i, c in enumerate(reader.counts) if c and i in reader.id_to_name}
-    times = [np.asarray(c, np.float64) for name in ("IMU", "ATT", "GPS")
-             if (c := (msgs.columns(name) or {}).get("TimeUS", (msgs.columns(name) or {}).get("TimeMS"))) is not None]
-    scale = 1e-6 if msgs.columns("IMU") is not None and "TimeUS" in msgs.columns("IMU") else 1e-3
-    t_boot = np.concatenate(times) * scale if times else np.zeros(1)
     try:
         gnss = gnss_series(msgs, 0)
     except AeromapError:
         gnss = None
-    stats = _gnss_stats(gnss, gnss_delay(dict(reader.params), 0).value, path)
+    times = [boot_s(c) for name in ("IMU", "ATT") if (c := msgs.columns(name)) is not None]
+    times += [gnss.t_boot] if gnss is not None else []
+    t_boot = np.concatenate(times) if times else np.zeros(1)
+    stats = _gnss_stats(gnss, gnss_delay(dict(reader.params), 0, msgs.texts()).value, path)
     span = _span(t_boot, stats)
     duration = max(span["duration_s"], 1e-9)
     types = {name: {"count": c, "rate_hz": c / duration if c > 1 else None} for name, c in sorted(counts.items())}
     tail = truncated_tail(reader)
     return {"records": int(sum(counts.values())), "errors": int(tail > 0) + int(msgs.read_error is not None),
             **span, **stats, "message_types": types, "parameters": len(reader.params),
-            "firmware": [m.get("Message") for m in msgs.text.get("MSG", [])][:3],
+            "firmware": msgs.texts()[:3],
             "skipped": {**({"truncated_last_message_bytes": tail} if tail else {}),
                         **({"read_error": msgs.read_error} if msgs.read_error else {})}}
