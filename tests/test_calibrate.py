@@ -3,6 +3,9 @@ known planes, exact trajectories), separability of what a geometry cannot tell, 
 end to end on a short simulated flight with cross lines."""
 
 import json
+import os
+import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -12,7 +15,7 @@ import synthetic_lidar as S
 from aeromap import frames
 from aeromap.cli.main import app
 from aeromap.cloud import plane_adjustment
-from aeromap.cloud.boresight import MountingModel, calibrate_mounting, euler_derivatives
+from aeromap.cloud.boresight import MountingModel, attitude_correlation_time, calibrate_mounting, euler_derivatives
 from aeromap.cloud.planes import find_planes
 from aeromap.cloud.strips import StripCorrections, adjust_strips, offset_summary, strip_offsets
 from aeromap.pipeline.cloud_accuracy import evaluate_cloud
@@ -23,10 +26,11 @@ from aeromap.sim.scene import Scene, distance_to_scene, gable_house
 runner = CliRunner()
 
 
-def _calibrate(lines, err=(0.0,) * 6, time_offset=0.0, estimate=("boresight",), **kw):
+def _calibrate(lines, err=(0.0,) * 6, time_offset=0.0, estimate=("boresight",), attitude_correlation_s=None, **kw):
     t, s, line, traj, spans, rig = S.points(lines, mount_error=err, time_offset=time_offset, **kw)
     cal = calibrate_mounting(t, s, line, traj, rig.C_sensor_to_body, np.asarray(rig.lever_arm_m), point_noise_m=0.02,
-                             estimate=estimate, max_horizontal_planes=300, max_rounds=2)
+                             estimate=estimate, max_horizontal_planes=300, max_rounds=2,
+                             attitude_correlation_s=attitude_correlation_s)
     return cal, np.r_[np.radians(err[:3]), err[3:], time_offset]
 
 
@@ -80,6 +84,55 @@ def test_boresight_recovered_from_cross_lines():
 def test_no_error_changes_nothing_beyond_its_sd():
     cal, _ = _calibrate(S.CROSS, seed=3, traj_seed=4)
     assert np.all(np.abs(cal.x[:3]) <= 3 * cal.sd[:3])
+
+
+def test_an_attitude_error_the_trajectory_keeps_is_not_written_into_the_rig():
+    """The trajectory's roll and pitch are off by 0.02 deg for the whole flight (its stated attitude
+    sd: 0.02 deg), the mounting is right. The points cannot tell that from a boresight error: the
+    adjustment alone finds it many of its own sds away from zero; the angles' sd, with the
+    trajectory's attitude error shared by the lines, covers it, and the rig keeps its values."""
+    t, s, line, traj, spans, rig = S.points(S.CROSS, seed=3, traj_seed=4)
+    traj.rpy[:, :2] += np.radians(0.02)
+    cal = calibrate_mounting(t, s, line, traj, rig.C_sensor_to_body, np.asarray(rig.lever_arm_m), point_noise_m=0.02,
+                             max_horizontal_planes=300, max_rounds=2)
+    found = np.degrees(cal.estimate[:2])
+    assert np.all((found < -0.01) & (found > -0.025)), found  # the adjustment takes the trajectory's error up
+    assert np.all(np.abs(cal.estimate[:2]) > 3 * cal.sd_adjustment[:2])  # beyond the adjustment's own sd
+    assert np.all(np.abs(cal.estimate[:2]) <= 3 * cal.sd[:2])  # not beyond the sd with the trajectory's error
+    assert np.all(cal.sd[:3] > cal.sd_adjustment[:3]) and np.all(cal.attitude_variance > 0)
+    assert {"roll", "pitch"} <= set(cal.not_significant) and np.all(cal.x[:2] == 0.0)
+    # a mounting error the same size as the trajectory's sd shared by six lines is kept
+    big, truth = _calibrate(S.CROSS, (0.06, -0.06, 0.1, 0, 0, 0), seed=3, traj_seed=4)
+    assert not big.not_significant and np.all(np.abs(big.x[:3] - truth[:3]) <= 3 * big.sd[:3])
+
+
+def test_attitude_error_shared_between_the_bounds_its_correlation_time_sets():
+    """One attitude error for the whole flight (tau = inf): the angles carry the trajectory's sd itself;
+    lines independent (tau = 0): the information-weighted mean over six lines, between sd^2 / 6 and
+    sd^2; the trajectory's own sd series gives a time in between."""
+    sd2 = np.radians(0.02) ** 2  # synthetic_lidar's stated attitude sd
+    shared, _ = _calibrate(S.CROSS, (0.5, -0.3, 1.0, 0, 0, 0), attitude_correlation_s=np.inf)
+    independent, _ = _calibrate(S.CROSS, (0.5, -0.3, 1.0, 0, 0, 0), attitude_correlation_s=0.0)
+    assert np.allclose(shared.attitude_variance, sd2, rtol=1e-9)
+    assert np.all(independent.attitude_variance >= sd2 / 6 * (1 - 1e-9)) and \
+        np.all(independent.attitude_variance < 0.5 * sd2)
+    assert np.allclose(shared.sd ** 2 - shared.sd_adjustment ** 2, np.r_[shared.attitude_variance, np.zeros(4)])
+
+
+def test_attitude_correlation_time_from_the_sd_series():
+    """An sd that fluctuates as a first-order process of 5-s time constant gives about 5 s; one that
+    does not vary gives nothing to tell (0)."""
+    rng = np.random.default_rng(0)
+    n, dt, tau = 20000, 0.1, 5.0
+    a = np.exp(-dt / tau)
+    x = np.zeros((n, 3))
+    e = rng.normal(size=(n, 3)) * np.sqrt(1 - a * a)
+    for i in range(1, n):
+        x[i] = a * x[i - 1] + e[i]
+    t = 1000.0 + dt * np.arange(n)
+    found = attitude_correlation_time(t, np.radians(0.02) * (1 + 0.1 * x))
+    assert np.all(np.abs(found - tau) < 0.25 * tau), found
+    assert np.all(attitude_correlation_time(t, np.full((n, 3), 1e-4)) == 0.0)
 
 
 def test_lever_arm_and_time_offset_from_cross_lines_at_two_heights():
@@ -232,9 +285,16 @@ def test_calibrate_command_end_to_end(cross_flight, tmp_path):
 
     key_before = report_key()
     rig_out = tmp_path / "rig.toml"
+    flight_strips = cross_flight / "products/strip_adjustment.json"
+    strips_before = flight_strips.read_bytes() if flight_strips.exists() else None
     r = runner.invoke(app, ["calibrate", str(cross_flight), "--out", str(rig_out), "--packets", "4000", "--json"])
     assert r.exit_code == 0, r.output
     s = json.loads(r.output)
+    # a rig written elsewhere takes its strip adjustment along; the flight's (its own rig's) stays as it was
+    assert s["strip_adjustment"] == str(tmp_path / "rig.strip_adjustment.json") and Path(s["strip_adjustment"]).is_file()
+    assert (flight_strips.read_bytes() if flight_strips.exists() else None) == strips_before
+    assert s["warnings"] == [] and s["trajectory_attitude_sd_source"] == "the trajectory's own"
+    assert np.all(np.array(s["boresight_sd_deg"]) > np.array(s["boresight_sd_adjustment_deg"]))
     truth = load_flight_toml(cross_flight / "truth/rig.toml")
     err = np.array(s["boresight_deg"]) - np.array([0.5, -0.3, 1.0])
     # a 76-s flight of four lines along an INS trajectory: a few hundredths of a degree (the 10-minute
@@ -282,6 +342,37 @@ def test_calibrate_refuses_outputs_over_the_flights_inputs_before_any_work(cross
         r = runner.invoke(app, ["calibrate", str(cross_flight), *args])
         assert r.exit_code == 2 and words in " ".join(r.output.split()), r.output
     assert (cross_flight / "flight.toml").read_bytes() == before and not (cross_flight / "raw/lidar.toml").exists()
+
+
+def test_calibrate_warns_of_a_truncated_capture_and_of_a_trajectory_without_attitude_sd(cross_flight, tmp_path):
+    """A capture cut off mid-record and a kf12 trajectory (the IMU filter's attitude, no honest sd): the
+    calibration says how many packets it could use and what was skipped, and which attitude sd it
+    took; its own rig (no --out) gets the flight's strip adjustment."""
+    flight = tmp_path / "flight"
+    shutil.copytree(cross_flight, flight, ignore=shutil.ignore_patterns("calibration", "*.las*"))
+    pcap = flight / "raw/lidar.pcap"
+    os.truncate(pcap, pcap.stat().st_size - 500)
+    r = runner.invoke(app, ["calibrate", str(flight), "--packets", "1500", "--trajectory", "kf12", "--json"])
+    assert r.exit_code == 0, r.output
+    s = json.loads(r.output)
+    assert s["lidar_capture"]["skipped"].get("truncated") == 1 and s["lidar_capture"]["data_packets"] > 1500
+    damaged = [w for w in s["warnings"] if "lidar.pcap" in w]
+    assert len(damaged) == 1 and "truncated 1" in damaged[0] and f"{s['lidar_capture']['data_packets']} data " \
+        "packets" in damaged[0]
+    assert s["trajectory_attitude_sd_source"].startswith("default") and \
+        any("--trajectory kf12" in w and "attitude sd" in w for w in s["warnings"])
+    assert np.allclose(s["trajectory_attitude_sd_deg"], 0.25)  # not the linear KF's stated sd
+    assert s["strip_adjustment"] == str(flight / "products/strip_adjustment.json") and \
+        (flight / "products/strip_adjustment.json").is_file()
+    assert "Warning:" in (flight / "products/calibration/report.md").read_text()
+
+
+def test_calibrate_packets_capped_before_any_work(cross_flight):
+    from aeromap.pipeline.calibrate import MAX_PACKETS
+
+    r = runner.invoke(app, ["calibrate", str(cross_flight), "--packets", str(MAX_PACKETS + 1)])
+    assert r.exit_code == 2 and f"--packets {MAX_PACKETS + 1}" in r.output and f"1 to {MAX_PACKETS}" in \
+        " ".join(r.output.split()), r.output
 
 
 def test_offset_summary_counts_a_line_pair_once_whichever_line_came_first():

@@ -77,6 +77,10 @@ class Messages:
             out[col] = v * mult if mult is not None else v
         return out
 
+    def texts(self) -> list:
+        """The log's MSG texts (firmware, board, GNSS hardware ...), in order."""
+        return [str(m.get("Message", "")) for m in self.text.get("MSG", [])]
+
     def instance(self, name: str, n: int, numbered: str) -> tuple[dict | None, str]:
         """Instance ``n`` of a type: the instance field of a new-style message, else ``<numbered><n+1>``."""
         c = self.columns(name)
@@ -91,7 +95,8 @@ class Messages:
         return self.columns(other) if n > 0 else None, other
 
 
-def _boot_s(c: dict) -> np.ndarray:
+def boot_s(c: dict) -> np.ndarray:
+    """A message's boot time (s), from TimeUS or, in old logs, TimeMS."""
     if "TimeUS" in c:
         return c["TimeUS"] * 1e-6
     if "TimeMS" in c:
@@ -99,14 +104,21 @@ def _boot_s(c: dict) -> np.ndarray:
     raise ConfigError("a message without TimeUS/TimeMS: the log is older than aeromap can place in time")
 
 
-def _imu(msgs: Messages, n: int, path) -> ImuSeries:
+LOG_BITMASK_IMU = 1 << 7  # the IMU bit of LOG_BITMASK (Copter, Plane, Rover and Sub alike)
+
+
+def _imu(msgs: Messages, n: int, params: dict, path) -> ImuSeries:
     c, name = msgs.instance("IMU", n, "IMU")
     if c is None:
         have = sorted(k for k in msgs.rows if k.startswith("IMU"))
-        raise ConfigError(f"{path}: IMU instance {n} is not in the log (it has: {', '.join(have) or 'no IMU messages'})")
+        bitmask, _ = param(params, "LOG_BITMASK")
+        why = (f"; LOG_BITMASK={int(bitmask)} leaves IMU logging (bit 7, value {LOG_BITMASK_IMU}) off"
+               if bitmask is not None and not int(bitmask) & LOG_BITMASK_IMU else "")
+        raise ConfigError(f"{path}: IMU instance {n} is not in the log (it has: "
+                          f"{', '.join(have) or 'no IMU messages'}{why})")
     gyro = np.stack([c["GyrX"], c["GyrY"], c["GyrZ"]], 1)
     acc = np.stack([c["AccX"], c["AccY"], c["AccZ"]], 1)
-    return ImuSeries(_boot_s(c), gyro, acc, name, "board (ArduPilot applied AHRS_ORIENTATION)")
+    return ImuSeries(boot_s(c), gyro, acc, name, "board (ArduPilot applied AHRS_ORIENTATION)")
 
 
 def gnss_series(msgs: Messages, n: int) -> GnssSeries | None:
@@ -141,7 +153,7 @@ def gnss_series(msgs: Messages, n: int) -> GnssSeries | None:
         if ubx is not None:
             if "Instance" in ubx:
                 ubx = {k: v[ubx["Instance"] == n] for k, v in ubx.items()}
-            k = _nearest(_boot_s(ubx), t_boot, 0.3)
+            k = _nearest(boot_s(ubx), t_boot, 0.3)
             ok = k >= 0
             sd_h[ok], sd_v[ok], sd_vel[ok] = ubx["hAcc"][k[ok]], ubx["vAcc"][k[ok]], ubx["sAcc"][k[ok]]
             acc_src = "UBX3 hAcc/vAcc/sAcc"
@@ -166,7 +178,7 @@ def _estimate(msgs: Messages, params: dict):
     att = pos = None
     c = msgs.columns("ATT")
     if c is not None:
-        att = AttitudeSeries(_boot_s(c), np.radians(np.stack([c["Roll"], c["Pitch"], c["Yaw"]], 1)), "ATT")
+        att = AttitudeSeries(boot_s(c), np.radians(np.stack([c["Roll"], c["Pitch"], c["Yaw"]], 1)), "ATT")
     ekf_type, _ = param(params, "AHRS_EKF_TYPE", default=0.0)
     order = {3: ["XKF1", "NKF1", "EKF1"], 2: ["NKF1", "XKF1", "EKF1"]}.get(int(ekf_type), ["XKF1", "NKF1", "EKF1"])
     ekf_name = next((name for name in order if msgs.columns(name) is not None), None)
@@ -175,17 +187,17 @@ def _estimate(msgs: Messages, params: dict):
         ekf, ekf_name = msgs.instance(ekf_name, 0, ekf_name)
     p = msgs.columns("POS")
     if p is not None:
-        t = _boot_s(p)
+        t = boot_s(p)
         llh = np.stack([np.radians(p["Lat"]), np.radians(p["Lng"]), p["Alt"]], 1)
         vel = np.full((len(t), 3), np.nan)
         if ekf is not None:
-            te = _boot_s(ekf)
+            te = boot_s(ekf)
             vel = np.stack([np.interp(t, te, ekf[k]) for k in ("VN", "VE", "VD")], 1)
         valid = (p["Lat"] != 0) | (p["Lng"] != 0)
         pos = PositionSeries(t, None, llh, vel, None, valid, "POS" + (f" (velocity {ekf_name})" if ekf else ""),
                              "global (POS Lat/Lng/Alt AMSL)")
     elif ekf is not None:
-        t = _boot_s(ekf)
+        t = boot_s(ekf)
         ned = np.stack([ekf["PN"], ekf["PE"], ekf["PD"]], 1)
         vel = np.stack([ekf["VN"], ekf["VE"], ekf["VD"]], 1)
         origin, src = None, "not in the log (no ORGN): fitted to the GNSS at import"
@@ -199,8 +211,7 @@ def _estimate(msgs: Messages, params: dict):
 
 
 def _platform(msgs: Messages) -> Sourced:
-    texts = [str(m.get("Message", "")) for m in msgs.text.get("MSG", [])]
-    for text in texts:
+    for text in msgs.texts():
         for key, kind in (("Copter", "multicopter"), ("Plane", "fixed_wing"), ("Rover", "ground_vehicle"),
                           ("rover", "ground_vehicle")):
             if key in text:
@@ -208,17 +219,33 @@ def _platform(msgs: Messages) -> Sourced:
     return Sourced("multicopter", "no firmware message naming the vehicle: multicopter assumed")
 
 
-def gnss_delay(params: dict, n: int) -> Sourced:
-    lag, name = param(params, f"GPS{n + 1}_DELAY_MS", "GPS_DELAY_MS" if n == 0 else "GPS_DELAY_MS2")
+# The lag ArduPilot's u-blox driver reports when GPS_DELAY_MS is 0 (AP_GPS_UBLOX::get_lag), by the
+# hardware version the driver logs at start ("u-blox 1 HW: 00190000 SW: ..."): 7, M8, F9, M9, M10.
+UBLOX_LAG_S = {"00070000": 0.12, "00080000": 0.12, "00190000": 0.12, "000A0000": 0.12}
+UBLOX_OTHER_LAG_S = 0.22  # u-blox 5 and 6, and a generation the driver has not identified
+DEFAULT_LAG_S = 0.2
+
+
+def gnss_delay(params: dict, n: int, texts=()) -> Sourced:
+    """The GNSS delay the autopilot assumed for receiver ``n``: GPS_DELAY_MS when set, else the
+    EKF's own delay parameter (older firmware), else the u-blox driver's lag for the hardware the
+    log's start-up messages (``texts``) name, else 200 ms."""
+    lag, lag_name = param(params, f"GPS{n + 1}_DELAY_MS", "GPS_DELAY_MS" if n == 0 else "GPS_DELAY_MS2")
     if lag:
-        return Sourced(lag / 1e3, name)
+        return Sourced(lag / 1e3, lag_name)
     ekf_type, _ = param(params, "AHRS_EKF_TYPE", default=0.0)
     names = {3: ("EK3_GPS_DELAY", "EK3_POS_DELAY"), 2: ("EK2_GPS_DELAY", "EK2_POS_DELAY")}.get(int(ekf_type), ())
     value, name = param(params, *names, "EK3_GPS_DELAY", "EK2_GPS_DELAY", "EK3_POS_DELAY", "EK2_POS_DELAY",
                         "EKF_POS_DELAY")
     if value is not None:
         return Sourced(value / 1e3, name)
-    return Sourced(0.2, "no GNSS delay parameter in the log: 200 ms (ArduPilot EKF default) assumed")
+    zero = f"{lag_name}=0 (the GPS driver's own lag)" if lag_name else "no GNSS delay parameter in the log"
+    hw = next((t.split("HW:")[1].split()[0] for t in texts if t.startswith(f"u-blox {n + 1} HW:")), None)
+    if hw is not None:
+        lag_s = UBLOX_LAG_S.get(hw, UBLOX_OTHER_LAG_S)
+        return Sourced(lag_s, f"{zero}: {lag_s * 1e3:.0f} ms, ArduPilot's u-blox lag for hardware {hw} "
+                              f"(the log's 'u-blox {n + 1} HW' message)")
+    return Sourced(DEFAULT_LAG_S, f"{zero}, and no u-blox hardware message: 200 ms assumed")
 
 
 def read_dataflash(path, *, imu_instance: int | None = None, gnss_instance: int | None = None) -> AutopilotLog:
@@ -227,7 +254,7 @@ def read_dataflash(path, *, imu_instance: int | None = None, gnss_instance: int 
     msgs = Messages(reader, TYPES)
     params = dict(reader.params)
     n_imu, n_gnss = imu_instance or 0, gnss_instance or 0
-    imu = _imu(msgs, n_imu, path)
+    imu = _imu(msgs, n_imu, params, path)
     gnss = gnss_series(msgs, n_gnss)
     if gnss is None and gnss_instance is not None:
         raise ConfigError(f"--gnss-instance {gnss_instance}: no such GPS in {path}")
@@ -239,11 +266,11 @@ def read_dataflash(path, *, imu_instance: int | None = None, gnss_instance: int 
                        f"AHRS_TRIM_X={trim_x:.6g} rad, AHRS_TRIM_Y={trim_y:.6g} rad"
                        f"{'' if nx and ny else ' (absent ones 0)'}; AHRS_ORIENTATION={int(orient)} already applied "
                        f"by ArduPilot to the logged IMU")
-    info = {"firmware": [m.get("Message") for m in msgs.text.get("MSG", [])][:4]}
+    info = {"firmware": msgs.texts()[:4]}
     log = AutopilotLog(kind="dataflash", path=path, imu=imu, gnss=gnss, attitude=att, position=pos, params=params,
                        imu_rotation=rotation, imu_lever=lever_from(params, f"INS_POS{n_imu + 1}_"),
                        antenna_lever=lever_from(params, f"GPS_POS{n_gnss + 1}_", f"GPS{n_gnss + 1}_POS_"),
-                       gnss_delay_s=gnss_delay(params, n_gnss),
+                       gnss_delay_s=gnss_delay(params, n_gnss, msgs.texts()),
                        platform=_platform(msgs), info=info)
     if msgs.read_error:
         log.skipped.add("read_error_at_tail", 1)
