@@ -168,3 +168,35 @@ def test_filter_carries_a_gauss_markov_gnss_error_as_a_state():
     _, white_nodes, white_err = runs["white"]
     white_sd = np.sqrt(white_nodes.cov_post[late][:, [0, 3]])
     assert np.mean((white_err[late, :2] / white_sd) ** 2) > 3.0  # white: far too sure of the mean
+
+
+def test_real_single_point_log_outages_scored_with_the_gnss_error_model(tmp_path):
+    """Given the ArduCopter log's single-point fixes (tests/data/autopilot, 5 Hz, receiver-smoothed),
+    when 10-s outages are held out, then the model is found (a correlated part, white part under a
+    decimetre), the held-out fixes are scored with its covariance and the forward outage NEES is
+    inside its band; with the GNSS taken as white (the old down-weighting) the same outages are
+    scored with the fixes' reported sd and the NEES falls below its band (measured 0.87)."""
+    from pathlib import Path
+
+    from aeromap.pipeline import evaluate, trajectory
+    from aeromap.pipeline.autopilot.flight import import_dataflash
+
+    flight = tmp_path / "copter"
+    import_dataflash(Path(__file__).parent / "data/autopilot/dronekit_la_log171.bin", flight)
+    spec = trajectory.Outages.parse("15:20:10:10")
+    scores = {}
+    for model in ("auto", "white"):
+        product = trajectory.compute(flight, smooth=False, outages=spec, ins_options={"gnss_error_model": model})
+        path = trajectory.write(product, tmp_path / f"fwd_{model}.parquet")
+        scores[model] = (product.meta["gnss_errors"], evaluate.evaluate(path, outages=spec, flight=flight,
+                                                                        held_out="any"))
+    found, r = scores["auto"]
+    single = found["qualities"]["single"]
+    assert found["model"] == "gauss-markov" and max(single["white_sd_m"]) < 0.1
+    assert min(single["correlated_sd_m"]) > 0.5
+    assert r["outage_nees_fix_model"] == r["held_out_epochs"] > 100
+    band = r["outage_nees_band95"]
+    assert band[0] < r["outage_nees_mean"] < band[1] and r["outage_h_rmse_m"] < 3.0
+    found, r = scores["white"]
+    assert found["model"] == "white" and r["outage_nees_fix_model"] == 0
+    assert r["outage_nees_mean"] < r["outage_nees_band95"][0]
