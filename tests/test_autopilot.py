@@ -186,6 +186,28 @@ def test_clock_fit_recovers_offset_drift_and_delay():
     assert fit.rejected >= n // 97
 
 
+def test_clock_fit_drift_sd_is_the_scatter_of_the_fitted_drift():
+    """The drift's sd the fit reports is what its drift scatters by over repeated noisy logs; a
+    log too short to fit a drift reports none (the drift is then not known)."""
+    rng = np.random.default_rng(5)
+    t_meas = np.arange(0, 100, 0.2) + 40.0
+    drifts, sds = [], []
+    for _ in range(200):
+        rx = t_meas + 0.12 + rng.normal(0, 0.002, len(t_meas))
+        n = len(rx)
+        g = GnssSeries(rx, 1.3e9 + t_meas, *(np.zeros(n),) * 3, np.zeros((n, 3)), *(np.ones(n),) * 3,
+                       np.full(n, 3), np.full(n, 10), True, "test", "test")
+        fit = fit_boot_to_gps(g, 0.12, "test")
+        drifts.append(fit.drift)
+        sds.append(fit.drift_sd)
+    assert np.std(drifts) == pytest.approx(np.median(sds), rel=0.15)
+    # a straight line through 500 epochs spread evenly over 100 s with 2 ms of noise: sd · √(12/N) / span
+    assert np.median(sds) == pytest.approx(0.002 * np.sqrt(12 / 500) / 100.0, rel=0.05)
+    short = GnssSeries(rx[:20], 1.3e9 + t_meas[:20], *(np.zeros(20),) * 3, np.zeros((20, 3)), *(np.ones(20),) * 3,
+                       np.full(20, 3), np.full(20, 10), True, "test", "test")
+    assert fit_boot_to_gps(short, 0.12, "test").drift_sd is None
+
+
 def test_unexplained_steps_find_resets_and_nothing_else():
     t_imu = np.arange(0, 20, 0.004)
     gyro = np.zeros((len(t_imu), 3))
@@ -476,3 +498,26 @@ def test_dataflash_modern_copter_instances_lag_and_clock(modern_copter, data_dir
     boot_to_gps = g.t[0] - (gpa["SMS"][0] * 1e-3 - 0.12)
     (reset,) = meta["import"]["yaw_resets"]
     assert reset["t_gps"] == pytest.approx(t_align * 1e-6 + boot_to_gps, abs=0.5) and abs(reset["size_deg"]) > 2
+
+
+def test_trajectory_takes_the_clock_drift_the_import_fitted(modern_copter, tmp_path):
+    """The import maps the boot clock onto GPS time by a line fitted to 490 GNSS epochs, so the
+    clock's drift is known to under a ppm: the trajectory's time offset carries that, not a drift of
+    its own (estimated freely it "found" 1581 ± 407 ppm on this 98-s log, which moved the offset
+    given at the first sample from -127 to -172 ms). Times are on the GNSS scale either way."""
+    from aeromap.pipeline import trajectory
+
+    out, _ = modern_copter
+    _, meta = load_flight_toml(out / "flight.toml")
+    fit = meta["import"]["clock_fit"]
+    assert 0 < fit["drift_sd_ppm"] < 1.0
+    product = trajectory.compute(out)
+    m = product.meta
+    assert abs(m["time_offset_drift_ppm"]) <= 3 * fit["drift_sd_ppm"]
+    assert "clock fit" in m["time_offset_drift_prior"]
+    assert m["options"]["time_drift_sd0"] == pytest.approx(fit["drift_sd_ppm"] * 1e-6)
+    assert -0.2 < m["time_offset_s"] < -0.05 and m["time_offset_sd_s"] < 0.02
+    free = trajectory.compute(out, ins_options={"time_drift_sd0": 1e-3})  # the filter's own prior, as asked
+    assert free.meta["time_offset_drift_prior"] == "given (time_drift_sd0)"
+    for p in (product, free):
+        p.close()

@@ -759,12 +759,35 @@ def compute(flight, *, filter: str = "ins", smooth: bool = True, outages: Outage
     from aeromap.pipeline.flight import Flight
 
     flight = Flight.open(flight)
+    ins_options, drift_prior = clock_drift_prior(flight.meta, ins_options)
     gnss = flight.gnss(gnss_source)  # first: its parse is the larger transient, better with no IMU table yet
-    return compute_from_tables(flight.imu(), gnss, flight.rig, flight.origin(gnss_source),
-                               flight=flight.path, filter=filter, smooth=smooth, outages=outages, heading=heading,
-                               rate_hz=rate_hz, time_offset=time_offset, zupt=zupt, nhc=nhc, attitude=attitude,
-                               noise=noise, time_scale=time_scale, predict_rate_hz=predict_rate_hz,
-                               ins_options=ins_options)
+    product = compute_from_tables(flight.imu(), gnss, flight.rig, flight.origin(gnss_source),
+                                  flight=flight.path, filter=filter, smooth=smooth, outages=outages, heading=heading,
+                                  rate_hz=rate_hz, time_offset=time_offset, zupt=zupt, nhc=nhc, attitude=attitude,
+                                  noise=noise, time_scale=time_scale, predict_rate_hz=predict_rate_hz,
+                                  ins_options=ins_options)
+    if filter == "ins":
+        product.meta["time_offset_drift_prior"] = drift_prior
+    return product
+
+
+def clock_drift_prior(meta: dict, ins_options: dict | None) -> tuple[dict | None, str]:
+    """(INS options, why): the prior sd of the time offset's drift. An imported log's clock was
+    mapped onto GPS time by a line fitted to its GNSS epochs (``[flight.import.clock_fit]``): the
+    drift is known to the fit's sd (about 1 ppm), far below what the INS can resolve, so that sd is
+    the prior and the drift state cannot take up the INS's own errors (on real autopilot logs it
+    otherwise "found" 500-5000 ppm). Elsewhere, and when the caller sets ``time_drift_sd0``,
+    unchanged."""
+    options = dict(ins_options or {})
+    if "time_drift_sd0" in options:
+        return options, "given (time_drift_sd0)"
+    fit = meta.get("import", {}).get("clock_fit", {})
+    sd_ppm = fit.get("drift_sd_ppm")
+    if sd_ppm is None:
+        return ins_options, f"the filter's default ({InsConfig.time_drift_sd0 * 1e6:.0f} ppm sd)"
+    options["time_drift_sd0"] = float(sd_ppm) * 1e-6
+    return options, (f"the import's clock fit: the boot clock's drift against GPS time is known to "
+                     f"{float(sd_ppm):.2g} ppm (sd) from {fit.get('epochs')} GNSS epochs")
 
 
 def compute_from_tables(imu: ImuTable, gnss: GnssTable, rig: Rig, origin, *, flight=None, filter: str = "ins",

@@ -144,7 +144,9 @@ def lever_from(params: dict, *prefixes: str) -> Sourced:
 
 @dataclass
 class ClockFit:
-    """``t_gps = offset + (1 + drift) · (t_boot - t_ref)``, fitted on GNSS epochs."""
+    """``t_gps = offset + (1 + drift) · (t_boot - t_ref)``, fitted on GNSS epochs; ``drift_sd``
+    (s/s) is the fitted drift's standard deviation (None: too few epochs or too short a span to
+    fit one, the drift taken as 0 and not known)."""
 
     t_ref: float
     offset: float
@@ -153,12 +155,14 @@ class ClockFit:
     rejected: int
     residual_rms_s: float
     residual_max_s: float
+    drift_sd: float | None = None
 
     def to_gps(self, t_boot) -> np.ndarray:
         return self.offset + (1.0 + self.drift) * (np.asarray(t_boot, np.float64) - self.t_ref)
 
     def to_dict(self) -> dict:
         return {"epochs": self.epochs, "rejected": self.rejected, "drift_ppm": self.drift * 1e6,
+                "drift_sd_ppm": None if self.drift_sd is None else self.drift_sd * 1e6,
                 "residual_rms_ms": self.residual_rms_s * 1e3, "residual_max_ms": self.residual_max_s * 1e3}
 
 
@@ -166,7 +170,8 @@ def fit_boot_to_gps(gnss: GnssSeries | None, delay_s: float, path) -> ClockFit:
     """Boot clock -> GPS time from the epochs' own GPS times and their receive times less the
     GNSS delay (the autopilot's own model of when the fix was measured). A straight line,
     fitted by least squares with epochs more than 5 robust sigmas (at least 20 ms) off
-    rejected, twice; a single epoch gives the offset alone."""
+    rejected, twice; a single epoch gives the offset alone. The drift's sd is the least-squares
+    slope's (the residuals' sd over the spread of the epochs' times)."""
     has_time = None if gnss is None else np.isfinite(gnss.t_gps) & np.isfinite(gnss.t_boot)
     if gnss is None or not has_time.any():
         what = "no GNSS messages" if gnss is None else f"{len(gnss.t_gps)} GNSS messages, none with a GPS time"
@@ -191,8 +196,11 @@ def fit_boot_to_gps(gnss: GnssSeries | None, delay_s: float, path) -> ClockFit:
         if not keep.any():
             keep = np.abs(res) <= np.abs(res).min() + 1e-9
     res = (tg - (offset + (1 + drift) * (tb - t_ref)))[keep]
+    x = tb[keep]
+    fitted = keep.sum() >= 10 and np.ptp(x) > 10.0
+    drift_sd = float(np.sqrt(np.sum(res ** 2) / (len(x) - 2) / np.sum((x - x.mean()) ** 2))) if fitted else None
     return ClockFit(t_ref, float(offset), drift, int(keep.sum()), int((~keep).sum()),
-                    float(np.sqrt(np.mean(res ** 2))), float(np.abs(res).max()))
+                    float(np.sqrt(np.mean(res ** 2))), float(np.abs(res).max()), drift_sd)
 
 
 def series_rate(t) -> float | None:
