@@ -417,27 +417,37 @@ def test_dataflash_modern_plane_gnss_clock_and_missing_imu(data_dir):
 
 
 def test_evaluate_reference_keeps_raw_figures_on_the_reference_clock(data_dir, tmp_path):
-    """A trajectory that found a time offset τ: the reference moves onto its clock, the raw IMU attitude
-    (logged on the reference's clock) moves with it, and the raw GNSS figure does not depend on τ."""
+    """A trajectory that found a time offset τ: the reference's attitude and velocity (the gyros' and
+    accelerometers', logged on the IMU's clock) move onto its clock, and the raw IMU attitude with
+    them; the reference's position stays as logged (the EKF fused each fix where the import placed
+    it: the GNSS's time scale), and the raw GNSS figure does not depend on τ."""
+    from aeromap.pipeline.trajectory import interpolate
+
     flight = tmp_path / "f"
     import_ulog(data_dir / PX4_V3, flight)
     ref = read_table(flight / "reference/autopilot.parquet")
+    ref_meta = json.loads((flight / "reference/autopilot.parquet.json").read_text())
+    assert ref_meta["clocks"] == {"position": "gnss", "velocity": "imu", "attitude": "imu"}
     ok = np.isfinite(ref["lat"])
     n = int(ok.sum())
     scores = {}
     for tau in (0.0, -0.3):
-        traj = {**{k: np.asarray(v)[ok] for k, v in ref.items()},
+        logged = {k: np.asarray(v)[ok] for k, v in ref.items()}
+        # the reference on a trajectory τ away: the IMU-clock parts at t + τ, the position as logged
+        t = logged["t_gps"] + tau
+        position = interpolate(logged, t, ["lat", "lon", "h", "n", "e", "d"])
+        traj = {**logged, **position,
                 **{k: np.ones(n) for k in ("sd_n", "sd_e", "sd_d", "sd_roll", "sd_pitch", "sd_yaw")},
                 **{k: np.zeros(n) for k in ("cov_ne", "cov_nd", "cov_ed")}}
-        traj["t_gps"] = traj["t_gps"] + tau  # the reference, on a clock τ away
         path = tmp_path / f"t{tau}.parquet"
         write_table(path, traj)
         path.with_name(path.name + ".json").write_text(json.dumps(
             {"flight": str(flight), "time_scale": "gnss", "time_offset_s": tau, "time_offset_t_ref_imu": 0.0}))
         scores[tau] = evaluate.evaluate(path, reference=flight / "reference/autopilot.parquet")
     for r in scores.values():
-        assert r["roll_rmse_deg"] < 1e-3 and r["pos_rmse_h_m"] < 1e-3
+        assert r["roll_rmse_deg"] < 1e-3 and r["pos_rmse_h_m"] < 1e-3 and r["vel_rmse_3d_mps"] < 1e-3
         assert r["raw_imu_roll_rmse_deg"] < 1e-3  # the same stream as the reference's attitude
+        assert r["reference_clocks"]["position"] == "gnss"
     assert scores[-0.3]["raw_gnss_pos_rmse_h_m"] == pytest.approx(scores[0.0]["raw_gnss_pos_rmse_h_m"], abs=0.01)
     assert scores[0.0]["raw_gnss_pos_rmse_h_m"] < 0.25
 
@@ -500,7 +510,7 @@ def test_dataflash_modern_copter_instances_lag_and_clock(modern_copter, data_dir
     assert reset["t_gps"] == pytest.approx(t_align * 1e-6 + boot_to_gps, abs=0.5) and abs(reset["size_deg"]) > 2
 
 
-def test_trajectory_takes_the_clock_drift_the_import_fitted(modern_copter, tmp_path):
+def test_modern_copter_trajectory_clock_drift_and_reference_clocks(modern_copter, tmp_path):
     """The import maps the boot clock onto GPS time by a line fitted to 490 GNSS epochs, so the
     clock's drift is known to under a ppm: the trajectory's time offset carries that, not a drift of
     its own (estimated freely it "found" 1581 ± 407 ppm on this 98-s log, which moved the offset
@@ -517,7 +527,11 @@ def test_trajectory_takes_the_clock_drift_the_import_fitted(modern_copter, tmp_p
     assert "clock fit" in m["time_offset_drift_prior"]
     assert m["options"]["time_drift_sd0"] == pytest.approx(fit["drift_sd_ppm"] * 1e-6)
     assert -0.2 < m["time_offset_s"] < -0.05 and m["time_offset_sd_s"] < 0.02
+    # against the EKF: its position on the GNSS's time scale (as logged), its attitude on the IMU's
+    # (moved by the offset found); with the whole reference moved by the offset h was 0.30 m
+    r = evaluate.evaluate(trajectory.write(product, tmp_path / "ins.parquet"),
+                          reference=out / "reference/autopilot.parquet")
+    assert r["pos_rmse_h_m"] < 0.25 and r["roll_rmse_deg"] < 0.3 and r["pitch_rmse_deg"] < 0.3
     free = trajectory.compute(out, ins_options={"time_drift_sd0": 1e-3})  # the filter's own prior, as asked
     assert free.meta["time_offset_drift_prior"] == "given (time_drift_sd0)"
-    for p in (product, free):
-        p.close()
+    free.close()

@@ -85,10 +85,11 @@ def effective_samples(x) -> float:
 
 
 def against_truth(traj: dict, meta: dict, truth: dict, flight: Path | None, yaw_from_gps: float | None = None,
-                  imu_clock_meta: dict | None = None) -> dict:
+                  imu_clock_meta: dict | None = None, position_on_gnss: bool = False) -> dict:
     """Scores against a truth table; ``yaw_from_gps`` limits the yaw scores to later times;
     ``imu_clock_meta`` (the trajectory's JSON, for a reference logged on the IMU's clock and moved
-    onto the trajectory's) moves the flight's raw IMU attitude by the same time offset."""
+    onto the trajectory's) moves the flight's raw IMU attitude by the same time offset, and the raw
+    GNSS too unless the reference's position is on the GNSS's time scale (``position_on_gnss``)."""
     k0 = int(np.argmax(np.isfinite(truth["lat"])))  # a reference may start without a position
     origin = tuple(meta.get("origin_lat_lon_rad_h_m") or (truth["lat"][k0], truth["lon"][k0], truth["h"][k0]))
     t = traj["t_gps"]
@@ -133,7 +134,7 @@ def against_truth(traj: dict, meta: dict, truth: dict, flight: Path | None, yaw_
                    nees_effective_samples=n_eff, nees_band95=nees_band(3, n_eff), nees_att_mean=float(np.mean(np.sum(ea ** 2, 1))),
                    nees_att_dof=3)
     if flight is not None:
-        out.update(raw_scores(flight, truth, origin, t[0], t[-1], imu_clock_meta))
+        out.update(raw_scores(flight, truth, origin, t[0], t[-1], imu_clock_meta, position_on_gnss))
         for key, raw in [("pos_rmse_3d_m", "raw_gnss_pos_rmse_3d_m"), ("pos_rmse_h_m", "raw_gnss_pos_rmse_h_m"),
                          ("roll_rmse_deg", "raw_imu_roll_rmse_deg"), ("pitch_rmse_deg", "raw_imu_pitch_rmse_deg"),
                          ("yaw_rmse_deg", "raw_imu_yaw_rmse_deg")]:
@@ -142,17 +143,19 @@ def against_truth(traj: dict, meta: dict, truth: dict, flight: Path | None, yaw_
     return out
 
 
-def raw_scores(flight: Path, truth: dict, origin, t0: float, t1: float, imu_clock_meta: dict | None = None) -> dict:
+def raw_scores(flight: Path, truth: dict, origin, t0: float, t1: float, imu_clock_meta: dict | None = None,
+               position_on_gnss: bool = False) -> dict:
     """The raw GNSS (moved to the body origin with the true attitude) and raw IMU attitude. With
     ``imu_clock_meta`` (a reference logged on the IMU's clock, moved onto the trajectory's by its time
     offset) both are compared with the reference as logged: the raw IMU attitude is on that clock,
-    and the raw GNSS is read against it at the times the reference gave, so neither figure depends
-    on the trajectory's estimate of the offset."""
+    and the raw GNSS is read against it at the times the reference gave (or at its own times when
+    the reference's position is on the GNSS's time scale, ``position_on_gnss``), so neither figure
+    depends on the trajectory's estimate of the offset."""
     rig, _ = load_flight_toml(Path(flight) / "flight.toml")
     out = {}
     series = {}
     g = load_gnss(flight, rig)
-    t_g = g.t if imu_clock_meta is None else imu_to_trajectory_clock(g.t, imu_clock_meta)
+    t_g = g.t if imu_clock_meta is None or position_on_gnss else imu_to_trajectory_clock(g.t, imu_clock_meta)
     sel = (t_g >= max(t0, truth["t_gps"][0])) & (t_g <= min(t1, truth["t_gps"][-1])) & (g.quality > 0)
     if sel.any():
         tru = interpolate(truth, t_g[sel], ["lat", "lon", "h", "roll", "pitch", "yaw"], wrap=False)
@@ -334,9 +337,18 @@ def imu_to_trajectory_clock(t, meta: dict) -> np.ndarray:
     return t + tau
 
 
-def on_trajectory_clock(ref: dict, meta: dict) -> dict:
-    """A reference logged on the IMU's clock (an autopilot's estimate) moved onto the trajectory's."""
-    return {**ref, "t_gps": imu_to_trajectory_clock(ref["t_gps"], meta)}
+def on_trajectory_clock(ref: dict, meta: dict, clocks: dict | None = None) -> dict:
+    """A reference logged on the IMU's clock (an autopilot's estimate) moved onto the trajectory's.
+    ``clocks`` (the reference's JSON: position, velocity, attitude -> "imu" or "gnss") names the
+    parts already on the GNSS's time scale (an autopilot's EKF places each GNSS fix where the import
+    does: its position): those are read as logged, resampled at the moved times."""
+    moved = {**ref, "t_gps": imu_to_trajectory_clock(ref["t_gps"], meta)}
+    parts = {"position": ("lat", "lon", "h", "n", "e", "d"), "velocity": ("vn", "ve", "vd"),
+             "attitude": ("roll", "pitch", "yaw")}
+    keys = [k for part, names in parts.items() if (clocks or {}).get(part) == "gnss" for k in names if k in ref]
+    if not keys:
+        return moved
+    return {**moved, **{k: v for k, v in interpolate(ref, moved["t_gps"], keys).items() if k != "t_gps"}}
 
 
 def load_reference(path) -> tuple[dict, dict]:
@@ -375,13 +387,16 @@ def evaluate(traj_path, truth_path=None, *, reference=None, flight=None, outages
         return {**base, **against_fixes(traj, meta, Path(truth_path), outages, flight, held_out)}
     if reference is not None:
         ref, ref_meta = load_reference(reference)
-        ref = on_trajectory_clock(ref, meta)
+        clocks = ref_meta.get("clocks")
+        ref = on_trajectory_clock(ref, meta, clocks)
         yaw_from = ref_meta.get("last_yaw_reset_gps")
         result = {**base, "reference": ref_meta.get("reference", "reference"), "reference_file": str(reference),
                   "note": "no truth: agreement with the reference's own estimate, not accuracy",
                   "yaw_compared_after_gps": yaw_from,
                   "yaw_resets": len(ref_meta.get("yaw_resets", [])),
-                  **against_truth(traj, meta, ref, flight, yaw_from, imu_clock_meta=meta)}
+                  "reference_clocks": clocks or {"position": "imu", "velocity": "imu", "attitude": "imu"},
+                  **against_truth(traj, meta, ref, flight, yaw_from, imu_clock_meta=meta,
+                                  position_on_gnss=(clocks or {}).get("position") == "gnss")}
         result["_traj"], result["_truth"] = traj, ref
         return result
     truth_path = Path(truth_path)

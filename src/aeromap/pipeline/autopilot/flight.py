@@ -152,6 +152,15 @@ def msl_to_ellipsoidal(lat_rad, lon_rad, h_msl):
     return np.asarray(h_msl, np.float64) + geoid.undulation(lat_rad, lon_rad, MSL_GEOID)
 
 
+# Which time scale each part of the autopilot's estimate follows. Its EKF fuses every GNSS fix at the
+# fix's receive time less the GNSS delay it assumes, the delay this import applies to the boot clock:
+# so its position sits on the GNSS epochs' time scale (on the real logs here it agrees with the fixes
+# at zero lag however late the IMU turns out to be); its attitude follows the gyros and its velocity,
+# between fixes, the accelerometers: the IMU's clock, which a trajectory's time offset moves onto
+# GNSS time.
+REFERENCE_CLOCKS = {"position": "gnss", "velocity": "imu", "attitude": "imu"}
+
+
 def _reference(log: AutopilotLog, fit: ClockFit, t_end: float, origin, gnss_cols: dict, gnss_boot,
                heights_msl: bool = False) -> dict | None:
     att, pos = log.attitude, log.position
@@ -304,7 +313,7 @@ def import_autopilot_log(log: AutopilotLog, out, rig_path=None, *, name: str | N
         write_table(out / "reference/autopilot.parquet", reference["columns"])
         ref_meta = {"reference": "autopilot", "truth": False, "log": str(log.path), **reference["how"],
                     "yaw_resets": yaw_resets, "last_yaw_reset_gps": yaw_resets[-1]["t_gps"] if yaw_resets else None,
-                    "crash": crash, "flight_end_gps": end_gps,
+                    "crash": crash, "flight_end_gps": end_gps, "clocks": REFERENCE_CLOCKS,
                     "note": "the autopilot's own estimate, not a truth: agreement with it is not accuracy"}
         with atomic_path(out / "reference/autopilot.parquet.json") as tmp:
             tmp.write_text(json.dumps(ref_meta, indent=1))
