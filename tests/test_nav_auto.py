@@ -223,6 +223,22 @@ def test_simulated_gnss_latency_is_found_within_5_ms(tmp_path):
     assert s_off["pos_rmse_h_m"] > 1.5 * s["pos_rmse_h_m"]
 
 
+def test_a_noisy_gyro_does_not_bias_the_time_offset(tmp_path):
+    """The IMU 20x noisier than its rig (the filter measures it): the time offset found is 0
+    within 2 sd and the smoothed NEES is in its band. The lever-arm velocity's rate taken as the
+    node interval's mean gave 11 ± 3 ms (3.8 sd) and NEES 5.5 (band 1.9-4.4) here: that mean
+    lags, and its noise is in the attitude as well."""
+    flight = _simulate(tmp_path / "shaky", "--duration", "120", "--seed", "1", "--imu-noise-factor", "20")
+    product = trajectory.compute(flight, time_scale="imu")
+    m = product.meta
+    assert abs(m["time_offset_s"]) <= 2.0 * m["time_offset_sd_s"] and m["time_offset_sd_s"] < 0.005
+    out = trajectory.write(product, flight / "products/t.parquet")
+    s = json.loads(runner.invoke(app, ["evaluate", "trajectory", str(out), "--truth",
+                                       str(flight / "truth/trajectory.parquet"), "--json"]).output)
+    lo, hi = s["nees_band95"]
+    assert lo <= s["nees_mean"] <= hi
+
+
 @pytest.fixture(scope="module")
 def survey(tmp_path_factory):
     return _simulate(tmp_path_factory.mktemp("auto") / "survey", "--duration", "60", "--seed", "11")

@@ -317,11 +317,16 @@ def gnss_epoch(P, dx, pos, vel, C, omega_body, z_llh, var, var_update, dtau, lev
 
 
 @njit(cache=True)
-def gnss_velocity(P, dx, vel, C, omega_body, accel_ned, z_vel, var, dtau, lever, t, gate, reset_after, run, jump):
+def gnss_velocity(P, dx, vel, C, omega_body, omega_var, accel_ned, z_vel, var, dtau, lever, t, gate, reset_after,
+                  run, jump):
     """GNSS velocity of the antenna (NED, m/s) ``dtau`` s before the node, gated as the positions
     are (``run``: its own run state): after ``reset_after`` s of rejections the velocity's variance
     grows by the jump seen (ν² + var per axis, added to ``jump``: a shock the IMU recorded wrongly
-    is followed, not locked out). Returns (NIS, log det S, flag)."""
+    is followed, not locked out). Returns (NIS, log det S, flag).
+
+    ``omega_body`` (rad/s): the rate for the lever-arm velocity C (ω × l), a gyro mean centred on
+    the node (:func:`_lever_rate`); the variance of its noise ``omega_var`` (per body axis) is
+    measurement noise and enters R through C [l]×."""
     lever_vel = C @ np.cross(omega_body, lever)
     H = np.zeros((3, N_ERR))
     for a in range(3):
@@ -329,7 +334,8 @@ def gnss_velocity(P, dx, vel, C, omega_body, accel_ned, z_vel, var, dtau, lever,
         H[a, TIME_OFF] = -accel_ned[a]
     H[:, ATT:ATT + 3] = skew(lever_vel)
     nu = z_vel - (vel + lever_vel - accel_ned * dtau) - H @ dx
-    R = np.diag(var)
+    L = C @ skew(lever)  # C (ω × l) = −C [l]× ω: the noise of ω maps through C [l]×
+    R = np.diag(var) + L @ np.diag(omega_var) @ L.T
     S = H @ P @ H.T + R
     nis, logdet = _nis_logdet(S, nu)
     flag = gate_decision(nis, t, 1.0, gate, reset_after, run)
@@ -426,6 +432,26 @@ def _centred_accel(acc, i, half, C, ba, g):
 
 
 @njit(cache=True)
+def _lever_rate(gyro, i, count, bg, gyro_psd, dt, omega_var):
+    """Body rate (rad/s) for the lever-arm velocity at sample i: the gyro averaged over ``count``
+    samples centred on i, less the bias; the variance of its noise (gyro_psd / span, per axis)
+    into ``omega_var``. Not the node interval's mean rate: that lags by half the interval, and
+    its noise is all in the attitude too (in C), so it would correlate the velocity innovation
+    with its time-offset column (the acceleration, rotated by that C): with a noisy gyro a
+    biased time offset and an overconfident velocity update. Centred, half of it is."""
+    lo = max(0, i + 1 - (count + 1) // 2)
+    hi = min(lo + count, len(gyro))
+    out = np.zeros(3)
+    for k in range(lo, hi):
+        for a in range(3):
+            out[a] += gyro[k, a]
+    for a in range(3):
+        out[a] = out[a] / (hi - lo) - bg[a]
+        omega_var[a] = gyro_psd[a] / ((hi - lo) * dt)
+    return out
+
+
+@njit(cache=True)
 def _blocks(P, out):
     """Position and attitude upper triangles of P into ``out`` (N_COV)."""
     for c in range(6):
@@ -492,8 +518,11 @@ def forward(cfg, imu, gnss, st, ep, nodes, i_end, gains):
         written = 1
     has_att = cfg.att_rows > 0 and len(imu.att_rpy) == n
     half = max(1, int(0.5 * ACCEL_WINDOW_S * (n - 1) / max(t[n - 1] - t[0], 1e-9)))
+    sample_dt = max(t[n - 1] - t[0], 1e-9) / max(n - 1, 1)
+    lever_count = max(1, int(round(cfg.node_dt / sample_dt)))
     f_mean = np.empty(3)
     w_mean = np.empty(3)
+    w_lever_var = np.empty(3)
     for i in range(st.sample[0] + 1, min(i_end, n)):
         if written == cap:
             return written
@@ -530,7 +559,8 @@ def forward(cfg, imu, gnss, st, ep, nodes, i_end, gains):
         accel_ned = _centred_accel(acc, i, half, C, ba, gravity(pos[0], pos[2]))
         while jv < m and gnss.t[jv] - toff[0] - cfg.vel_lag <= t[i]:
             if gnss.use[jv] and np.isfinite(gnss.vel[jv, 0]):
-                vnis, vlogdet, vflag = gnss_velocity(P, dx, vel, C, w_mean, accel_ned, gnss.vel[jv],
+                w_lever = _lever_rate(gyro, i, lever_count, bg, cfg.gyro_psd, sample_dt, w_lever_var)
+                vnis, vlogdet, vflag = gnss_velocity(P, dx, vel, C, w_lever, w_lever_var, accel_ned, gnss.vel[jv],
                                                      gnss.vel_var[jv], t[i] - (gnss.t[jv] - toff[0] - cfg.vel_lag),
                                                      cfg.lever, gnss.t[jv], cfg.gate, cfg.reset_after, st.vel_run,
                                                      jump[3:])
