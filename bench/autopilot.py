@@ -12,7 +12,7 @@ Per log, with defaults only (``aeromap import ulog|dataflash LOG --out F`` then
 3. GNSS withheld in 10-s windows (``15:20:10:10``) and 5-s windows (``15:20:5:10``), scored on
    the held-out epochs of any quality (``--held-out any``): forward-only and ins + RTS
    horizontal RMS beside the same windows' baseline (the GNSS left in, interpolated across
-   each gap).
+   each gap), and the forward pass's outage NEES with its 95 % band.
 
 Logs without a GNSS-aided flight are listed with the reason they cannot be measured.
 """
@@ -20,6 +20,7 @@ Logs without a GNSS-aided flight are listed with the reason they cannot be measu
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 import tempfile
 import time
@@ -62,6 +63,14 @@ def _fmt(v, goal=None) -> str:
     return f"{v:.3f}{mark}"
 
 
+def _nees(o: dict) -> str:
+    band = o.get("forward_nees_band")
+    if o.get("forward_nees") is None or not band:
+        return "-"
+    inside = "ok" if band[0] <= o["forward_nees"] <= band[1] else "MISS"
+    return f"{o['forward_nees']:.2f} ({band[0]:.2f}-{band[1]:.2f}) {inside}"
+
+
 def measure(log: Path, tmp: Path) -> dict:
     flight = tmp / log.stem
     run = import_ulog if log.suffix.lower() == ".ulg" else import_dataflash
@@ -83,6 +92,8 @@ def measure(log: Path, tmp: Path) -> dict:
         out["skip"] = f"trajectory: {e}"
         return out
     r = evaluate.evaluate(smoothed, reference=ref, flight=flight)
+    found = json.loads(trajectory.sidecars(Path(smoothed))[1].read_text())
+    out["time_offset_ms"] = found["time_offset_s"] * 1e3 if found.get("time_offset_s") is not None else None
     out.update(roll=r["roll_rmse_deg"], pitch=r["pitch_rmse_deg"], yaw=r["yaw_rmse_deg"], pos_h=r["pos_rmse_h_m"],
                pos_v=r["pos_rmse_d_m"], raw_gnss_h=r.get("raw_gnss_pos_rmse_h_m"),
                raw_gnss_v=r.get("raw_gnss_pos_rmse_d_m"))
@@ -102,7 +113,8 @@ def measure(log: Path, tmp: Path) -> dict:
             continue
         out[f"out{length}"] = {"windows": len(f["windows"]), "epochs": f["held_out_epochs"],
                                "forward_h": f["outage_h_rmse_m"], "smoothed_h": m["outage_h_rmse_m"],
-                               "baseline_h": f["baseline_h_rmse_m"], "quality": f["held_out_by_quality"]}
+                               "baseline_h": f["baseline_h_rmse_m"], "quality": f["held_out_by_quality"],
+                               "forward_nees": f.get("outage_nees_mean"), "forward_nees_band": f.get("outage_nees_band95")}
     return out
 
 
@@ -117,23 +129,23 @@ def report(rows: list) -> None:
                   f"{_fmt(r['import_s_per_10_min'], 5.0) if r['minutes'] >= 1 else '- (under a minute)'} |")
     print("\n## ins + RTS against the autopilot's EKF")
     print("| log | roll deg | pitch deg | yaw deg (after last reset) | h m | v m | raw GNSS h / v m | kf18 h / v m, "
-          "roll deg | crash cut | yaw resets |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
+          "roll deg | crash cut | yaw resets | time offset found ms |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         if "roll" in r:
             print(f"| {r['log']} | {_fmt(r['roll'], 0.5)} | {_fmt(r['pitch'], 0.5)} | {_fmt(r['yaw'], 3.0)} | "
                   f"{_fmt(r['pos_h'], 0.3)} | {_fmt(r['pos_v'], 0.3)} | {_fmt(r['raw_gnss_h'])} / {_fmt(r['raw_gnss_v'])} | "
                   f"{_fmt(r['kf18_h'])} / {_fmt(r['kf18_v'])}, {_fmt(r['kf18_roll'])} | {r['crash']} | "
-                  f"{r['yaw_resets']} |")
+                  f"{r['yaw_resets']} | {_fmt(r['time_offset_ms'])} |")
     print("\n## GNSS withheld (held-out epochs of any quality), horizontal RMS m")
-    print("| log | windows | epochs | forward | ins + RTS | baseline (interpolated) | qualities |")
-    print("|---|---|---|---|---|---|---|")
+    print("| log | windows | epochs | forward | ins + RTS | baseline (interpolated) | forward NEES (band) | qualities |")
+    print("|---|---|---|---|---|---|---|---|")
     for r in rows:
         for length, goal_f, goal_s in ((10, 3.0, 0.5), (5, 1.0, None)):
             o = r.get(f"out{length}")
             if isinstance(o, dict):
                 print(f"| {r['log']} {length}-s | {o['windows']} | {o['epochs']} | {_fmt(o['forward_h'], goal_f)} | "
-                      f"{_fmt(o['smoothed_h'], goal_s)} | {_fmt(o['baseline_h'])} | {o['quality']} |")
+                      f"{_fmt(o['smoothed_h'], goal_s)} | {_fmt(o['baseline_h'])} | {_nees(o)} | {o['quality']} |")
             elif o:
                 print(f"| {r['log']} {length}-s | - | - | not measurable: {o} | | | |")
     for r in rows:

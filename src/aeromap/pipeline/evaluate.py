@@ -84,9 +84,13 @@ def effective_samples(x) -> float:
     return float(n / (1.0 + 2.0 * total))
 
 
-def against_truth(traj: dict, meta: dict, truth: dict, flight: Path | None, yaw_from_gps: float | None = None) -> dict:
-    """Scores against a truth table; ``yaw_from_gps`` limits the yaw scores to later times."""
-    origin = tuple(meta.get("origin_lat_lon_rad_h_m") or (truth["lat"][0], truth["lon"][0], truth["h"][0]))
+def against_truth(traj: dict, meta: dict, truth: dict, flight: Path | None, yaw_from_gps: float | None = None,
+                  imu_clock_meta: dict | None = None) -> dict:
+    """Scores against a truth table; ``yaw_from_gps`` limits the yaw scores to later times;
+    ``imu_clock_meta`` (the trajectory's JSON, for a reference logged on the IMU's clock and moved
+    onto the trajectory's) moves the flight's raw IMU attitude by the same time offset."""
+    k0 = int(np.argmax(np.isfinite(truth["lat"])))  # a reference may start without a position
+    origin = tuple(meta.get("origin_lat_lon_rad_h_m") or (truth["lat"][k0], truth["lon"][k0], truth["h"][k0]))
     t = traj["t_gps"]
     inside = (t >= truth["t_gps"][0]) & (t <= truth["t_gps"][-1])
     if inside.sum() < 2:
@@ -129,7 +133,7 @@ def against_truth(traj: dict, meta: dict, truth: dict, flight: Path | None, yaw_
                    nees_effective_samples=n_eff, nees_band95=nees_band(3, n_eff), nees_att_mean=float(np.mean(np.sum(ea ** 2, 1))),
                    nees_att_dof=3)
     if flight is not None:
-        out.update(raw_scores(flight, truth, origin, t[0], t[-1]))
+        out.update(raw_scores(flight, truth, origin, t[0], t[-1], imu_clock_meta))
         for key, raw in [("pos_rmse_3d_m", "raw_gnss_pos_rmse_3d_m"), ("pos_rmse_h_m", "raw_gnss_pos_rmse_h_m"),
                          ("roll_rmse_deg", "raw_imu_roll_rmse_deg"), ("pitch_rmse_deg", "raw_imu_pitch_rmse_deg"),
                          ("yaw_rmse_deg", "raw_imu_yaw_rmse_deg")]:
@@ -138,15 +142,20 @@ def against_truth(traj: dict, meta: dict, truth: dict, flight: Path | None, yaw_
     return out
 
 
-def raw_scores(flight: Path, truth: dict, origin, t0: float, t1: float) -> dict:
-    """The raw GNSS (moved to the body origin with the true attitude) and raw IMU attitude."""
+def raw_scores(flight: Path, truth: dict, origin, t0: float, t1: float, imu_clock_meta: dict | None = None) -> dict:
+    """The raw GNSS (moved to the body origin with the true attitude) and raw IMU attitude. With
+    ``imu_clock_meta`` (a reference logged on the IMU's clock, moved onto the trajectory's by its time
+    offset) both are compared with the reference as logged: the raw IMU attitude is on that clock,
+    and the raw GNSS is read against it at the times the reference gave, so neither figure depends
+    on the trajectory's estimate of the offset."""
     rig, _ = load_flight_toml(Path(flight) / "flight.toml")
     out = {}
     series = {}
     g = load_gnss(flight, rig)
-    sel = (g.t >= max(t0, truth["t_gps"][0])) & (g.t <= min(t1, truth["t_gps"][-1])) & (g.quality > 0)
+    t_g = g.t if imu_clock_meta is None else imu_to_trajectory_clock(g.t, imu_clock_meta)
+    sel = (t_g >= max(t0, truth["t_gps"][0])) & (t_g <= min(t1, truth["t_gps"][-1])) & (g.quality > 0)
     if sel.any():
-        tru = interpolate(truth, g.t[sel], ["lat", "lon", "h", "roll", "pitch", "yaw"], wrap=False)
+        tru = interpolate(truth, t_g[sel], ["lat", "lon", "h", "roll", "pitch", "yaw"], wrap=False)
         ant = frames.geodetic_to_ned(g.llh[sel, 0], g.llh[sel, 1], g.llh[sel, 2], *origin)
         C = frames.euler_to_dcm(tru["roll"], tru["pitch"], tru["yaw"])
         body = ant - C @ g.lever_body
@@ -157,12 +166,13 @@ def raw_scores(flight: Path, truth: dict, origin, t0: float, t1: float) -> dict:
                 out[f"raw_gnss_pos_{stat}_{name}_m"] = v
         out["raw_gnss_pos_rmse_v_m"] = out["raw_gnss_pos_rmse_d_m"]
         out["raw_gnss_epochs"] = int(sel.sum())
-        series.update(gnss_t=g.t[sel], gnss_n=d[:, 0], gnss_e=d[:, 1], gnss_d=d[:, 2], gnss_d_value=body[:, 2])
+        series.update(gnss_t=t_g[sel], gnss_n=d[:, 0], gnss_e=d[:, 1], gnss_d=d[:, 2], gnss_d_value=body[:, 2])
     imu = load_imu(flight, rig)
     if imu.rpy is not None:
-        ok = np.isfinite(imu.rpy[:, 0]) & (imu.t >= max(t0, truth["t_gps"][0])) & (imu.t <= min(t1, truth["t_gps"][-1]))
-        tru = interpolate(truth, imu.t[ok], ["roll", "pitch", "yaw"], wrap=False)
-        series.update(imu_t=imu.t[ok], imu_roll_value=imu.rpy[ok, 0])
+        t_imu = imu.t if imu_clock_meta is None else imu_to_trajectory_clock(imu.t, imu_clock_meta)
+        ok = np.isfinite(imu.rpy[:, 0]) & (t_imu >= max(t0, truth["t_gps"][0])) & (t_imu <= min(t1, truth["t_gps"][-1]))
+        tru = interpolate(truth, t_imu[ok], ["roll", "pitch", "yaw"], wrap=False)
+        series.update(imu_t=t_imu[ok], imu_roll_value=imu.rpy[ok, 0])
         for k, col in zip(("roll", "pitch", "yaw"), range(3)):
             e = np.degrees(frames.wrap_angle(imu.rpy[ok, col] - tru[k]))
             series[f"imu_{k}"] = e
@@ -265,23 +275,45 @@ def against_fixes(traj: dict, meta: dict, pos_path: Path, outages: Outages, flig
                                    "h_rmse_m": summary(h[w])["rmse"], "h_max_m": summary(h[w])["max"],
                                    "v_rmse_m": summary(err[w, 2])["rmse"], "baseline_h_rmse_m": summary(bh[w])["rmse"]})
     if {"sd_n", "sd_e", "cov_ne"} <= set(est):
-        fix_var_ne = np.stack([sol["sd_n"][held] ** 2, sol["sd_e"][held] ** 2], 1)
-        out.update(outage_nees(err[:, :2], est, t, windows, fix_var_ne))
+        fix_cov = np.stack([sol["sd_n"][held] ** 2, np.zeros(len(t)), sol["sd_e"][held] ** 2], 1)
+        err_ne, modelled = _fix_error_model(meta, t, err[:, :2], fix_cov)
+        out.update(outage_nees(err_ne, est, t, windows, fix_cov), outage_nees_fix_model=modelled)
     out["_series"] = {"t": t, "h": h, "v": err[:, 2]}
     return out
 
 
-def outage_nees(err_ne, est: dict, t, windows, fix_var_ne=None) -> dict:
+def _fix_error_model(meta: dict, t, err_ne, fix_cov):
+    """Where the trajectory's epochs table carries a GNSS error model for a held-out fix
+    (``fix_err_*``, ``fix_cov_*``, written by the ins filter for qualities with a time-correlated
+    error): the fix's error is its estimate plus what the model's covariance allows, not its
+    reported sd. Updates ``fix_cov`` (n, 3: nn, ne, ee) in place; returns (errors less the
+    estimate (n, 2), the number of fixes so scored)."""
+    path = Path(meta.get("epochs") or "")
+    if not meta.get("epochs") or not path.is_file():
+        return err_ne, 0
+    ep = read_table(path)
+    if "fix_cov_nn" not in ep:
+        return err_ne, 0
+    k = np.clip(np.searchsorted(ep["t_gps"], t), 0, len(ep["t_gps"]) - 1)
+    known = (np.abs(ep["t_gps"][k] - t) < 1e-3) & np.isfinite(ep["fix_cov_nn"][k])
+    fix_cov[known] = np.stack([ep["fix_cov_nn"], ep["fix_cov_ne"], ep["fix_cov_ee"]], 1)[k[known]]
+    err_ne = err_ne.copy()
+    err_ne[known] += np.stack([ep["fix_err_n"], ep["fix_err_e"]], 1)[k[known]]  # estimate − fix = −b̂ − δ
+    return err_ne, int(known.sum())
+
+
+def outage_nees(err_ne, est: dict, t, windows, fix_cov=None) -> dict:
     """Horizontal position NEES (2 dof) of the held-out fixes: their difference from the
-    trajectory against the trajectory's covariance (body origin) plus the fix's own reported
-    variance ``fix_var_ne`` (n, 2) m² (centimetres for RTK fixes; for single-point fixes of a
-    metre it is most of the difference), with the 95 % band of its mean: the errors within one
-    window are correlated, so the band uses the effective number of independent values (one per
-    window at least)."""
-    fix = np.zeros((len(t), 2)) if fix_var_ne is None else np.asarray(fix_var_ne, np.float64)
+    trajectory against the trajectory's covariance (body origin) plus the fix's own ``fix_cov``
+    (n, 3: nn, ne, ee) m² (its reported variance: centimetres for RTK fixes; for single-point
+    fixes of a metre it is most of the difference; or the GNSS error model's, see
+    :func:`_fix_error_model`), with the 95 % band of its mean: the errors within one window are
+    correlated, so the band uses the effective number of independent values (one per window at
+    least)."""
+    fix = np.zeros((len(t), 3)) if fix_cov is None else np.asarray(fix_cov, np.float64)
     P = np.zeros((len(t), 2, 2))
-    P[:, 0, 0], P[:, 1, 1] = est["sd_n"] ** 2 + fix[:, 0], est["sd_e"] ** 2 + fix[:, 1]
-    P[:, 0, 1] = P[:, 1, 0] = est["cov_ne"]
+    P[:, 0, 0], P[:, 1, 1] = est["sd_n"] ** 2 + fix[:, 0], est["sd_e"] ** 2 + fix[:, 2]
+    P[:, 0, 1] = P[:, 1, 0] = est["cov_ne"] + fix[:, 1]
     nees = np.einsum("ni,ni->n", err_ne, np.linalg.solve(P, err_ne[..., None])[..., 0])
     per_window = [float(np.mean(nees[(t >= a) & (t < b)])) for a, b in windows if ((t >= a) & (t < b)).any()]
     n_eff = max(float(len(per_window)), min(effective_samples(nees), float(len(nees))))
@@ -290,16 +322,21 @@ def outage_nees(err_ne, est: dict, t, windows, fix_var_ne=None) -> dict:
             "outage_nees_per_window": per_window}
 
 
-def on_trajectory_clock(ref: dict, meta: dict) -> dict:
-    """A reference logged on the IMU's clock (an autopilot's estimate) moved onto the time scale of a
-    trajectory given on the GNSS's (``time_scale`` gnss): t + τ(t), with the time offset the
-    trajectory found (its JSON: offset at ``time_offset_t_ref_imu`` and drift)."""
+def imu_to_trajectory_clock(t, meta: dict) -> np.ndarray:
+    """Times on the IMU's clock (s) moved onto the time scale of a trajectory given on the GNSS's
+    (``time_scale`` gnss): t + τ(t), with the time offset the trajectory found (its JSON: offset at
+    ``time_offset_t_ref_imu`` and drift); unchanged for any other trajectory."""
+    t = np.asarray(t, np.float64)
     if meta.get("time_scale") != "gnss" or meta.get("time_offset_s") is None:
-        return ref
-    t = np.asarray(ref["t_gps"], np.float64)
+        return t
     tau = meta["time_offset_s"] + meta.get("time_offset_drift_ppm", 0.0) * 1e-6 * (
         t - meta.get("time_offset_t_ref_imu", t[0]))
-    return {**ref, "t_gps": t + tau}
+    return t + tau
+
+
+def on_trajectory_clock(ref: dict, meta: dict) -> dict:
+    """A reference logged on the IMU's clock (an autopilot's estimate) moved onto the trajectory's."""
+    return {**ref, "t_gps": imu_to_trajectory_clock(ref["t_gps"], meta)}
 
 
 def load_reference(path) -> tuple[dict, dict]:
@@ -344,7 +381,7 @@ def evaluate(traj_path, truth_path=None, *, reference=None, flight=None, outages
                   "note": "no truth: agreement with the reference's own estimate, not accuracy",
                   "yaw_compared_after_gps": yaw_from,
                   "yaw_resets": len(ref_meta.get("yaw_resets", [])),
-                  **against_truth(traj, meta, ref, flight, yaw_from)}
+                  **against_truth(traj, meta, ref, flight, yaw_from, imu_clock_meta=meta)}
         result["_traj"], result["_truth"] = traj, ref
         return result
     truth_path = Path(truth_path)
