@@ -504,7 +504,8 @@ def _lever_rate(gyro, i, count, bg, gyro_psd, dt, omega_var):
     into ``omega_var``. Not the node interval's mean rate: that lags by half the interval, and
     its noise is all in the attitude too (in C), so it would correlate the velocity innovation
     with its time-offset column (the acceleration, rotated by that C): with a noisy gyro a
-    biased time offset and an overconfident velocity update. Centred, half of it is."""
+    biased time offset and an overconfident velocity update. Centred: no lag, and only the
+    earlier half of its noise is in C."""
     lo = max(0, i + 1 - (count + 1) // 2)
     hi = min(lo + count, len(gyro))
     out = np.zeros(3)
