@@ -97,6 +97,23 @@ def test_ulog_truncated_mid_message(data_dir, tmp_path):
     assert np.array_equal(part.imu.gyro, whole.imu.gyro[: len(part.imu.gyro)])
 
 
+def test_ulog_cut_inside_its_definitions_is_said_damaged_and_json_stays_json(data_dir, tmp_path):
+    """A ULog cut inside its format definitions (pyulog prints "File corruption detected" to stdout
+    and reads no data): inspect --json still prints one JSON document that counts the damage, and
+    the import names the file and the damage, not an --imu-instance the user never gave."""
+    cut = tmp_path / "cut.ulg"
+    cut.write_bytes((data_dir / PX4).read_bytes()[:10_000])
+    r = runner.invoke(app, ["inspect", str(cut), "--json"])
+    assert r.exit_code == 0, r.output
+    s = json.loads(r.stdout)
+    assert s["errors"] >= 1 and s["skipped"] == {"file_corruption": 1}
+    r = runner.invoke(app, ["import", "ulog", str(cut), "--out", str(tmp_path / "f")])
+    line = " ".join(r.output.split())
+    assert r.exit_code == 2 and line.startswith(f"error: {cut}: no IMU in the log") and "damaged" in line, r.output
+    assert "--imu-instance" not in line and "File corruption" not in r.output
+    assert not (tmp_path / "f/flight.toml").exists()
+
+
 def test_dataflash_copter_crash_trim_delay_and_accuracies(copter_flight, data_dir):
     out, summary = copter_flight
     rig, meta = load_flight_toml(out / "flight.toml")

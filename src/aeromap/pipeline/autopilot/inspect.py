@@ -58,12 +58,13 @@ def inspect_ulog(path) -> dict:
     stats = _gnss_stats(gnss, delay, path)
     t_boot = np.concatenate(all_t) if all_t else np.zeros(1)
     drops = [float(x.duration) * 1e-3 for x in ulog.dropouts]
-    return {"records": int(sum(r["count"] for r in rows.values())), "errors": len(drops),
+    damaged = bool(ulog.file_corruption)
+    return {"records": int(sum(r["count"] for r in rows.values())), "errors": len(drops) + int(damaged),
             **_span(t_boot, stats), **stats, "topics": rows,
             "dropouts": {"count": len(drops), "total_s": float(sum(drops))},
             "parameters": len(ulog.initial_parameters),
             "system": {k: ulog.msg_info_dict[k] for k in ("sys_name", "ver_hw", "ver_sw_release") if k in ulog.msg_info_dict},
-            "skipped": {}}
+            "skipped": {"file_corruption": 1} if damaged else {}}
 
 
 def inspect_dataflash(path) -> dict:

@@ -12,6 +12,8 @@ with their reset counters.
 
 from __future__ import annotations
 
+import contextlib
+import io
 from pathlib import Path
 
 import numpy as np
@@ -29,11 +31,14 @@ PX4_DEFAULT_GPS_DELAY_MS = 110.0
 
 
 def open_ulog(path, topics=None):
-    """pyulog's reader over ``path``; a file pyulog cannot read raises :class:`ConfigError`."""
+    """pyulog's reader over ``path``; a file pyulog cannot read raises :class:`ConfigError`. What
+    pyulog prints about the file (it writes to stdout, where ``--json`` output goes) is kept out;
+    a damaged file shows as the reader's ``file_corruption``."""
     from pyulog import ULog
 
     try:
-        return ULog(str(path), topics, disable_str_exceptions=True)
+        with contextlib.redirect_stdout(io.StringIO()):
+            return ULog(str(path), topics, disable_str_exceptions=True)
     except Exception as e:  # pyulog raises plain exceptions for files it cannot read
         raise ConfigError(f"{path}: not readable as a PX4 ULog ({type(e).__name__}: {e})") from None
 
@@ -54,7 +59,7 @@ def _sample_time(d: dict) -> np.ndarray:
     return np.asarray(d["timestamp"] if t is None else t, np.float64) * 1e-6
 
 
-def _imu(topics: dict, params: dict, instance: int | None):
+def _imu(topics: dict, params: dict, instance: int | None, path, damaged: bool = False):
     """(ImuSeries, rotation to body)."""
     if instance is None and 0 in topics.get("sensor_combined", {}):
         d = topics["sensor_combined"][0]
@@ -93,7 +98,11 @@ def _imu(topics: dict, params: dict, instance: int | None):
                 Sourced(rot.tolist(), src))
     have = sorted(f"{name}[{i}]" for name in ("vehicle_imu", "sensor_accel", "sensor_gyro", "sensor_combined")
                   for i in topics.get(name, {}))
-    raise ConfigError(f"--imu-instance {instance}: no such IMU in the log (it has: {', '.join(have) or 'none'})")
+    found = f"it has: {', '.join(have) or 'none'}{'; the file is damaged (pyulog found corruption)' if damaged else ''}"
+    if instance is None:
+        raise ConfigError(f"{path}: no IMU in the log: neither sensor_combined nor vehicle_imu[0] nor sensor_accel[0] + "
+                          f"sensor_gyro[0] ({found})")
+    raise ConfigError(f"--imu-instance {instance}: no such IMU in the log ({found})")
 
 
 def board_rotation_from(params: dict):
@@ -233,7 +242,7 @@ def read_ulog(path, *, imu_instance: int | None = None, gnss_instance: int | Non
     ulog = open_ulog(path, TOPICS)
     topics = topic_data(ulog)
     params = dict(ulog.initial_parameters)
-    imu, rotation = _imu(topics, params, imu_instance)
+    imu, rotation = _imu(topics, params, imu_instance, path, ulog.file_corruption)
     gnss = gnss_series(topics, gnss_instance)
     att, pos, resets = _estimate(topics, gnss)
     delay_ms, delay_name = param(params, "EKF2_GPS_DELAY")
@@ -242,10 +251,13 @@ def read_ulog(path, *, imu_instance: int | None = None, gnss_instance: int | Non
     info = {k: ulog.msg_info_dict.get(k) for k in ("sys_name", "ver_hw", "ver_sw", "ver_sw_release", "sys_os_name")
             if k in ulog.msg_info_dict}
     drops = [(float(x.timestamp) * 1e-6, float(x.duration) * 1e-3) for x in ulog.dropouts]
-    return AutopilotLog(
+    log = AutopilotLog(
         kind="ulog", path=path, imu=imu, gnss=gnss, attitude=att, position=pos, params=params,
         imu_rotation=rotation, imu_lever=lever_from(params, "EKF2_IMU_POS_"),
         antenna_lever=lever_from(params, "EKF2_GPS_POS_"), gnss_delay_s=delay, platform=_platform(params, topics),
         resets=sorted(resets + _crash_flags(topics), key=lambda e: e.t_boot), info=info,
         dropouts={"count": len(drops), "total_s": float(sum(d for _, d in drops)),
                   "max_s": float(max((d for _, d in drops), default=0.0))})
+    if ulog.file_corruption:
+        log.skipped.add("file_corruption", 1)
+    return log
