@@ -239,6 +239,11 @@ def test_evaluate_reference_says_it_is_no_truth_and_skips_yaw_before_the_reset(c
     assert r["pos_rmse_h_m"] < 1e-6 and r["roll_rmse_deg"] < 1e-6
     with pytest.raises(ConfigError, match="give one of --truth"):
         evaluate.evaluate(tmp_path / "t.parquet", flight=out)
+    from aeromap.pipeline.trajectory import Outages
+
+    with pytest.raises(ConfigError, match="--reference .*: not with --outages"):  # was dropped without a word
+        evaluate.evaluate(tmp_path / "t.parquet", reference=out / "reference/autopilot.parquet", flight=out,
+                          outages=Outages.parse("10:30:5"))
 
 
 def test_held_out_selection():

@@ -339,6 +339,10 @@ def evaluate(traj_path, truth_path=None, *, reference=None, flight=None, outages
     if flight is not None and not (flight / "flight.toml").exists():
         flight = None
     truth_table = truth_path is not None and Path(truth_path).suffix.lower() in (".parquet", ".csv")
+    if reference is not None and (outages is not None or truth_path is not None):
+        raise ConfigError(f"--reference {reference}: not with {'--outages' if outages is not None else '--truth'} "
+                          f"(--outages scores the held-out GNSS fixes, --truth a truth trajectory; --reference "
+                          f"compares with an estimate on its own)")
     if outages is not None and not truth_table:  # held-out epochs of a solution (a truth table: its outage windows)
         if truth_path is None:
             if flight is None or not (flight / "raw/gnss.pos").exists():
