@@ -367,6 +367,30 @@ def test_calibrate_warns_of_a_truncated_capture_and_of_a_trajectory_without_atti
     assert "Warning:" in (flight / "products/calibration/report.md").read_text()
 
 
+def test_a_report_that_cannot_be_written_leaves_the_rig_and_strips_as_they_were(cross_flight, tmp_path,
+                                                                               monkeypatch):
+    """Given a flight with a calibrated rig and strip adjustment, when a new calibration fails to write
+    its report (a disk full, a folder it may not write), then it exits with one error line and the
+    rig and strip adjustment are the earlier ones, not a new pair whose report was never written."""
+    from aeromap.pipeline import calibrate as calibration
+
+    flight = tmp_path / "flight"
+    shutil.copytree(cross_flight, flight, ignore=shutil.ignore_patterns("calibration", "*.las*"))
+    rig, strips = flight / "products/rig_calibrated.toml", flight / "products/strip_adjustment.json"
+    rig.parent.mkdir(exist_ok=True)
+    rig.write_text("# the earlier calibration\n")
+    strips.write_text("{}")
+
+    def full_disk(*args, **kwargs):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(calibration, "write_report", full_disk)
+    r = runner.invoke(app, ["calibrate", str(flight), "--packets", "1500"])
+    assert r.exit_code == 2 and r.output.startswith("error:") and "No space left" in r.output, r.output
+    assert rig.read_text() == "# the earlier calibration\n" and strips.read_text() == "{}"
+    assert sorted(p.name for p in rig.parent.iterdir() if p.name.startswith(".") and "partial" in p.name) == []
+
+
 def test_calibrate_packets_capped_before_any_work(cross_flight):
     from aeromap.pipeline.calibrate import MAX_PACKETS
 

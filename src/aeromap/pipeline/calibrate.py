@@ -30,7 +30,7 @@ from aeromap.pipeline import products
 from aeromap.pipeline import trajectory as trajectories
 from aeromap.pipeline.calibration_report import REPORT_DIR, write_report
 from aeromap.pipeline.config import load_config
-from aeromap.pipeline.files import atomic_path
+from aeromap.pipeline.files import atomic_paths
 from aeromap.pipeline.flight import Flight
 from aeromap.pipeline.lidar import LidarCapture, decode_capture
 from aeromap.rig import Rig
@@ -212,13 +212,15 @@ def calibrate(flight, *, estimate=("boresight",), out=None, trajectory: str = "i
                                 "skipped": skipped.as_dict()}
     summary["warnings"] = warnings
     strip_file = strip_file_for(flight, out)
-    _write_rig(out, new_rig, summary)
-    _write_strips(strip_file, flight, tr, new_rig, strips, drift, out)
     summary["strip_adjustment"] = str(strip_file)
-    clock["write"] = time.perf_counter() - started - sum(clock.values())
     summary["stage_seconds"] = {k: round(v, 3) for k, v in clock.items()}
     summary["wall_time_s"] = round(time.perf_counter() - started, 3)
+    # The report first: one that cannot be written leaves the rig and its strip adjustment as they
+    # were; those two then replace theirs together.
     write_report(report_dir, summary, offsets, figures=figures)
+    with atomic_paths(strip_file, out) as (strips_tmp, rig_tmp):
+        _write_strips(strips_tmp, flight, tr, new_rig, strips, drift, out)
+        _write_rig(rig_tmp, new_rig, summary)
     return summary
 
 
@@ -347,10 +349,8 @@ def _write_rig(path: Path, rig: Rig, summary: dict) -> None:
     calibration = {"flight": summary["flight"], "date_utc": rig.lidar.calibrated_utc, "trajectory": summary["trajectory"],
                    "estimate": summary["estimate"],
                    "parameters": [{k: v for k, v in row.items() if v is not None} for row in summary["parameters"]]}
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with atomic_path(path) as tmp:
-        tmp.write_text("# The flight's rig with the lidar mounting found by aeromap calibrate ([calibration]: how).\n"
-                       + tomli_w.dumps({"rig": rig.to_dict(), "calibration": calibration}))
+    path.write_text("# The flight's rig with the lidar mounting found by aeromap calibrate ([calibration]: how).\n"
+                    + tomli_w.dumps({"rig": rig.to_dict(), "calibration": calibration}))
 
 
 def _write_strips(path: Path, flight: Path, traj, rig: Rig, strips: StripCorrections, drift: bool,
@@ -362,9 +362,7 @@ def _write_strips(path: Path, flight: Path, traj, rig: Rig, strips: StripCorrect
                         "time_offset_s": rig.lidar.time_offset_s},
            "about": "per flight line: NED correction added to the cloud's points (aeromap cloud --strip-adjust)",
            **strips.to_dict()}
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with atomic_path(path) as tmp:
-        tmp.write_text(json.dumps(doc, indent=1))
+    path.write_text(json.dumps(doc, indent=1))
 
 
 def load_strip_adjustment(flight: Path, rig: Rig, traj, rig_path=None) -> StripCorrections:
