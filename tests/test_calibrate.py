@@ -364,7 +364,10 @@ def test_calibrate_warns_of_a_truncated_capture_and_of_a_trajectory_without_atti
     assert np.allclose(s["trajectory_attitude_sd_deg"], 0.25)  # not the linear KF's stated sd
     assert s["strip_adjustment"] == str(flight / "products/strip_adjustment.json") and \
         (flight / "products/strip_adjustment.json").is_file()
-    assert "Warning:" in (flight / "products/calibration/report.md").read_text()
+    report = " ".join((flight / "products/calibration/report.md").read_text().split())
+    assert "Warning:" in report
+    # the report says how the default attitude error was shared: by the whole flight, not line by line
+    assert "(roll, pitch, yaw: whole flight, whole flight, whole flight)" in report and "independent" not in report
 
 
 def test_a_report_that_cannot_be_written_leaves_the_rig_and_strips_as_they_were(cross_flight, tmp_path,

@@ -39,11 +39,14 @@ def markdown(s: dict) -> str:
                    f"{row['note']} |")
     att = s.get("trajectory_attitude_sd_deg")
     if att is not None:
-        out += ["", "The trajectory's own attitude sd at the plane points: roll {:.4f}, pitch {:.4f}, yaw {:.4f} deg. "
+        tau = ", ".join("whole flight" if v is None else f"{v:.3g} s"
+                        for v in s.get("trajectory_attitude_correlation_s") or [None] * 3)
+        out += ["", "The trajectory's attitude sd at the plane points ({}): roll {:.4f}, pitch {:.4f}, yaw {:.4f} deg. "
                 "An attitude error the trajectory keeps over many lines turns the points as a boresight error does: "
-                "the angles' sd includes it, taken as independent from line to line (the sd of the adjustment alone "
-                "leaves it out; fully shared by the flight it would be this sd itself; docs/calibration.md)."
-                .format(*att)]
+                "the angles' sd includes it, correlated between the lines over its correlation time (roll, pitch, "
+                "yaw: {}); the sd of the adjustment alone leaves it out, and fully shared by the flight it would be "
+                "this sd itself (docs/calibration.md).".format(s.get("trajectory_attitude_sd_source", "its own"),
+                                                               *att, tau)]
     for warning in s.get("warnings", []):
         out += ["", f"Warning: {warning}"]
     if s["tradeoffs"]:
