@@ -468,6 +468,9 @@ def test_dataflash_modern_copter_instances_lag_and_clock(modern_copter, data_dir
     # GPS_DELAY_MS = 0: the u-blox driver's lag for the F9 the log names (120 ms), not a guess
     assert any(t.startswith("u-blox 1 HW: 00190000") for t in msgs.texts())
     assert gnss_delay(dict(reader.params), 0, msgs.texts()).value == pytest.approx(0.12)
+    for texts, lag in ((["u-blox 1 HW:"], 0.22), (["u-blox 1 HW: 00040007 SW: 7.03 (45969)"], 0.22),
+                       (["u-blox 2 HW: 00080000 SW: ROM CORE 3.01"], 0.2)):  # no version; u-blox 6; receiver 2's
+        assert gnss_delay({"GPS_DELAY_MS": 0.0}, 0, texts).value == pytest.approx(lag), texts
     out, summary = modern_copter
     rig, meta = load_flight_toml(out / "flight.toml")
     assert summary["imu_source"] == "IMU[I=0]" and summary["imu_rate_hz"] == pytest.approx(25.0, abs=0.1)

@@ -12,6 +12,7 @@ position) or the EKF's ``XKF1``/``NKF1``/``EKF1`` about ``ORGN``.
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 import numpy as np
@@ -240,8 +241,8 @@ def gnss_delay(params: dict, n: int, texts=()) -> Sourced:
     if value is not None:
         return Sourced(value / 1e3, name)
     zero = f"{lag_name}=0 (the GPS driver's own lag)" if lag_name else "no GNSS delay parameter in the log"
-    hw = next((t.split("HW:")[1].split()[0] for t in texts if t.startswith(f"u-blox {n + 1} HW:")), None)
-    if hw is not None:
+    hw = next((m.group(1) for t in texts if (m := re.match(rf"u-blox {n + 1} HW:\s*(\S*)", t))), None)
+    if hw is not None:  # a message without a version: a generation the driver has not identified
         lag_s = UBLOX_LAG_S.get(hw, UBLOX_OTHER_LAG_S)
         return Sourced(lag_s, f"{zero}: {lag_s * 1e3:.0f} ms, ArduPilot's u-blox lag for hardware {hw} "
                               f"(the log's 'u-blox {n + 1} HW' message)")
