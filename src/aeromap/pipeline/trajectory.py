@@ -223,9 +223,11 @@ def _probe_gaps(kcfg, arrays: ins.ImuArrays, meas: ins.GnssArrays, start: ins.In
                 probe_epochs) -> tuple[ins.ForwardPass, tuple]:
     """A forward pass stopped at each probe epoch (hidden in a gap): the innovation it would see
     and the parts of its predicted covariance (NED, (p, 3) and three (p, 3, 3)): the rest, the
-    accelerometer noise's share and the gyro noise's, each share being what the pass's predicted
-    covariance loses when that noise is zero from the gap's start on (two side passes forked from
-    the pass at the gap's first hidden epoch and run to its last probe). Returns the pass
+    accelerometer noise's share and the gyro noise's, each share being the secant of the pass's
+    predicted covariance over that noise's factor in [:data:`SHARE_STEP`, 1] (two side passes with
+    that noise scaled by SHARE_STEP, forked from the pass a gap's length (CV_GAP_S) before the gap's
+    first hidden epoch, so the covariance the gap starts from feels it too, and run to its last
+    probe). Returns the pass
     (advanced to the last probe) and (innovation, rest, accel share, gyro share)."""
     fp = ins.ForwardPass(kcfg, arrays, meas, start, flags, keep_nodes=False)
     quiet = [ins.ForwardPass(kcfg._replace(accel_psd=SHARE_STEP * kcfg.accel_psd), arrays, meas, start, flags,
