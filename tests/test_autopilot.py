@@ -114,6 +114,25 @@ def test_ulog_cut_inside_its_definitions_is_said_damaged_and_json_stays_json(dat
     assert not (tmp_path / "f/flight.toml").exists()
 
 
+def test_inspect_describes_a_dataflash_log_whose_attitude_has_no_time_field(data_dir, monkeypatch):
+    """Old firmware logged ATT without TimeUS/TimeMS: inspect still describes the log (its span from
+    what carries a time) instead of stopping at the first message it cannot place."""
+    from aeromap.pipeline.autopilot import dataflash
+    from aeromap.pipeline.autopilot.inspect import inspect_dataflash
+
+    columns = dataflash.Messages.columns
+
+    def untimed_att(self, name):
+        c = columns(self, name)
+        return {k: v for k, v in c.items() if k not in ("TimeUS", "TimeMS")} if c and name == "ATT" else c
+
+    whole = inspect_dataflash(data_dir / COPTER_43)
+    monkeypatch.setattr(dataflash.Messages, "columns", untimed_att)
+    s = inspect_dataflash(data_dir / COPTER_43)
+    assert s["records"] == whole["records"] and s["gnss"] == whole["gnss"]
+    assert whole["boot_start_s"] <= s["boot_start_s"] < s["boot_end_s"] <= whole["boot_end_s"]
+
+
 def test_dataflash_copter_crash_trim_delay_and_accuracies(copter_flight, data_dir):
     out, summary = copter_flight
     rig, meta = load_flight_toml(out / "flight.toml")

@@ -80,7 +80,8 @@ def inspect_dataflash(path) -> dict:
         gnss = gnss_series(msgs, 0)
     except AeromapError:
         gnss = None
-    times = [boot_s(c) for name in ("IMU", "ATT") if (c := msgs.columns(name)) is not None]
+    times = [boot_s(c) for name in ("IMU", "ATT")  # a message too old to carry its time: not in the span
+             if (c := msgs.columns(name)) is not None and ({"TimeUS", "TimeMS"} & set(c))]
     times += [gnss.t_boot] if gnss is not None else []
     t_boot = np.concatenate(times) if times else np.zeros(1)
     stats = _gnss_stats(gnss, gnss_delay(dict(reader.params), 0, msgs.texts()).value, path)
