@@ -57,10 +57,15 @@ def trajectory(flight: Path) -> None:
     print(f"[trajectory] {traj.label} in {time.perf_counter() - t0:.1f} s (not in the calibration's time)")
 
 
+def numbers(values) -> np.ndarray:
+    """A summary's per-angle list as floats, NaN for an angle not determined (None)."""
+    return np.array([np.nan if v is None else v for v in values], float)
+
+
 def angles(s: dict, truth) -> None:
-    err = np.array(s["boresight_deg"]) - np.asarray(truth)
-    sd, sd_adj, sd_traj = (np.array(s[k]) for k in ("boresight_sd_deg", "boresight_sd_adjustment_deg",
-                                                    "boresight_sd_trajectory_deg"))
+    err = numbers(s["boresight_deg"]) - np.asarray(truth)
+    sd, sd_adj, sd_traj = (numbers(s[k]) for k in ("boresight_sd_deg", "boresight_sd_adjustment_deg",
+                                                   "boresight_sd_trajectory_deg"))
     for name, e, d, da, dt, f, t in zip(("roll", "pitch", "yaw"), err, sd, sd_adj, sd_traj, s["boresight_deg"], truth):
         flag = "ok" if abs(e) <= 0.01 and abs(e) <= 3 * d else "MISSED"
         print(f"[angles] {name:<5} found {f:+.5f} true {t:+.5f} error {e:+.5f} deg sd {d:.5f} ({e / d:+.1f} sd; "
@@ -162,8 +167,8 @@ def main():
             trajectory(zero)
             z = calibrate(zero, out=tmp / "zero_rig.toml", report_dir=tmp / "zero_report")
             attitude_error(zero, z)
-            for name, f, e, d, da in zip(("roll", "pitch", "yaw"), z["boresight_deg"], z["boresight_estimate_deg"],
-                                         z["boresight_sd_deg"], z["boresight_sd_adjustment_deg"]):
+            for name, f, e, d, da in zip(("roll", "pitch", "yaw"), *(numbers(z[k]) for k in (
+                    "boresight_deg", "boresight_estimate_deg", "boresight_sd_deg", "boresight_sd_adjustment_deg"))):
                 print(f"[no error] {name:<5} rig changed by {f:+.5f} deg (estimate {e:+.5f}, sd {d:.5f}: {e / d:+.1f} sd; "
                       f"adjustment alone {da:.5f}: {e / da:+.1f} sd; goal: the change within 3 sd: "
                       f"{'ok' if abs(f) <= 3 * d else 'MISSED'}){' held: not significant' if name in z['not_significant'] else ''}")

@@ -256,6 +256,9 @@ def test_evaluate_reference_says_it_is_no_truth_and_skips_yaw_before_the_reset(c
     assert r["reference"] == "autopilot" and "no truth" in r["note"]
     assert r["yaw_compared_after_gps"] == last and r["yaw_rmse_deg"] < 1e-6
     assert r["pos_rmse_h_m"] < 1e-6 and r["roll_rmse_deg"] < 1e-6
+    # the raw IMU attitude is the autopilot's own: no ratio of two near-zero figures
+    assert "raw_imu_roll_rmse_deg" in r and "ratio_roll_rmse_deg" in r and r["ratio_roll_rmse_deg"] is None
+    assert "autopilot's estimate" in r["raw_imu_note"]
     with pytest.raises(ConfigError, match="give one of --truth"):
         evaluate.evaluate(tmp_path / "t.parquet", flight=out)
     from aeromap.pipeline.trajectory import Outages

@@ -386,6 +386,12 @@ def evaluate(traj_path, truth_path=None, *, reference=None, flight=None, outages
                   "yaw_compared_after_gps": yaw_from,
                   "yaw_resets": len(ref_meta.get("yaw_resets", [])),
                   **against_truth(traj, meta, ref, flight, yaw_from, imu_clock_meta=meta)}
+        if result["reference"] == "autopilot":  # the flight's IMU attitude is the autopilot's own estimate
+            for axis in ("roll", "pitch", "yaw"):
+                if f"ratio_{axis}_rmse_deg" in result:
+                    result[f"ratio_{axis}_rmse_deg"] = None
+            result["raw_imu_note"] = ("the flight's raw IMU attitude is the autopilot's estimate, the reference "
+                                      "itself: its figures are ~0 and the attitude ratios are not given")
         result["_traj"], result["_truth"] = traj, ref
         return result
     truth_path = Path(truth_path)
