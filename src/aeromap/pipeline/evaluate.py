@@ -361,6 +361,10 @@ def evaluate(traj_path, truth_path=None, *, reference=None, flight=None, outages
     if flight is not None and not (flight / "flight.toml").exists():
         flight = None
     truth_table = truth_path is not None and Path(truth_path).suffix.lower() in (".parquet", ".csv")
+    if reference is not None and (outages is not None or truth_path is not None):
+        raise ConfigError(f"--reference {reference}: not with {'--outages' if outages is not None else '--truth'} "
+                          f"(--outages scores the held-out GNSS fixes, --truth a truth trajectory; --reference "
+                          f"compares with an estimate on its own)")
     if outages is not None and not truth_table:  # held-out epochs of a solution (a truth table: its outage windows)
         if truth_path is None:
             if flight is None or not (flight / "raw/gnss.pos").exists():
@@ -382,6 +386,12 @@ def evaluate(traj_path, truth_path=None, *, reference=None, flight=None, outages
                   "yaw_compared_after_gps": yaw_from,
                   "yaw_resets": len(ref_meta.get("yaw_resets", [])),
                   **against_truth(traj, meta, ref, flight, yaw_from, imu_clock_meta=meta)}
+        if result["reference"] == "autopilot":  # the flight's IMU attitude is the autopilot's own estimate
+            for axis in ("roll", "pitch", "yaw"):
+                if f"ratio_{axis}_rmse_deg" in result:
+                    result[f"ratio_{axis}_rmse_deg"] = None
+            result["raw_imu_note"] = ("the flight's raw IMU attitude is the autopilot's estimate, the reference "
+                                      "itself: its figures are ~0 and the attitude ratios are not given")
         result["_traj"], result["_truth"] = traj, ref
         return result
     truth_path = Path(truth_path)
