@@ -97,6 +97,42 @@ def test_ulog_truncated_mid_message(data_dir, tmp_path):
     assert np.array_equal(part.imu.gyro, whole.imu.gyro[: len(part.imu.gyro)])
 
 
+def test_ulog_cut_inside_its_definitions_is_said_damaged_and_json_stays_json(data_dir, tmp_path):
+    """A ULog cut inside its format definitions (pyulog prints "File corruption detected" to stdout
+    and reads no data): inspect --json still prints one JSON document that counts the damage, and
+    the import names the file and the damage, not an --imu-instance the user never gave."""
+    cut = tmp_path / "cut.ulg"
+    cut.write_bytes((data_dir / PX4).read_bytes()[:10_000])
+    r = runner.invoke(app, ["inspect", str(cut), "--json"])
+    assert r.exit_code == 0, r.output
+    s = json.loads(r.stdout)
+    assert s["errors"] >= 1 and s["skipped"] == {"file_corruption": 1}
+    r = runner.invoke(app, ["import", "ulog", str(cut), "--out", str(tmp_path / "f")])
+    line = " ".join(r.output.split())
+    assert r.exit_code == 2 and line.startswith(f"error: {cut}: no IMU in the log") and "damaged" in line, r.output
+    assert "--imu-instance" not in line and "File corruption" not in r.output
+    assert not (tmp_path / "f/flight.toml").exists()
+
+
+def test_inspect_describes_a_dataflash_log_whose_attitude_has_no_time_field(data_dir, monkeypatch):
+    """Old firmware logged ATT without TimeUS/TimeMS: inspect still describes the log (its span from
+    what carries a time) instead of stopping at the first message it cannot place."""
+    from aeromap.pipeline.autopilot import dataflash
+    from aeromap.pipeline.autopilot.inspect import inspect_dataflash
+
+    columns = dataflash.Messages.columns
+
+    def untimed_att(self, name):
+        c = columns(self, name)
+        return {k: v for k, v in c.items() if k not in ("TimeUS", "TimeMS")} if c and name == "ATT" else c
+
+    whole = inspect_dataflash(data_dir / COPTER_43)
+    monkeypatch.setattr(dataflash.Messages, "columns", untimed_att)
+    s = inspect_dataflash(data_dir / COPTER_43)
+    assert s["records"] == whole["records"] and s["gnss"] == whole["gnss"]
+    assert whole["boot_start_s"] <= s["boot_start_s"] < s["boot_end_s"] <= whole["boot_end_s"]
+
+
 def test_dataflash_copter_crash_trim_delay_and_accuracies(copter_flight, data_dir):
     out, summary = copter_flight
     rig, meta = load_flight_toml(out / "flight.toml")
@@ -242,8 +278,16 @@ def test_evaluate_reference_says_it_is_no_truth_and_skips_yaw_before_the_reset(c
     assert r["reference"] == "autopilot" and "no truth" in r["note"]
     assert r["yaw_compared_after_gps"] == last and r["yaw_rmse_deg"] < 1e-6
     assert r["pos_rmse_h_m"] < 1e-6 and r["roll_rmse_deg"] < 1e-6
+    # the raw IMU attitude is the autopilot's own: no ratio of two near-zero figures
+    assert "raw_imu_roll_rmse_deg" in r and "ratio_roll_rmse_deg" in r and r["ratio_roll_rmse_deg"] is None
+    assert "autopilot's estimate" in r["raw_imu_note"]
     with pytest.raises(ConfigError, match="give one of --truth"):
         evaluate.evaluate(tmp_path / "t.parquet", flight=out)
+    from aeromap.pipeline.trajectory import Outages
+
+    with pytest.raises(ConfigError, match="--reference .*: not with --outages"):  # was dropped without a word
+        evaluate.evaluate(tmp_path / "t.parquet", reference=out / "reference/autopilot.parquet", flight=out,
+                          outages=Outages.parse("10:30:5"))
 
 
 def test_held_out_selection():
@@ -478,6 +522,9 @@ def test_dataflash_modern_copter_instances_lag_and_clock(modern_copter, data_dir
     # GPS_DELAY_MS = 0: the u-blox driver's lag for the F9 the log names (120 ms), not a guess
     assert any(t.startswith("u-blox 1 HW: 00190000") for t in msgs.texts())
     assert gnss_delay(dict(reader.params), 0, msgs.texts()).value == pytest.approx(0.12)
+    for texts, lag in ((["u-blox 1 HW:"], 0.22), (["u-blox 1 HW: 00040007 SW: 7.03 (45969)"], 0.22),
+                       (["u-blox 2 HW: 00080000 SW: ROM CORE 3.01"], 0.2)):  # no version; u-blox 6; receiver 2's
+        assert gnss_delay({"GPS_DELAY_MS": 0.0}, 0, texts).value == pytest.approx(lag), texts
     out, summary = modern_copter
     rig, meta = load_flight_toml(out / "flight.toml")
     assert summary["imu_source"] == "IMU[I=0]" and summary["imu_rate_hz"] == pytest.approx(25.0, abs=0.1)
