@@ -3,6 +3,7 @@ noise, GNSS velocity lag), platform profiles, withheld epochs never read, health
 new platforms. Simulated flights are short and seeded; timings are never asserted."""
 
 import json
+import os
 from dataclasses import replace
 
 import numpy as np
@@ -297,3 +298,73 @@ def test_datasheet_only_rig_still_gives_an_honest_trajectory(tmp_path):
                                        str(flight / "truth/trajectory.parquet"), "--json"]).output)
     lo, hi = s["nees_band95"]
     assert lo <= s["nees_mean"] <= hi and s["pos_rmse_h_m"] < 0.15
+
+
+# ----------------------------------------------------------------------------- too little data, output
+
+
+def test_a_log_cut_after_a_second_is_refused_not_returned_as_a_trajectory(data_dir, tmp_path):
+    """The first 100 kB of a real copter log: 0.76 s, 17 IMU samples, 2 GNSS fixes. The filter
+    ran and said "ok" (no window of the health check had the epochs to judge it); now one clear
+    error naming what is missing, exit 2, no product."""
+    log = tmp_path / "cut.bin"
+    log.write_bytes((data_dir / "autopilot/uobflightlab_copter_20230706_101218.bin").read_bytes()[:100_000])
+    r = runner.invoke(app, ["import", "dataflash", str(log), "--out", str(tmp_path / "f")])
+    assert r.exit_code == 0, r.output
+    r = runner.invoke(app, ["trajectory", str(tmp_path / "f")])
+    text = " ".join(r.output.split())
+    assert r.exit_code == 2, r.output
+    assert "too little data" in text and "2 GNSS position epoch(s)" in text and f"at least {health.MIN_EPOCHS}" in text
+    assert not list((tmp_path / "f").glob("products/trajectory*"))
+
+
+def test_centred_rate_is_the_filters_lever_rate_at_every_sample():
+    """The output's lever-arm rate, vectorized, is the filter's (:func:`ins._lever_rate`, bias 0)
+    at every sample, the log's ends included."""
+    gyro = np.random.default_rng(3).normal(0, 0.1, (57, 3))
+    var = np.empty(3)
+    for count in (1, 4, 5, 20, 80):
+        got = trajectory.centred_rate(gyro, np.arange(len(gyro)), count)
+        want = np.array([ins._lever_rate(gyro, i, count, np.zeros(3), np.ones(3), 0.01, var)
+                         for i in range(len(gyro))])
+        assert np.allclose(got, want, rtol=0, atol=1e-15), count
+    assert np.allclose(trajectory.centred_rate(gyro, np.arange(10, 20), 1), gyro[10:20], rtol=0, atol=1e-15)
+
+
+def test_output_velocity_takes_the_lever_rate_centred_not_one_gyro_sample(tmp_path, monkeypatch):
+    """The IMU 20x noisier than its rig: the body-origin velocity's error against the truth with
+    one gyro sample per row (the old output) and with the filter's centred mean over a node
+    interval. Measured (seed 8): 1.74 -> 1.19 cm/s north and east RMS, vertical 0.62 -> 0.60."""
+    flight = _simulate(tmp_path / "shaky", "--duration", "60", "--seed", "8", "--imu-noise-factor", "20")
+    product = trajectory.compute(flight)
+    truth = read_table(flight / "truth/trajectory.parquet")
+
+    def rms(cols):
+        tr = trajectory.interpolate(truth, cols["t_gps"], ["vn", "ve", "vd"])
+        return np.sqrt(np.mean(np.stack([cols[k] - tr[k] for k in ("vn", "ve", "vd")], 1) ** 2, 0))
+
+    centred = rms(product.columns)
+    centred_rate = trajectory.centred_rate
+    monkeypatch.setattr(trajectory, "centred_rate", lambda gyro, idx, count: centred_rate(gyro, idx, 1))
+    one_sample = rms(trajectory.TrajectoryProduct(chunks=product.chunks).columns)
+    product.close()
+    assert np.all(centred[:2] < 0.8 * one_sample[:2]) and np.all(centred[:2] < 0.014), (centred, one_sample)
+
+
+def test_a_failed_trajectory_write_stages_each_file_once_and_leaves_nothing(tmp_path):
+    """The table is written under one temporary name (``.t.partial-PID.parquet``, not staged a
+    second time by the table writer), and a failure mid-table leaves no file."""
+    seen = []
+
+    def chunks():
+        cols = {"t_gps": np.arange(3.0), "n": np.zeros(3)}
+        yield cols
+        seen.extend(sorted(p.name for p in tmp_path.iterdir()))
+        raise RuntimeError("the disk filled")
+
+    product = trajectory.TrajectoryProduct(chunks=chunks, epochs={"t_gps": np.zeros(2)},
+                                           meta={"origin_lat_lon_rad_h_m": [0.0, 0.0, 0.0]})
+    with pytest.raises(RuntimeError, match="disk filled"):
+        trajectory.write(product, tmp_path / "t.parquet")
+    assert seen == [f".t.partial-{os.getpid()}.parquet"]
+    assert not list(tmp_path.iterdir())

@@ -28,7 +28,7 @@ from aeromap.errors import ConfigError, FormatError
 
 class TableError(FormatError):
     format_name = "a table"
-from aeromap.pipeline.files import atomic_path
+from aeromap.pipeline.files import atomic_path, remove_stale_partials
 
 TABLE_SUFFIXES = {".parquet": "parquet", ".pq": "parquet", ".csv": "csv", ".las": "las", ".laz": "laz"}
 FIELD_KEYS = ("unit", "frame", "description", "values")
@@ -74,9 +74,12 @@ class TableWriter:
     Use as a context manager: the file appears under its name only when the
     block ends without an exception. Parquet files get ``metadata`` (file level) and
     ``fields`` ({column: {unit, frame, description, values}}) as described in the module.
+    ``staged``: ``path`` is already a temporary name that the caller renames into place (or
+    removes) with the files that go with it: written to directly, not staged a second time.
     """
 
-    def __init__(self, path, kind: str, *, metadata: dict | None = None, fields: dict | None = None):
+    def __init__(self, path, kind: str, *, metadata: dict | None = None, fields: dict | None = None,
+                 staged: bool = False):
         self.path = Path(path)
         self.kind = kind
         self.rows = 0
@@ -87,7 +90,12 @@ class TableWriter:
             if unknown:
                 raise ValueError(f"field {name!r}: unknown metadata keys {sorted(unknown)} (allowed {FIELD_KEYS})")
         self._stack = contextlib.ExitStack()
-        self._tmp = self._stack.enter_context(atomic_path(self.path))
+        if staged:  # the folder made and swept of dead runs' temporaries, as atomic_path does
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            remove_stale_partials(self.path.parent)
+            self._tmp = self.path
+        else:
+            self._tmp = self._stack.enter_context(atomic_path(self.path))
         self._writer = None
         self._csv = None
 
@@ -159,10 +167,10 @@ def _csv_format(v: np.ndarray) -> str:
 
 
 def write_table(path, cols: dict, kind: str | None = None, *, metadata: dict | None = None,
-                fields: dict | None = None) -> None:
+                fields: dict | None = None, staged: bool = False) -> None:
     """Write one table in one go (Parquet or CSV by suffix); see :class:`TableWriter`."""
     kind = kind or table_kind(path)
-    with TableWriter(path, kind, metadata=metadata, fields=fields) as w:
+    with TableWriter(path, kind, metadata=metadata, fields=fields, staged=staged) as w:
         w.write(cols)
 
 

@@ -459,6 +459,21 @@ def _heading(cfg: InsConfig, kcfg, imu: ImuTable, arrays: ins.ImuArrays, meas, f
     return out
 
 
+def _enough_data(verdict: dict, arrays: ins.ImuArrays, start: ins.InsInit, fp: ins.ForwardPass, store) -> None:
+    """Refuse a solution the GNSS could not check: fewer position epochs processed than
+    :data:`aeromap.nav.health.MIN_EPOCHS`, the fewest on which the health check judges a window,
+    so its "ok" would say nothing (a log cut after a second: 2 fixes, the time offset still at its
+    prior sd)."""
+    n = verdict["epochs_processed"]
+    if n >= health.MIN_EPOCHS:
+        return
+    store.close()
+    span = float(fp.t_now - arrays.t[start.i0])
+    raise AeromapError(f"too little data for a trajectory: {n} GNSS position epoch(s) processed over {span:.2f} s "
+                       f"of IMU data; at least {health.MIN_EPOCHS} are needed to check the solution against the "
+                       f"GNSS (its health): give a longer log")
+
+
 def _attitude_rows(cfg: InsConfig, has_attitude: bool, heading: dict) -> int:
     """Rows of the IMU-attitude update: 0 none, 2 roll and pitch, 3 with the yaw."""
     if not has_attitude or cfg.attitude == "off":
@@ -530,6 +545,7 @@ def solve_ins(imu: ImuTable, gnss: GnssTable, cfg: InsConfig, *, withheld=None, 
         raise AeromapError(f"the trajectory diverged in every attempt ({len(attempts)}: the first heading, then "
                            f"re-initializations with other heading hypotheses and wider initial uncertainty); "
                            f"the GNSS contradicts the INS for minutes: {json.dumps(attempts)}")
+    _enough_data(verdict, arrays, start, fp, store)
     drift = (float(fp.state.toff[1]), float(np.sqrt(max(fp.state.P[TIME_RATE, TIME_RATE], 0.0))))
     drift_model = "offset and drift" if start.P[TIME_RATE, TIME_RATE] > 0 else "offset"
     if drift_checked is False:
@@ -663,16 +679,36 @@ def ins_column_chunks(sol: InsSolution, origin, gnss_time: bool) -> Iterable[dic
     """The body-origin trajectory table of an INS solution, a chunk at a time; on the GNSS time
     scale (``gnss_time``: t_imu + τ(t)) or the IMU's."""
     lever = np.asarray(sol.cfg.lever_imu_body, np.float64)
+    ti = sol.imu.t  # the filter's sample interval and window (ins.forward)
+    count = max(1, int(round(sol.cfg.node_interval_s / (max(ti[-1] - ti[0], 1e-9) / max(len(ti) - 1, 1)))))
     for ch in ins.sample_chunks(sol.imu, sol.nodes, sol.smoothed):
         C = ch.C_body_to_ned
         llh = _shifted(ch.llh, -(C @ lever))
         pos_body = frames.geodetic_to_ned(llh[:, 0], llh[:, 1], llh[:, 2], *origin)
-        vel_body = ch.vel_ned - np.einsum("nij,nj->ni", C, np.cross(sol.imu.gyro[ch.i], lever))
+        vel_body = ch.vel_ned - np.einsum("nij,nj->ni", C, np.cross(centred_rate(sol.imu.gyro, ch.i, count), lever))
         roll, pitch, yaw = frames.dcm_to_euler(C)
         t = ch.t + sol.time_offset.at(ch.t) if gnss_time else ch.t
         yield trajectory_columns(t, pos_body, vel_body, np.stack([roll, pitch, yaw], 1),
                                  ch.cov[:, COV_POS:COV_POS + 6],
                                  euler_sd_from_phi(roll, pitch, yaw, ch.cov[:, COV_ATT:COV_ATT + 6]), origin, llh)
+
+
+def centred_rate(gyro: np.ndarray, idx: np.ndarray, count: int) -> np.ndarray:
+    """Body rate (rad/s) at samples ``idx`` for the lever-arm velocity: the gyro averaged over
+    ``count`` samples centred on each, the window of :func:`aeromap.nav.ins._lever_rate` (the
+    filter's, one node interval; shortened at the log's end), vectorized. One sample's rate
+    put all its noise into the velocity (a simulated 20x gyro: 1.74 cm/s north RMS error,
+    centred 1.19). Not less the gyro bias: bias × lever is µm/s."""
+    idx = np.asarray(idx, np.int64)
+    if not len(idx):
+        return np.zeros((0, 3))
+    n = len(gyro)
+    lo = np.maximum(0, idx + 1 - (count + 1) // 2)
+    hi = np.minimum(lo + count, n)
+    a, b = int(lo.min()), int(hi.max())
+    csum = np.zeros((b - a + 1, 3))
+    np.cumsum(np.asarray(gyro[a:b], np.float64), axis=0, out=csum[1:])
+    return (csum[hi - a] - csum[lo - a]) / (hi - lo)[:, None]
 
 
 def _shifted(llh: np.ndarray, offset_ned: np.ndarray) -> np.ndarray:
@@ -938,7 +974,8 @@ def _in_flight(path: str | None, flight: str | None) -> str | None:
 
 def write_files(product: TrajectoryProduct, out: Path, paths: dict) -> None:
     """Write the three files of a trajectory whose table is ``out`` into ``paths`` (final name ->
-    the name to write now, e.g. a temporary one); the table a chunk at a time."""
+    the name to write now, e.g. a temporary one, written as given: not staged again); the table
+    a chunk at a time."""
     out = Path(out)
     kind = table_kind(out)
     epochs_path, json_path = sidecars(out)
@@ -948,11 +985,12 @@ def write_files(product: TrajectoryProduct, out: Path, paths: dict) -> None:
              "source": {k: _in_flight(m.get(k), m.get("flight")) for k in ("imu", "gnss")},
              "configuration": m.get("options")}
     started = time.perf_counter()
-    with TableWriter(paths[out], kind, metadata={"product": "trajectory of the body origin", **about}) as w:
+    with TableWriter(paths[out], kind, metadata={"product": "trajectory of the body origin", **about},
+                     staged=paths[out] != out) as w:
         for cols in product.chunks():
             w.write(cols)
     write_table(paths[epochs_path], product.epochs, kind, metadata={"product": "trajectory GNSS epochs", **about},
-                fields=EPOCH_FIELDS)
+                fields=EPOCH_FIELDS, staged=paths[epochs_path] != epochs_path)
     product.meta["write_time_s"] = round(time.perf_counter() - started, 3)
     paths[json_path].write_text(json.dumps({**product.meta, "trajectory": str(out), "epochs": str(epochs_path)},
                                            indent=1))
