@@ -290,6 +290,31 @@ def test_evaluate_reference_says_it_is_no_truth_and_skips_yaw_before_the_reset(c
                           outages=Outages.parse("10:30:5"))
 
 
+def test_copter_trajectory_height_stays_on_the_gnss_across_the_imu_logging_gap(copter_flight):
+    """Given the ArduCopter 3.3 log, whose IMU logging stops for 2.02 s on the ground before the
+    take-off (its first sample after the gap reads 4.9 m/s² off gravity), when ins + RTS runs with
+    defaults, then the trajectory's height follows the GNSS's within its noise and no epoch after
+    the gap is rejected. The INS used to integrate that gap with the noise of two sample intervals:
+    it believed a 3.8 m drop, rejected 5 epochs, reset, and the smoother bent the 28 s before the
+    gap 4.5 m up into the GNSS error state (height RMS against the GNSS 1.81 m, now 0.18 m)."""
+    from aeromap.pipeline import trajectory
+
+    out, _ = copter_flight
+    rig, _ = load_flight_toml(out / "flight.toml")
+    imu = load_imu(out, rig)
+    assert np.diff(imu.t).max() > 2.0  # the gap this test is about
+    product = trajectory.compute(out)
+    est, origin = product.columns, product.meta["origin_lat_lon_rad_h_m"]
+    g = load_gnss(out, rig)
+    inside = (g.t >= est["t_gps"][0]) & (g.t <= est["t_gps"][-1])
+    gnss_d = frames.geodetic_to_ned(g.llh[inside, 0], g.llh[inside, 1], g.llh[inside, 2], *origin)[:, 2]
+    traj_d = np.interp(g.t[inside], est["t_gps"], est["d"])
+    assert np.sqrt(np.mean((traj_d - gnss_d) ** 2)) < 0.5
+    counts = product.meta["epoch_counts"]
+    product.close()
+    assert counts["outlier"] == counts["reset"] == 0
+
+
 def test_held_out_selection():
     q = np.array([1, 2, 5, 5, 4, 1, 0])
     inside = np.array([1, 1, 1, 1, 1, 0, 1], bool)

@@ -2,6 +2,7 @@
 say so, the GNSS error model (white + Gauss-Markov), noise found from the data per channel."""
 
 import numpy as np
+import pytest
 
 from aeromap.nav import ins
 from aeromap.nav.config import InsConfig
@@ -50,6 +51,28 @@ def test_rest_updates_happen_where_the_data_show_rest_and_nowhere_else():
         sd[still] = (np.sqrt(P[VEL, VEL]), np.sqrt(P[GYRO_BIAS + 2, GYRO_BIAS + 2]))
     assert sd[True][0] < 0.01 and sd[False][0] > 0.03
     assert sd[True][1] < 0.2 * sd[False][1]
+
+
+def test_imu_gap_carries_the_noise_of_the_samples_it_lacks():
+    """Given 20 s of an IMU at rest at 100 Hz, no GNSS, when 2 s of its samples are missing, then
+    across the gap the vertical velocity's variance grows as the trapezoid of two samples says,
+    psd·dt²/(2·sample interval) (one sample's noise held over dt), not psd·dt (the white-noise
+    density's, which assumes a sample every interval): the ArduCopter 3.3 log's 2.02-s logging gap
+    was taken as known to 0.2 m and its first sample, 4.9 m/s² off, as a 3.8 m drop."""
+    t, gyro, accel, gnss = _static(20.0)
+    gnss.use[:] = False
+    kcfg = InsConfig(gyro_arw=1e-4, accel_vrw=1e-2).kernel(0, 0.01)
+    var = {}
+    for gap in (False, True):
+        keep = ~((t - t[0] > 10.0) & (t - t[0] < 12.0)) if gap else np.ones(len(t), bool)
+        imu = ins.ImuArrays(t[keep], gyro[keep], accel[keep], np.zeros(keep.sum(), bool), np.zeros((0, 3)))
+        fp = ins.ForwardPass(kcfg, imu, gnss, _start(), np.zeros(len(gnss.t), np.int64), keep_nodes=False)
+        fp.advance()
+        var[gap] = fp.state.P[VEL + 2, VEL + 2]
+    sample_dt = (t[-1] - t[0]) / (len(t) - 1 - 199)  # the mean interval the kernel sees, gap included
+    dt = 2.0  # the step across the gap, from the sample at 10 s to the one at 12 s
+    expected = kcfg.accel_psd[2] * dt * (dt / (2 * sample_dt) - 1.0)
+    assert var[True] - var[False] == pytest.approx(expected, rel=0.05)
 
 
 def _gauss_markov(n, dt, sd, tau, rng):

@@ -21,7 +21,9 @@ correlated errors: down-weighting, used where no model was found).
 The mechanization runs at the IMU rate. The covariance is propagated at *nodes*: every
 GNSS epoch, and at least every ``node_dt`` (with the transition Φ = I + FΔ + (FΔ)²/2 built
 from the mean specific force over the interval), which keeps the cost per IMU sample to
-the mechanization alone. Measurement updates happen at nodes: GNSS antenna position and
+the mechanization alone. A step across a gap in the IMU's samples adds the noise of the
+samples it lacks (:func:`add_unsampled_noise`): the white-noise densities assume a sample
+every interval, so a 2-s logging gap would otherwise be integrated as if known to decimetres. Measurement updates happen at nodes: GNSS antenna position and
 velocity, both at the epoch's instant on the IMU clock (t_epoch − τ; the lever arm, the
 time between that instant and the node, and τ's own error are modelled: ∂/∂τ of a
 position is −v, of a velocity −a), zero-velocity and zero-angular-rate updates while
@@ -66,7 +68,7 @@ from numba import njit
 from aeromap.nav.gating import (ACCEPTED, FLAG_NAMES, JUMP, OUTLIER, OUTSIDE, RESET, UNUSABLE,  # noqa: F401
                                 WITHHELD, gate_decision, new_run_state)
 from aeromap.nav.states import (ACC_BIAS, ATT, CARRY_DT, CARRY_ERR_QUALITY, CARRY_ERR_TIME, CARRY_ERR_VAR,
-                                CARRY_F_SUM, CARRY_LOGLIK, CARRY_N, CARRY_NEXT_ATT, CARRY_NEXT_NHC,
+                                CARRY_F_SUM, CARRY_LOGLIK, CARRY_N, CARRY_NEXT_ATT, CARRY_NEXT_NHC, CARRY_UNSAMPLED,
                                 CARRY_RESET_AT_NODE, CARRY_W_SUM, COUNT_EPOCH, COUNT_NODE, COUNT_VEL_EPOCH, COV_ATT,
                                 COV_POS, GNSS_ERR, GYRO_BIAS, N_CARRY, N_COUNT, N_COV, N_ERR, N_NOM, NOM_BA, NOM_BG,
                                 NOM_C, NOM_GNSS_ERR, NOM_POS, NOM_TOFF, NOM_TRATE, NOM_VEL, POS, TIME_OFF, TIME_RATE,
@@ -212,6 +214,30 @@ def transition(C, f_ned, pos, vel, dt, cfg, err_var, err_time, restart):
         Phi[GE + a, GE + a] = decay
         Qd[GE + a, GE + a] = err_var[a] * (1.0 - decay * decay)
     return Phi, Qd
+
+
+@njit(cache=True)
+def add_unsampled_noise(Qd, C, cfg, unsampled, dt):
+    """Add to Q_d (over a node interval of dt s) the noise of the IMU's gaps. The white-noise
+    densities assume a sample every interval: over a step of dt_k the trapezoid's mean specific
+    force and rate carry the noise of two samples, variance psd/(2·sample interval), not psd/dt_k,
+    so the velocity and attitude gain psd·dt_k·(dt_k/(2·sample interval) − 1) more when a step
+    spans a gap (``unsampled`` is that sum over the interval's steps, s). The velocity's part is
+    one wrong specific force held over the interval: it brings position variance ·dt²/4 and the
+    covariance ·dt/2."""
+    for a in range(3):
+        for b in range(3):
+            qa = 0.0
+            qg = 0.0
+            for c in range(3):
+                qa += C[a, c] * cfg.accel_psd[c] * C[b, c]
+                qg += C[a, c] * cfg.gyro_psd[c] * C[b, c]
+            qa *= unsampled
+            Qd[VEL + a, VEL + b] += qa
+            Qd[POS + a, POS + b] += qa * 0.25 * dt * dt
+            Qd[POS + a, VEL + b] += qa * 0.5 * dt
+            Qd[VEL + a, POS + b] += qa * 0.5 * dt
+            Qd[ATT + a, ATT + b] += qg * unsampled
 
 
 @njit(cache=True)
@@ -621,6 +647,7 @@ def forward(cfg, imu, gnss, st, ep, nodes, i_end, gains):
             carry[CARRY_W_SUM + a] += gyro[i, a]
         carry[CARRY_DT] += dt
         carry[CARRY_N] += 1.0
+        carry[CARRY_UNSAMPLED] += dt * max(0.0, dt / (2.0 * sample_dt) - 1.0)
         st.sample[0] = i
         j = st.counts[COUNT_EPOCH]
         jv = st.counts[COUNT_VEL_EPOCH]
@@ -640,6 +667,8 @@ def forward(cfg, imu, gnss, st, ep, nodes, i_end, gains):
                 carry[CARRY_ERR_TIME + a] = gnss.err_time[j, a]
         Phi, Qd = transition(C, f_mean, pos, vel, dt_sum, cfg, carry[CARRY_ERR_VAR:CARRY_ERR_VAR + 3],
                              carry[CARRY_ERR_TIME:CARRY_ERR_TIME + 3], restart)
+        if carry[CARRY_UNSAMPLED] > 0.0:
+            add_unsampled_noise(Qd, C, cfg, carry[CARRY_UNSAMPLED], dt_sum)
         propagate(P, Phi, Qd)
         toff[0] += toff[1] * dt_sum
         for a in range(3):

@@ -50,9 +50,10 @@ N_COV = 12
 
 CARRY_F_SUM, CARRY_W_SUM, CARRY_DT, CARRY_N, CARRY_NEXT_NHC, CARRY_NEXT_ATT, CARRY_LOGLIK = 0, 3, 6, 7, 8, 9, 10
 CARRY_ERR_VAR, CARRY_ERR_TIME, CARRY_ERR_QUALITY = 11, 14, 17  # the GNSS error process now: variance, T (NED), quality
-N_CARRY = 18
+CARRY_UNSAMPLED = 18  # Σ dt·max(0, dt/(2·sample interval) − 1) over the interval's steps: the IMU's gaps
+N_CARRY = 19
 CARRY_RESET_AT_NODE = (CARRY_F_SUM, CARRY_F_SUM + 1, CARRY_F_SUM + 2, CARRY_W_SUM, CARRY_W_SUM + 1, CARRY_W_SUM + 2,
-                       CARRY_DT, CARRY_N)  # the interval's sums, restarted at every node
+                       CARRY_DT, CARRY_N, CARRY_UNSAMPLED)  # the interval's sums, restarted at every node
 COUNT_EPOCH, COUNT_NODE, COUNT_VEL_EPOCH = 0, 1, 2
 N_COUNT = 3
 
