@@ -172,6 +172,15 @@ def new_node_buffer(capacity: int) -> NodeBuffer:
 
 
 @njit(cache=True)
+def ned_psd(C, psd_body, a, b):
+    """Element (a, b) of C·diag(psd_body)·Cᵀ: a noise density per body axis in NED."""
+    q = 0.0
+    for c in range(3):
+        q += C[a, c] * psd_body[c] * C[b, c]
+    return q
+
+
+@njit(cache=True)
 def transition(C, f_ned, pos, vel, dt, cfg, err_var, err_time, restart):
     """(Φ, Q_d) of the error state over dt. The white noise of the gyro and accelerometer is
     per body axis (``cfg.gyro_psd``, ``cfg.accel_psd``: (rad/s)²/Hz, (m/s²)²/Hz), rotated into
@@ -196,13 +205,8 @@ def transition(C, f_ned, pos, vel, dt, cfg, err_var, err_time, restart):
     Qc = np.zeros((N_INS, N_INS))
     for a in range(3):
         for b in range(3):
-            qa = 0.0
-            qg = 0.0
-            for c in range(3):
-                qa += C[a, c] * cfg.accel_psd[c] * C[b, c]
-                qg += C[a, c] * cfg.gyro_psd[c] * C[b, c]
-            Qc[VEL + a, VEL + b] = qa
-            Qc[ATT + a, ATT + b] = qg
+            Qc[VEL + a, VEL + b] = ned_psd(C, cfg.accel_psd, a, b)
+            Qc[ATT + a, ATT + b] = ned_psd(C, cfg.gyro_psd, a, b)
         Qc[BG + a, BG + a] = cfg.gyro_walk_psd
         Qc[BA + a, BA + a] = cfg.accel_walk_psd
     Phi = np.zeros((N_ERR, N_ERR))
@@ -227,17 +231,12 @@ def add_unsampled_noise(Qd, C, cfg, unsampled, dt):
     covariance ·dt/2."""
     for a in range(3):
         for b in range(3):
-            qa = 0.0
-            qg = 0.0
-            for c in range(3):
-                qa += C[a, c] * cfg.accel_psd[c] * C[b, c]
-                qg += C[a, c] * cfg.gyro_psd[c] * C[b, c]
-            qa *= unsampled
+            qa = ned_psd(C, cfg.accel_psd, a, b) * unsampled
             Qd[VEL + a, VEL + b] += qa
             Qd[POS + a, POS + b] += qa * 0.25 * dt * dt
             Qd[POS + a, VEL + b] += qa * 0.5 * dt
             Qd[VEL + a, POS + b] += qa * 0.5 * dt
-            Qd[ATT + a, ATT + b] += qg * unsampled
+            Qd[ATT + a, ATT + b] += ned_psd(C, cfg.gyro_psd, a, b) * unsampled
 
 
 @njit(cache=True)
