@@ -287,12 +287,16 @@ def test_calibrate_command_end_to_end(cross_flight, tmp_path):
     rig_out = tmp_path / "rig.toml"
     flight_strips = cross_flight / "products/strip_adjustment.json"
     strips_before = flight_strips.read_bytes() if flight_strips.exists() else None
+    flight_report = cross_flight / "products/calibration"
+    reports_before = sorted(flight_report.iterdir()) if flight_report.exists() else None
     r = runner.invoke(app, ["calibrate", str(cross_flight), "--out", str(rig_out), "--packets", "4000", "--json"])
     assert r.exit_code == 0, r.output
     s = json.loads(r.output)
-    # a rig written elsewhere takes its strip adjustment along; the flight's (its own rig's) stays as it was
+    # a rig written elsewhere takes its strip adjustment and report along; the flight's (its own rig's) stay
     assert s["strip_adjustment"] == str(tmp_path / "rig.strip_adjustment.json") and Path(s["strip_adjustment"]).is_file()
     assert (flight_strips.read_bytes() if flight_strips.exists() else None) == strips_before
+    assert s["report"] == str(tmp_path / "rig.calibration") and s["rig_of_flight"] is False
+    assert (sorted(flight_report.iterdir()) if flight_report.exists() else None) == reports_before
     assert s["warnings"] == [] and s["trajectory_attitude_sd_source"] == "the trajectory's own"
     assert np.all(np.array(s["boresight_sd_deg"]) > np.array(s["boresight_sd_adjustment_deg"]))
     truth = load_flight_toml(cross_flight / "truth/rig.toml")
@@ -312,13 +316,18 @@ def test_calibrate_command_end_to_end(cross_flight, tmp_path):
     true_R = truth[0].lidar.mounting.C_sensor_to_body
     angle = np.degrees(np.arccos((np.trace(rig.lidar.mounting.C_sensor_to_body.T @ true_R) - 1) / 2))
     assert angle < 0.05
-    report = cross_flight / "products/calibration"
+    report = Path(s["report"])
     assert (report / "report.md").is_file() and (report / "strip_offsets.png").is_file()
     assert "| roll |" in (report / "report.md").read_text()
-    # the flight's HTML report shows it (and is made again after a calibration)
-    section = _calibration_section(Flight(cross_flight))
-    assert "Lidar calibration" in section and section.count("<figure>") == 2 and "<td>roll</td>" in section
-    assert report_key() != key_before
+    # the flight's HTML report shows only calibrations of the flight's own rig: not this one, not even
+    # when its report is put in the flight's report folder (--report, or by an earlier version)
+    assert report_key() == key_before and _calibration_section(Flight(cross_flight)) == ""
+    if reports_before is None:
+        shutil.copytree(report, flight_report)
+        try:
+            assert _calibration_section(Flight(cross_flight)) == ""
+        finally:
+            shutil.rmtree(flight_report)
     # the cloud with the calibrated rig and the strip adjustment; the strip file refuses another mounting
     cloud = tmp_path / "cal.las"
     r = runner.invoke(app, ["cloud", str(cross_flight), "--out", str(cloud), "--rig", str(rig_out),
@@ -347,11 +356,17 @@ def test_calibrate_refuses_outputs_over_the_flights_inputs_before_any_work(cross
 def test_calibrate_warns_of_a_truncated_capture_and_of_a_trajectory_without_attitude_sd(cross_flight, tmp_path):
     """A capture cut off mid-record and a kf12 trajectory (the IMU filter's attitude, no honest sd): the
     calibration says how many packets it could use and what was skipped, and which attitude sd it
-    took; its own rig (no --out) gets the flight's strip adjustment."""
+    took; its own rig (no --out) gets the flight's strip adjustment and report."""
+    from aeromap.pipeline.config import load_config
+    from aeromap.pipeline.flight import Flight
+    from aeromap.pipeline.process import report_plan
+    from aeromap.pipeline.report import _calibration_section
+
     flight = tmp_path / "flight"
     shutil.copytree(cross_flight, flight, ignore=shutil.ignore_patterns("calibration", "*.las*"))
     pcap = flight / "raw/lidar.pcap"
     os.truncate(pcap, pcap.stat().st_size - 500)
+    key_before = report_plan(Flight(flight), load_config(flight), {}).key
     r = runner.invoke(app, ["calibrate", str(flight), "--packets", "1500", "--trajectory", "kf12", "--json"])
     assert r.exit_code == 0, r.output
     s = json.loads(r.output)
@@ -364,6 +379,11 @@ def test_calibrate_warns_of_a_truncated_capture_and_of_a_trajectory_without_atti
     assert np.allclose(s["trajectory_attitude_sd_deg"], 0.25)  # not the linear KF's stated sd
     assert s["strip_adjustment"] == str(flight / "products/strip_adjustment.json") and \
         (flight / "products/strip_adjustment.json").is_file()
+    assert s["report"] == str(flight / "products/calibration") and s["rig_of_flight"] is True
+    # the flight's HTML report shows its own rig's calibration (and is made again after one)
+    section = _calibration_section(Flight(flight))
+    assert "Lidar calibration" in section and section.count("<figure>") == 2 and "<td>roll</td>" in section
+    assert report_plan(Flight(flight), load_config(flight), {}).key != key_before
     report = " ".join((flight / "products/calibration/report.md").read_text().split())
     assert "Warning:" in report
     # the report says how the default attitude error was shared: by the whole flight, not line by line
@@ -392,6 +412,38 @@ def test_a_report_that_cannot_be_written_leaves_the_rig_and_strips_as_they_were(
     assert r.exit_code == 2 and r.output.startswith("error:") and "No space left" in r.output, r.output
     assert rig.read_text() == "# the earlier calibration\n" and strips.read_text() == "{}"
     assert sorted(p.name for p in rig.parent.iterdir() if p.name.startswith(".") and "partial" in p.name) == []
+
+
+def test_a_few_packets_are_drawn_inside_the_trajectory(cross_flight):
+    """Given a 76-s capture and a trajectory 2 s long, when 20 packets are asked for, then the draw over
+    the whole capture (about 20 of its 57 000 valid packets, one in four inside) gives none inside:
+    exactly 20 are then drawn among the valid packets inside, and their returns come back. A draw
+    whose packets hold no return in range says how many it drew; a trajectory the capture does not
+    overlap says that."""
+    from dataclasses import replace
+    from types import SimpleNamespace
+
+    from aeromap.errors import ConfigError
+    from aeromap.pipeline import products
+    from aeromap.pipeline.calibrate import lidar_points
+    from aeromap.pipeline.flight import Flight
+    from aeromap.pipeline.lidar import LidarCapture
+
+    fl = Flight.open(cross_flight)
+    capture = LidarCapture(fl.raw("lidar.pcap"), data_port=fl.rig.lidar.data_port,
+                           position_port=fl.rig.lidar.position_port)
+    start, end = products.lidar_time(fl).validity.t_span
+    mid = 0.5 * (start + end)
+    short = SimpleNamespace(t_gps=np.array([mid - 1.0, mid + 1.0]))
+    t, xyz, n_data, n_drawn, n_valid, _ = lidar_points(fl, capture, fl.rig, short, packets=20)
+    assert n_drawn == 20 and len(t) == len(xyz) > 0 and np.all((t >= mid - 0.5) & (t <= mid + 0.5))
+    blind = replace(fl.rig, lidar=replace(fl.rig.lidar, min_range_m=0.0, max_range_m=0.01))
+    with pytest.raises(ConfigError, match=r"no lidar return in range .* in the 20 data packets drawn .*--packets 20.*"
+                                          r"give --packets larger"):
+        lidar_points(fl, capture, blind, short, packets=20)
+    before = SimpleNamespace(t_gps=np.array([start - 10.0, start - 8.0]))
+    with pytest.raises(ConfigError, match=f"none of the {n_valid} data packets with valid lidar time lies inside"):
+        lidar_points(fl, capture, fl.rig, before, packets=20)
 
 
 def test_calibrate_packets_capped_before_any_work(cross_flight):

@@ -17,14 +17,19 @@ def calibrate_cmd(flight: Path = typer.Argument(..., help="Flight folder with ra
                                                                  "(always), lever (lever arm), time (lidar-to-"
                                                                  "trajectory time offset)."),
                   out: Path = typer.Option(None, "--out", help="Calibrated rig TOML (default: "
-                                                               "FLIGHT/products/rig_calibrated.toml)."),
+                                                               "FLIGHT/products/rig_calibrated.toml); another "
+                                                               "path gets its strip adjustment and report beside "
+                                                               "it (RIG.strip_adjustment.json, RIG.calibration/)."),
                   trajectory: str = typer.Option("ins", help="ins, kf18, kf12 (computed or reused), truth "
                                                              "(simulated) or a trajectory file."),
                   drift: bool = typer.Option(False, "--drift", help="Strip adjustment with a drift per line "
                                                                    "(default: an offset per line)."),
                   packets: int = typer.Option(DEFAULT_PACKETS, parser=number(integer=True, gt=0),
-                                              help=f"Lidar data packets to sample (random, valid; at most {MAX_PACKETS})."),
-                  report: Path = typer.Option(None, help="Report folder (default: FLIGHT/products/calibration)."),
+                                              help=f"Lidar data packets to sample (random, valid, inside the trajectory; "
+                                                   f"at most {MAX_PACKETS})."),
+                  report: Path = typer.Option(None, help="Report folder (default: FLIGHT/products/calibration, "
+                                                         "shown in the flight's HTML report; with --out RIG: "
+                                                         "RIG.calibration beside it)."),
                   as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON.")):
     """Boresight self-calibration (and on request lever arm and time offset) from planes seen by
     several flight lines, and a per-line strip adjustment; writes the calibrated rig and a report."""

@@ -6,7 +6,8 @@ trajectory), their returns in the sensor frame, the flight's trajectory (compute
 ``aeromap cloud`` does) and flight lines, then runs :func:`aeromap.cloud.boresight.calibrate_mounting`
 and :func:`aeromap.cloud.strips.adjust_strips`. Writes the calibrated rig (a copy of the flight's
 rig with the new mounting, the date and the flight), ``products/strip_adjustment.json`` (read by
-``aeromap cloud --strip-adjust``) and a report folder (JSON, Markdown, figures).
+``aeromap cloud --strip-adjust``) and a report folder (JSON, Markdown, figures): both in the
+flight's products for its own calibrated rig, beside the rig file for one written elsewhere.
 """
 
 from __future__ import annotations
@@ -32,7 +33,7 @@ from aeromap.pipeline.calibration_report import REPORT_DIR, write_report
 from aeromap.pipeline.config import load_config
 from aeromap.pipeline.files import atomic_paths
 from aeromap.pipeline.flight import Flight
-from aeromap.pipeline.lidar import LidarCapture, decode_capture
+from aeromap.pipeline.lidar import LidarCapture, data_packet_times, decode_capture
 from aeromap.rig import Rig
 
 DEFAULT_PACKETS = 20_000  # data packets decoded (~3 M returns): planes enough, a few seconds
@@ -56,24 +57,49 @@ def lidar_points(flight: Flight, capture: LidarCapture, rig: Rig, traj, *, packe
     """Returns of a random subset of about ``packets`` valid data packets of the flight's
     ``capture`` inside the trajectory: (t: lidar time + the rig's time offset (GPS s), xyz_sensor
     (n, 3), data packets in the capture, packets decoded, packets valid, what the capture's readers
-    skipped (:class:`SkipCounts`))."""
+    skipped (:class:`SkipCounts`)).
+
+    Each valid packet is drawn with probability packets / valid. A small request can draw none
+    with a return inside the trajectory (none at all, only packets outside the trajectory's span,
+    or only packets that saw nothing in range): then exactly min(packets, available) are drawn
+    among the valid packets inside the span (their headers' times), and a draw that still gives
+    no return says how many packets it took."""
     lidar_time = products.lidar_time(flight, t_u)
     valid = lidar_time.validity.valid
+    span = (traj.t_gps[0] + 0.5, traj.t_gps[-1] - 0.5)
     rng = np.random.default_rng(seed)
     chosen = valid & (rng.random(len(valid)) < packets / max(int(valid.sum()), 1))
-    t, xyz = [], []
+    t, xyz, skipped = _returns_inside(capture, rig, chosen, lidar_time.ref, span)
+    if not len(t):
+        t_packet = data_packet_times(capture, lidar_time.ref) + rig.lidar.time_offset_s
+        inside = np.flatnonzero(valid & (t_packet >= span[0]) & (t_packet <= span[1]))
+        if not len(inside):
+            raise ConfigError(f"{flight.path}: none of the {int(valid.sum())} data packets with valid lidar time lies "
+                              f"inside the trajectory's time span ({span[0]:.1f} to {span[1]:.1f} s GPS)")
+        chosen = np.zeros(len(valid), bool)
+        chosen[rng.choice(inside, min(packets, len(inside)), replace=False)] = True
+        t, xyz, skipped = _returns_inside(capture, rig, chosen, lidar_time.ref, span)
+        if not len(t):
+            raise ConfigError(f"{flight.path}: no lidar return in range ({rig.lidar.min_range_m:g} to "
+                              f"{rig.lidar.max_range_m:g} m) in the {int(chosen.sum())} data packets drawn inside "
+                              f"the trajectory's time span (--packets {packets}; {len(inside)} valid there): "
+                              f"give --packets larger")
+    return t, xyz, int(len(valid)), int(chosen.sum()), int(valid.sum()), skipped
+
+
+def _returns_inside(capture: LidarCapture, rig: Rig, chosen: np.ndarray, ref, span: tuple) -> tuple:
+    """(t GPS s, xyz_sensor (n, 3), skipped) of the returns of the ``chosen`` data packets in the
+    rig's range, at times (lidar time + the rig's time offset) inside ``span``."""
+    t, xyz = [np.zeros(0)], [np.zeros((0, 3))]
     skipped = SkipCounts()
     for cols, summary in decode_capture(capture, time_ref="nmea", min_range=rig.lidar.min_range_m,
-                                        max_range=rig.lidar.max_range_m, select_packets=chosen, ref=lidar_time.ref):
+                                        max_range=rig.lidar.max_range_m, select_packets=chosen, ref=ref):
         tt = cols["t_gps"] + rig.lidar.time_offset_s
-        inside = (tt >= traj.t_gps[0] + 0.5) & (tt <= traj.t_gps[-1] - 0.5)
+        inside = (tt >= span[0]) & (tt <= span[1])
         t.append(tt[inside])
         xyz.append(np.stack([cols["x"], cols["y"], cols["z"]], 1)[inside].astype(np.float64))
         skipped = summary.skipped  # the decoders' and, once the capture is read through, its reader's
-    if not t or not sum(len(v) for v in t):
-        raise ConfigError(f"{flight.path}: no valid lidar return inside the trajectory's time span")
-    return (np.concatenate(t), np.concatenate(xyz), int(len(valid)), int(chosen.sum()), int(valid.sum()),
-            skipped)
+    return np.concatenate(t), np.concatenate(xyz), skipped
 
 
 def capture_warning(capture: LidarCapture, n_data: int, n_valid: int, skipped: SkipCounts) -> str | None:
@@ -145,7 +171,8 @@ def calibrate(flight, *, estimate=("boresight",), out=None, trajectory: str = "i
               packets: int = DEFAULT_PACKETS, seed: int = 0, report_dir=None, figures: bool = True) -> dict:
     """Calibrate the flight's lidar mounting and strips; write the calibrated rig (``out``, default
     ``FLIGHT/products/rig_calibrated.toml``), ``products/strip_adjustment.json`` and the report
-    (``report_dir``, default ``FLIGHT/products/calibration/``). Returns the summary."""
+    (``report_dir``, default :func:`report_dir_for`: ``FLIGHT/products/calibration/`` for the
+    flight's own calibrated rig, else ``RIG.calibration/`` beside ``out``). Returns the summary."""
     started = time.perf_counter()
     if not 0 < packets <= MAX_PACKETS:
         raise ConfigError(f"--packets {packets}: allowed 1 to {MAX_PACKETS} (each data packet holds up to 384 returns; "
@@ -157,7 +184,7 @@ def calibrate(flight, *, estimate=("boresight",), out=None, trajectory: str = "i
     fl = Flight.open(flight)
     flight, rig = fl.path, fl.rig
     out = Path(out) if out else default_rig_path(flight)
-    report_dir = Path(report_dir) if report_dir else flight / REPORT_DIR
+    report_dir = Path(report_dir) if report_dir else report_dir_for(flight, out)
     _check_outputs(flight, out, report_dir)  # before any work: a wrong path is said at once
     capture = LidarCapture(fl.raw("lidar.pcap"), data_port=rig.lidar.data_port,  # a bad capture: said first
                            position_port=rig.lidar.position_port)
@@ -182,7 +209,8 @@ def calibrate(flight, *, estimate=("boresight",), out=None, trajectory: str = "i
         cal = calibrate_mounting(t, xyz, line, traj, C_rig, lever_rig, estimate=estimate, point_noise_m=noise,
                                  attitude_correlation_s=attitude_tau, seed=seed)
     except ValueError as e:
-        raise ConfigError(f"{flight}: {e}") from None
+        raise ConfigError(f"{flight}: {e} (from {len(t)} returns of {n_packets} data packets, --packets "
+                          f"{packets})") from None
     clock["mounting"] = time.perf_counter() - started - sum(clock.values())
     model = MountingModel(t, xyz, traj, C_rig, lever_rig)
     p_before, p_after = model.points(np.zeros(len(PARAMETERS))), model.points(cal.x)
@@ -228,15 +256,30 @@ def default_rig_path(flight: Path) -> Path:
     return Path(flight) / "products" / "rig_calibrated.toml"
 
 
+def is_flights_rig(flight: Path, rig_path) -> bool:
+    """Whether ``rig_path`` is the flight's own calibrated rig (None: no rig file given, the flight's)."""
+    return rig_path is None or Path(rig_path).resolve() == default_rig_path(flight).resolve()
+
+
 def strip_file_for(flight: Path, rig_path) -> Path:
     """Where the strip adjustment computed with the calibrated rig ``rig_path`` lives: the flight's
     ``products/strip_adjustment.json`` for the flight's own calibrated rig (or no rig file given),
     else beside that rig file (``RIG.strip_adjustment.json``). A calibration that writes its rig
     elsewhere leaves the flight's strip adjustment as it was: that one belongs to the flight's rig."""
-    if rig_path is None or Path(rig_path).resolve() == default_rig_path(flight).resolve():
+    if is_flights_rig(flight, rig_path):
         return Path(flight) / "products" / STRIP_FILE
     rig_path = Path(rig_path)
     return rig_path.with_name(rig_path.stem + "." + STRIP_FILE)
+
+
+def report_dir_for(flight: Path, rig_path) -> Path:
+    """The default report folder of a calibration that writes the rig ``rig_path``: the flight's
+    ``products/calibration/`` for its own calibrated rig (the flight's HTML report shows it), else
+    beside that rig file (``RIG.calibration/``), as its strip adjustment (:func:`strip_file_for`)."""
+    if is_flights_rig(flight, rig_path):
+        return Path(flight) / REPORT_DIR
+    rig_path = Path(rig_path)
+    return rig_path.with_name(rig_path.stem + ".calibration")
 
 
 def _check_outputs(flight: Path, out: Path, report_dir: Path) -> None:
@@ -322,7 +365,7 @@ def _summary(flight, source, which, estimate, cal, strips: StripCorrections, sum
                   "sigma0": cal.adjustment.sigma0},
         "rounds": cal.rounds,
         "strip_lines": _strip_table(strips, summaries),
-        "rig": str(out), "report": str(report_dir)})
+        "rig": str(out), "rig_of_flight": is_flights_rig(flight, out), "report": str(report_dir)})
     return s
 
 

@@ -300,6 +300,20 @@ class ValidityResult:
     t_span: tuple = (np.nan, np.nan)
 
 
+def _data_packet_gps(capture: LidarCapture, chunk: LidarChunk, ref: TimeReference) -> np.ndarray:
+    """GPS time (s) of the first firing of each data packet of ``chunk``: its header's time past the
+    hour, dated by the RMC sentence nearest in capture time."""
+    toh = vlp16.packet_header(capture.buf, chunk.data.payload_offset)["toh_us"] * 1e-6
+    return timebase.toh_to_gps(toh, ref.ref_unix_for(chunk.data.ts_ns))
+
+
+def data_packet_times(capture: LidarCapture, ref: TimeReference,
+                      chunk_packets: int = DEFAULT_CHUNK_PACKETS) -> np.ndarray:
+    """GPS time (s) of every data packet's first firing, capture order (headers only: no returns decoded)."""
+    times = [_data_packet_gps(capture, chunk, ref) for chunk in capture.chunks(chunk_packets)]
+    return np.concatenate(times) if times else np.zeros(0)
+
+
 def capture_validity(capture: LidarCapture, t_u: float = 0.05, chunk_packets: int = DEFAULT_CHUNK_PACKETS,
                      ref: TimeReference | None = None) -> ValidityResult:
     """Thesis 3.2.3 over a whole capture, streamed: see :mod:`aeromap.cloud.validity`.
@@ -314,8 +328,7 @@ def capture_validity(capture: LidarCapture, t_u: float = 0.05, chunk_packets: in
     n_data = 0
     t_lo, t_hi = np.inf, -np.inf
     for chunk in capture.chunks(chunk_packets):
-        toh = vlp16.packet_header(capture.buf, chunk.data.payload_offset)["toh_us"] * 1e-6
-        t_data = timebase.toh_to_gps(toh, ref.ref_unix_for(chunk.data.ts_ns))
+        t_data = _data_packet_gps(capture, chunk, ref)
         if len(t_data):
             t_lo, t_hi = min(t_lo, float(t_data.min())), max(t_hi, float(t_data.max()))
         pos, _ = vlp16.decode_position(capture.buf, chunk.position.payload_offset)

@@ -278,7 +278,8 @@ def _truth_section(flight, traj_path: Path, preview: dict | None) -> tuple[str, 
 
 
 def _calibration_section(flight) -> str:
-    """The last ``aeromap calibrate`` of this flight (its default report folder), or ''."""
+    """The last ``aeromap calibrate`` of this flight's own rig (its default report folder), or ''
+    (also for a report there of a rig written elsewhere: it does not describe the flight's)."""
     from aeromap.pipeline.calibration_report import FIGURES, REPORT_DIR, STAGES
 
     folder = flight.path / REPORT_DIR
@@ -286,6 +287,8 @@ def _calibration_section(flight) -> str:
         return ""
     try:
         s = json.loads((folder / "report.json").read_text())
+        if not _of_flights_rig(flight, s):
+            return ""
         rows = [[r["parameter"], r["value"], r["sd"], r["unit"], r["note"]] for r in s["parameters"]]
         offsets = [[label, s["strip_offsets"][key]["rmse_m"]] for key, label in STAGES]
         parts = ["<h2>Lidar calibration</h2>",
@@ -299,6 +302,16 @@ def _calibration_section(flight) -> str:
     parts += [_img(base64.b64encode((folder / name).read_bytes()).decode(), name[:-4].replace("_", " "))
               for name in FIGURES if (folder / name).is_file()]
     return "<section>" + "".join(parts) + "</section>"
+
+
+def _of_flights_rig(flight, s: dict) -> bool:
+    """Whether calibration summary ``s`` wrote the flight's own calibrated rig (``rig_of_flight``;
+    a report written before that key: its ``rig`` path)."""
+    if "rig_of_flight" in s:
+        return s["rig_of_flight"] is True
+    from aeromap.pipeline.calibrate import is_flights_rig
+
+    return is_flights_rig(flight.path, s["rig"])
 
 
 def _reference_section(flight, traj_path: Path) -> tuple[str, dict]:
