@@ -75,6 +75,30 @@ def test_imu_gap_carries_the_noise_of_the_samples_it_lacks():
     assert var[True] - var[False] == pytest.approx(expected, rel=0.05)
 
 
+def test_streaming_carries_the_imu_gap_noise_as_the_batch_does():
+    """Given 20 s of an IMU at rest with 2 s of its samples missing and no GNSS, when the same
+    samples are pushed one by one into the streaming filter (told the batch's sample interval),
+    then its covariance equals the batch's across the gap and after it; without the gap noise it
+    would fall short of it by the trapezoid's psd·dt·(dt/(2·sample interval) − 1)."""
+    t, gyro, accel, gnss = _static(20.0)
+    gnss = ins.GnssArrays(*(x[:0] for x in gnss))  # no epochs: nodes every node_dt only, as the stream's
+    kcfg = InsConfig(gyro_arw=1e-4, accel_vrw=1e-2).kernel(0, 0.01)
+    keep = ~((t - t[0] > 10.0) & (t - t[0] < 12.0))
+    t, gyro, accel = t[keep], gyro[keep], accel[keep]
+    sample_dt = (t[-1] - t[0]) / (len(t) - 1)
+    imu = ins.ImuArrays(t, gyro, accel, np.zeros(len(t), bool), np.zeros((0, 3)))
+    end = len(t) - 50  # before the batch's closing node at the last sample
+    batch = ins.ForwardPass(kcfg, imu, gnss, _start(), np.zeros(len(gnss.t), np.int64), keep_nodes=False)
+    batch.advance(end)
+    stream = ins.StreamingIns(_start(), gyro[0], accel[0], kcfg, t[0], sample_dt=sample_dt)
+    for i in range(1, end):
+        stream.push_imu(t[i], gyro[i], accel[i])
+    n_ins = ins.N_INS
+    assert np.allclose(stream.P[:n_ins, :n_ins], batch.state.P[:n_ins, :n_ins], rtol=1e-9, atol=1e-15)
+    gap_var = kcfg.accel_psd[2] * ins.unsampled_time(2.0, sample_dt)
+    assert stream.P[VEL + 2, VEL + 2] > gap_var > 0.0
+
+
 def _gauss_markov(n, dt, sd, tau, rng):
     """A first-order Gauss-Markov sequence of stationary ``sd`` and correlation time ``tau`` (s)."""
     a = np.exp(-dt / tau)

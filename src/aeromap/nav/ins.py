@@ -221,6 +221,13 @@ def transition(C, f_ned, pos, vel, dt, cfg, err_var, err_time, restart):
 
 
 @njit(cache=True)
+def unsampled_time(dt, sample_dt):
+    """What a step of dt s adds to the ``unsampled`` sum of :func:`add_unsampled_noise`:
+    dt·max(0, dt/(2·sample interval) − 1), zero unless the step spans a gap."""
+    return dt * max(0.0, dt / (2.0 * sample_dt) - 1.0)
+
+
+@njit(cache=True)
 def add_unsampled_noise(Qd, C, cfg, unsampled, dt):
     """Add to Q_d (over a node interval of dt s) the noise of the IMU's gaps. The white-noise
     densities assume a sample every interval: over a step of dt_k the trapezoid's mean specific
@@ -646,7 +653,7 @@ def forward(cfg, imu, gnss, st, ep, nodes, i_end, gains):
             carry[CARRY_W_SUM + a] += gyro[i, a]
         carry[CARRY_DT] += dt
         carry[CARRY_N] += 1.0
-        carry[CARRY_UNSAMPLED] += dt * max(0.0, dt / (2.0 * sample_dt) - 1.0)
+        carry[CARRY_UNSAMPLED] += unsampled_time(dt, sample_dt)
         st.sample[0] = i
         j = st.counts[COUNT_EPOCH]
         jv = st.counts[COUNT_VEL_EPOCH]
@@ -1064,9 +1071,12 @@ def sample_chunks(imu: ImuArrays, nodes: Nodes, smoothed: Smoothed | None, nodes
 class StreamingIns:
     """The forward filter sample by sample (on-board, real-time use): push IMU samples and
     GNSS epochs in time order, read :meth:`estimate` whenever needed. The same compiled steps
-    as the batch; ``cfg``: :class:`aeromap.nav.config.KernelConfig`."""
+    as the batch; ``cfg``: :class:`aeromap.nav.config.KernelConfig`. ``sample_dt``: the IMU's
+    sample interval (s), against which a step across a gap adds the noise of the samples it lacks
+    (:func:`add_unsampled_noise`); by default the mean step of the samples pushed so far (the
+    batch takes the mean step of the whole log: pass that to reproduce it exactly)."""
 
-    def __init__(self, init: InsInit, gyro0, accel0, cfg, t0: float):
+    def __init__(self, init: InsInit, gyro0, accel0, cfg, t0: float, sample_dt: float | None = None):
         st = init.state()
         self.cfg = cfg
         self.pos, self.vel, self.C, self.bg, self.ba, self.toff, self.gb, self.P = st.pos, st.vel, st.C, st.bg, \
@@ -1078,6 +1088,9 @@ class StreamingIns:
         self._dt = 0.0
         self._run = new_run_state()
         self._t_last = t0
+        self._t0 = t0
+        self._unsampled = 0.0
+        self.sample_dt = sample_dt
         self.samples = 0
 
     def push_imu(self, t: float, gyro, accel) -> None:
@@ -1090,6 +1103,8 @@ class StreamingIns:
         self._dt += dt
         self.t, self.gyro, self.accel = t, gyro, accel
         self.samples += 1
+        sample_dt = self.sample_dt if self.sample_dt is not None else (t - self._t0) / self.samples
+        self._unsampled += unsampled_time(dt, max(sample_dt, 1e-9))
         if self.samples % 256 == 0:
             orthonormalize(self.C)
         if self._dt >= self.cfg.node_dt:
@@ -1099,9 +1114,12 @@ class StreamingIns:
         if self._dt > 0:
             Phi, Qd = transition(self.C, self._fn / self._dt, self.pos, self.vel, self._dt, self.cfg, np.zeros(3),
                                  np.ones(3), False)
+            if self._unsampled > 0.0:
+                add_unsampled_noise(Qd, self.C, self.cfg, self._unsampled, self._dt)
             propagate(self.P, Phi, Qd)
         self._fn[:] = 0.0
         self._dt = 0.0
+        self._unsampled = 0.0
 
     def push_gnss(self, t: float, llh, var_ned, quality: int = 1) -> tuple[np.ndarray, float, int]:
         """One antenna position (lat, lon rad, h m) with its variances (m², white: the streaming filter
