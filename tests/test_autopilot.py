@@ -315,6 +315,29 @@ def test_copter_trajectory_height_stays_on_the_gnss_across_the_imu_logging_gap(c
     assert counts["outlier"] == counts["reset"] == 0
 
 
+def test_dataflash_imu_and_gnss_gaps_are_reported(copter_flight, data_dir, tmp_path):
+    """Given the ArduCopter 3.3 log, whose IMU logging stops for 2.02 s about a minute in, when it
+    is imported and inspected, then flight.toml's dropouts (the ULog's schema: count, total_s,
+    max_s, and max_at_s after the start) give that gap where the imported IMU has it, ``aeromap
+    inspect`` finds it in the raw log, and the import's console says it (it used to say ``{}``)."""
+    out, summary = copter_flight
+    rig, meta = load_flight_toml(out / "flight.toml")
+    gaps = meta["import"]["dropouts"]
+    assert gaps == summary["dropouts"] and {"imu", "gnss"} <= set(gaps)
+    imu = gaps["imu"]
+    assert imu["count"] >= 1 and imu["max_s"] == pytest.approx(2.02, abs=0.01) and imu["total_s"] >= imu["max_s"]
+    t = load_imu(out, rig).t
+    k = int(np.argmax(np.diff(t)))
+    assert t[k] - t[0] == pytest.approx(imu["max_at_s"], abs=1e-3) and 55 < imu["max_at_s"] < 65
+    assert gaps["gnss"]["count"] >= 1  # the GNSS's messages stop with the logging
+    result = runner.invoke(app, ["inspect", "--json", str(data_dir / COPTER)])
+    raw = json.loads(result.stdout)["dropouts"]["imu"]
+    assert raw["max_s"] == pytest.approx(2.02, abs=0.01) and abs(raw["max_at_s"] - imu["max_at_s"]) < 1.0
+    result = runner.invoke(app, ["import", "dataflash", str(data_dir / COPTER), "--out", str(tmp_path / "f")])
+    assert result.exit_code == 0, result.output
+    assert "gaps in the data: IMU 2 (the longest 2.02 s" in " ".join(result.stdout.split())
+
+
 def test_held_out_selection():
     q = np.array([1, 2, 5, 5, 4, 1, 0])
     inside = np.array([1, 1, 1, 1, 1, 0, 1], bool)

@@ -57,6 +57,10 @@ def _autopilot_cmd(kind: str, log: Path, out: Path, rig: Path | None, imu_instan
               f"GNSS delay {s['gnss_delay_s'] * 1e3:.0f} ms ({s['gnss_delay_from']}) applied, clock drift "
               f"{s['clock_fit']['drift_ppm']:.1f} ppm, residual {s['clock_fit']['residual_rms_ms']:.1f} ms RMS",
               highlight=False)
+    gaps = [f"{name.upper()} {g['count']} (the longest {g['max_s']:.2f} s, {g['max_at_s']:.1f} s after the start)"
+            for name in ("imu", "gnss") if (g := s["dropouts"].get(name, {})).get("count")]
+    if gaps:
+        con.print(f"gaps in the data: {'; '.join(gaps)}", highlight=False)
     if s["yaw_resets"]:
         con.print(f"autopilot yaw resets: {len(s['yaw_resets'])}, the last at {format_gps(s['yaw_resets'][-1]['t_gps'])}",
                   highlight=False)

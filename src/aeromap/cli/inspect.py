@@ -39,6 +39,14 @@ def inspect_cmd(files: list[Path] = typer.Argument(..., help="Raw files (pcap, M
         raise typer.Exit(2)
 
 
+def _counted(name: str, v) -> str:
+    """One line of a table of counts: a message type's (with its rate) or a series' gaps (with the longest)."""
+    if not isinstance(v, dict):
+        return f"{name}: {v:.6g}" if isinstance(v, float) else f"{name}: {v}"
+    return (f"{name}: {v['count']}" + (f" @ {v['rate_hz']:.1f} Hz" if v.get("rate_hz") else "")
+            + (f", the longest {v['max_s']:.2f} s at {v['max_at_s']:.1f} s" if "max_at_s" in v else ""))
+
+
 def _print(s: dict) -> None:
     table = Table(title=f"{s['file']}  [{s['format']}]", show_header=False, title_justify="left")
     table.add_column(style="bold")
@@ -58,9 +66,9 @@ def _print(s: dict) -> None:
             continue
         if isinstance(value, float):
             value = f"{value:.6g}"
-        elif isinstance(value, dict) and value and all(isinstance(v, dict) and "count" in v for v in value.values()):
-            value = "\n".join(f"{name}: {v['count']}" + (f" @ {v['rate_hz']:.1f} Hz" if v.get("rate_hz") else "")
-                               for name, v in value.items())
+        elif isinstance(value, dict) and any(isinstance(v, dict) and "count" in v for v in value.values()) and \
+                all(not isinstance(v, dict) or "count" in v for v in value.values()):
+            value = "\n".join(_counted(name, v) for name, v in value.items())
         table.add_row(key.replace("_", " "), str(value))
     from rich.console import Console
 

@@ -32,7 +32,7 @@ from aeromap import frames, geoid
 from aeromap.errors import ConfigError, GeoidError
 from aeromap.formats import mip, rtklib_pos
 from aeromap.pipeline.autopilot import events
-from aeromap.pipeline.autopilot.log import AutopilotLog, ClockFit, fit_boot_to_gps, series_rate
+from aeromap.pipeline.autopilot.log import AutopilotLog, ClockFit, fit_boot_to_gps, series_gaps, series_rate
 from aeromap.pipeline.files import atomic_path, staged_folder
 from aeromap.pipeline.tables import write_table
 from aeromap.rig import GnssConfig, ImuConfig, Mounting, PlatformConfig, Rig, dump_flight_toml, load_flight_toml
@@ -317,6 +317,9 @@ def import_autopilot_log(log: AutopilotLog, out, rig_path=None, *, name: str | N
                     "note": "the autopilot's own estimate, not a truth: agreement with it is not accuracy"}
         with atomic_path(out / "reference/autopilot.parquet.json") as tmp:
             tmp.write_text(json.dumps(ref_meta, indent=1))
+    # the logger's own dropouts (ULog), and the gaps in the IMU and GNSS as imported (s after the start)
+    dropouts = {**log.dropouts, "imu": series_gaps(t_imu, float(t_imu[0])),
+                "gnss": series_gaps(gnss_cols["t_gps"], float(t_imu[0]))}
     warnings = []
     if imu_rate < LOW_IMU_RATE_HZ:
         warnings.append(f"{imu.source} is logged at {imu_rate:.1f} Hz: manoeuvres faster than "
@@ -342,7 +345,7 @@ def import_autopilot_log(log: AutopilotLog, out, rig_path=None, *, name: str | N
                                              "receive times less this delay; the trajectory's time offset is "
                                              "what remains",
                        "clock_fit": fit.to_dict(), "gnss_dropped": {k: v for k, v in gnss_info.items() if k != "boot"},
-                       "dropouts": log.dropouts, "skipped": skipped.as_dict(),
+                       "dropouts": dropouts, "skipped": skipped.as_dict(),
                        "rest_vs_flight": f"IMU noise measured {noise['accel'][1]}", "yaw_resets": yaw_resets,
                        "crash": crash, "end_gps": end_gps,
                        "imu_outside_estimate": {**outside_estimate,
@@ -360,7 +363,7 @@ def import_autopilot_log(log: AutopilotLog, out, rig_path=None, *, name: str | N
             "start_gps": float(t_imu[0]), "end_gps": end_gps, "clock_fit": fit.to_dict(), "gnss_delay_s": delay,
             "gnss_delay_from": log.gnss_delay_s.source, "yaw_resets": yaw_resets, "crash": crash,
             "reference": reference is not None, "platform": rig.platform.kind, "warnings": warnings,
-            "skipped": skipped.as_dict(), "dropouts": log.dropouts,
+            "skipped": skipped.as_dict(), "dropouts": dropouts,
             "noise": {"accel_sd": noise["accel"][0], "gyro_sd": noise["gyro"][0]}}
 
 

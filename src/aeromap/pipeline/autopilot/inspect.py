@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 
 from aeromap.errors import AeromapError
-from aeromap.pipeline.autopilot.log import GnssSeries, fit_boot_to_gps, series_rate
+from aeromap.pipeline.autopilot.log import GnssSeries, fit_boot_to_gps, series_gaps, series_rate
 
 FIX_NAMES = {0: "no GPS", 1: "no fix", 2: "2D", 3: "3D", 4: "DGPS/SBAS", 5: "RTK float", 6: "RTK fixed"}
 
@@ -41,7 +41,7 @@ def _span(t_boot: np.ndarray, stats: dict) -> dict:
 
 
 def inspect_ulog(path) -> dict:
-    from aeromap.pipeline.autopilot.ulog import PX4_DEFAULT_GPS_DELAY_MS, gnss_series, topic_data, open_ulog
+    from aeromap.pipeline.autopilot.ulog import PX4_DEFAULT_GPS_DELAY_MS, _imu, gnss_series, open_ulog, topic_data
 
     ulog = open_ulog(path)
     topics = topic_data(ulog)
@@ -59,9 +59,16 @@ def inspect_ulog(path) -> dict:
     t_boot = np.concatenate(all_t) if all_t else np.zeros(1)
     drops = [float(x.duration) * 1e-3 for x in ulog.dropouts]
     damaged = bool(ulog.file_corruption)
+    try:
+        imu = _imu(topics, dict(ulog.initial_parameters), None, path, damaged)[0]
+    except AeromapError:
+        imu = None
+    t0 = float(np.min(t_boot))
+    gaps = {**({"imu": series_gaps(imu.t_boot, t0)} if imu is not None else {}),
+            **({"gnss": series_gaps(gnss.t_boot, t0)} if gnss is not None else {})}
     return {"records": int(sum(r["count"] for r in rows.values())), "errors": len(drops) + int(damaged),
             **_span(t_boot, stats), **stats, "topics": rows,
-            "dropouts": {"count": len(drops), "total_s": float(sum(drops))},
+            "dropouts": {"count": len(drops), "total_s": float(sum(drops)), **gaps},
             "parameters": len(ulog.initial_parameters),
             "system": {k: ulog.msg_info_dict[k] for k in ("sys_name", "ver_hw", "ver_sw_release") if k in ulog.msg_info_dict},
             "skipped": {"file_corruption": 1} if damaged else {}}
@@ -86,11 +93,15 @@ def inspect_dataflash(path) -> dict:
     t_boot = np.concatenate(times) if times else np.zeros(1)
     stats = _gnss_stats(gnss, gnss_delay(dict(reader.params), 0, msgs.texts()).value, path)
     span = _span(t_boot, stats)
+    imu, _ = msgs.instance("IMU", 0, "IMU")
+    gaps = {**({"imu": series_gaps(boot_s(imu), span["boot_start_s"])}
+               if imu is not None and {"TimeUS", "TimeMS"} & set(imu) else {}),
+            **({"gnss": series_gaps(gnss.t_boot, span["boot_start_s"])} if gnss is not None else {})}
     duration = max(span["duration_s"], 1e-9)
     types = {name: {"count": c, "rate_hz": c / duration if c > 1 else None} for name, c in sorted(counts.items())}
     tail = truncated_tail(reader)
     return {"records": int(sum(counts.values())), "errors": int(tail > 0) + int(msgs.read_error is not None),
             **span, **stats, "message_types": types, "parameters": len(reader.params),
-            "firmware": msgs.texts()[:3],
+            "firmware": msgs.texts()[:3], "dropouts": gaps,
             "skipped": {**({"truncated_last_message_bytes": tail} if tail else {}),
                         **({"read_error": msgs.read_error} if msgs.read_error else {})}}

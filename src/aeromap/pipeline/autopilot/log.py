@@ -212,6 +212,20 @@ def series_rate(t) -> float | None:
     return float(1.0 / dt) if dt > 0 else None
 
 
+def series_gaps(t, t0: float) -> dict:
+    """A series' gaps: the steps over twice its median step (as ``aeromap inspect`` counts a
+    table's), in the schema of a ULog's dropouts: how many, their total and the longest (s, the
+    whole step), and where the longest starts (s after ``t0``)."""
+    dt = np.diff(np.asarray(t, np.float64))
+    step = float(np.median(dt)) if len(dt) else 0.0
+    gap = np.flatnonzero(dt > 2.0 * step) if step > 0 else np.zeros(0, np.int64)
+    if len(gap) == 0:
+        return {"count": 0, "total_s": 0.0, "max_s": 0.0}
+    k = gap[np.argmax(dt[gap])]
+    return {"count": int(len(gap)), "total_s": float(dt[gap].sum()), "max_s": float(dt[k]),
+            "max_at_s": float(t[k] - t0)}
+
+
 PLATFORM_BY_MAV_TYPE = {1: "fixed_wing", 2: "multicopter", 3: "multicopter", 4: "multicopter",
                         10: "ground_vehicle", 11: "ground_vehicle", 13: "multicopter", 14: "multicopter",
                         15: "multicopter", 16: "fixed_wing", 19: "multicopter", 20: "multicopter",
