@@ -303,18 +303,21 @@ def test_datasheet_only_rig_still_gives_an_honest_trajectory(tmp_path):
 # ----------------------------------------------------------------------------- too little data, output
 
 
-def test_a_log_cut_after_a_second_is_refused_not_returned_as_a_trajectory(data_dir, tmp_path):
-    """The first 100 kB of a real copter log: 0.76 s, 17 IMU samples, 2 GNSS fixes. The filter
-    ran and said "ok" (no window of the health check had the epochs to judge it); now one clear
-    error naming what is missing, exit 2, no product."""
+@pytest.mark.parametrize("filter, epochs", [("ins", 2), ("kf12", 3), ("kf18", 3)])
+def test_a_log_cut_after_a_second_is_refused_not_returned_as_a_trajectory(data_dir, tmp_path, filter, epochs):
+    """The first 100 kB of a real copter log: 0.76 s, 17 IMU samples, 2 GNSS fixes in the INS's
+    span (the linear filters take the fix they start from too: 3). Each filter ran and returned a
+    trajectory (the INS's health said "ok": no window had the epochs to judge it); now one clear
+    error naming the filter and what is missing, exit 2, no product."""
     log = tmp_path / "cut.bin"
     log.write_bytes((data_dir / "autopilot/uobflightlab_copter_20230706_101218.bin").read_bytes()[:100_000])
     r = runner.invoke(app, ["import", "dataflash", str(log), "--out", str(tmp_path / "f")])
     assert r.exit_code == 0, r.output
-    r = runner.invoke(app, ["trajectory", str(tmp_path / "f")])
+    r = runner.invoke(app, ["trajectory", str(tmp_path / "f"), "--filter", filter])
     text = " ".join(r.output.split())
     assert r.exit_code == 2, r.output
-    assert "too little data" in text and "2 GNSS position epoch(s)" in text and f"at least {health.MIN_EPOCHS}" in text
+    assert f"--filter {filter}: too little data" in text and f"{epochs} GNSS position epoch(s)" in text
+    assert f"at least {health.MIN_EPOCHS}" in text
     assert not list((tmp_path / "f").glob("products/trajectory*"))
 
 

@@ -20,12 +20,17 @@ WINDOW_S = 20.0
 MIN_EPOCHS = 10
 
 
+def processed_mask(flag) -> np.ndarray:
+    """The epochs a filter processed (accepted, rejected or reset), from their flags."""
+    return np.isin(flag, (ACCEPTED, OUTLIER, JUMP, RESET))
+
+
 def assess(t_gnss, flag, nis, vel_nis, vel_flag, gate: float) -> dict:
     """Findings over the processed epochs: counts, rejected fraction, longest run of rejections,
     resets (of positions and of velocities), NIS means, and the windows where the solution had
     diverged (``status``: ok | diverged)."""
     t_gnss = np.asarray(t_gnss, np.float64)
-    processed = np.isin(flag, (ACCEPTED, OUTLIER, JUMP, RESET))
+    processed = processed_mask(flag)
     rejected = np.isin(flag, (OUTLIER, JUMP))
     accepted = np.isin(flag, (ACCEPTED, RESET))
     n = int(processed.sum())

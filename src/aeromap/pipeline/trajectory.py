@@ -459,19 +459,25 @@ def _heading(cfg: InsConfig, kcfg, imu: ImuTable, arrays: ins.ImuArrays, meas, f
     return out
 
 
-def _enough_data(verdict: dict, arrays: ins.ImuArrays, start: ins.InsInit, fp: ins.ForwardPass, store) -> None:
-    """Refuse a solution the GNSS could not check: fewer position epochs processed than
-    :data:`aeromap.nav.health.MIN_EPOCHS`, the fewest on which the health check judges a window,
-    so its "ok" would say nothing (a log cut after a second: 2 fixes, the time offset still at its
-    prior sd)."""
-    n = verdict["epochs_processed"]
+def enough_data(filter: str, flags, span_s: float) -> None:
+    """Refuse a solution the GNSS could not check (every filter): fewer position epochs processed
+    (``flags``: the epochs' flags) than :data:`aeromap.nav.health.MIN_EPOCHS`, the fewest on which
+    the health check judges a window, so its "ok" would say nothing (a log cut after a second:
+    2 fixes, the time offset still at its prior sd). ``span_s``: the IMU data the filter ran over."""
+    n = int(health.processed_mask(flags).sum())
     if n >= health.MIN_EPOCHS:
         return
+    raise AeromapError(f"--filter {filter}: too little data for a trajectory: {n} GNSS position epoch(s) processed "
+                       f"over {span_s:.2f} s of IMU data; at least {health.MIN_EPOCHS} are needed to check the "
+                       f"solution against the GNSS (its health): give a longer log")
+
+
+def _enough_data(verdict: dict, arrays: ins.ImuArrays, start: ins.InsInit, fp: ins.ForwardPass, store) -> None:
+    """:func:`enough_data` for the INS (its node store closed before refusing)."""
+    if verdict["epochs_processed"] >= health.MIN_EPOCHS:
+        return
     store.close()
-    span = float(fp.t_now - arrays.t[start.i0])
-    raise AeromapError(f"too little data for a trajectory: {n} GNSS position epoch(s) processed over {span:.2f} s "
-                       f"of IMU data; at least {health.MIN_EPOCHS} are needed to check the solution against the "
-                       f"GNSS (its health): give a longer log")
+    enough_data("ins", fp.epochs.flag, float(fp.t_now - arrays.t[start.i0]))
 
 
 def _attitude_rows(cfg: InsConfig, has_attitude: bool, heading: dict) -> int:
@@ -903,6 +909,7 @@ def compute_from_tables(imu: ImuTable, gnss: GnssTable, rig: Rig, origin, *, fli
             init_rpy = np.array([roll, pitch, _heading(cfg, kcfg, imu, arrays, meas, flags0, base, rest, rate)["yaw"]])
         res = linear_kf.run_batch(filter, imu.t, imu.gyro_body, imu.accel_body, imu.rpy, meas, flags0,
                                   gnss.lever_body, origin, kf_opt, init_rpy=init_rpy)
+        enough_data(filter, res["epoch_flag"], float(res["t"][-1] - res["t"][0]))
         cols = trajectory_columns(res["t"], res["pos_ned"], res["vel_ned"], res["rpy"], res["pos_cov6"],
                                   res["rpy_sd"], origin)
         if rate_hz:
