@@ -12,6 +12,20 @@ def data_dir() -> Path:
     return DATA
 
 
+@pytest.fixture
+def rig_file(tmp_path) -> Path:
+    """The recorder tests' rig: free loopback UDP ports for the lidar, pty links in ``tmp_path``."""
+    from aeromap.rig import Rig, dump_flight_toml
+    from bench.soak import _free_udp_ports
+
+    rig = Rig()
+    rig.lidar.data_port, rig.lidar.position_port = _free_udp_ports(2)
+    rig.imu.port, rig.gnss.port = str(tmp_path / "imu-link"), str(tmp_path / "gnss-link")
+    path = tmp_path / "rig.toml"
+    path.write_text(dump_flight_toml(rig, {}))
+    return path
+
+
 def pytest_sessionfinish(session, exitstatus):
     """Rewrite docs/reliability.md when this run recorded all of it (see tests/reliability.py)."""
     import reliability

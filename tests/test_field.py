@@ -15,7 +15,7 @@ from aeromap.field.emulators import ImuEmulator, LidarEmulator, SerialEmulator, 
 from aeromap.field.imu_service import ImuCommandError, MipSession, configure
 from aeromap.field.recorder import Recorder
 from aeromap.formats import mip, pcap
-from aeromap.rig import Rig, dump_flight_toml, load_flight_toml
+from aeromap.rig import Rig, load_flight_toml
 
 import reliability
 
@@ -26,17 +26,6 @@ def _free_ports(n):
     from bench.soak import _free_udp_ports
 
     return _free_udp_ports(n)
-
-
-@pytest.fixture
-def rig_file(tmp_path):
-    rig = Rig()
-    rig.lidar.data_port, rig.lidar.position_port = _free_ports(2)
-    rig.imu.port = str(tmp_path / "imu-link")
-    rig.gnss.port = str(tmp_path / "gnss-link")
-    path = tmp_path / "rig.toml"
-    path.write_text(dump_flight_toml(rig, {}))
-    return path
 
 
 def _wait(cond, timeout=10.0):

@@ -19,22 +19,12 @@ from aeromap.field.bridge import TcpBridge
 from aeromap.field.emulators import ImuEmulator, LidarEmulator
 from aeromap.field.recorder import INCOMPLETE, Recorder, SensorError
 from aeromap.formats import pcap
-from aeromap.rig import Rig, dump_flight_toml, load_flight_toml
-from test_field import _free_ports, _free_tcp_port, _wait
+from aeromap.rig import load_flight_toml
+from test_field import _free_tcp_port, _wait
 
 reliability.expect("recorder", 6)
 CAPTURE = "vlp16/rlu_vlp16_100pkts_with_pos.pcap"
 EXE = [sys.executable, "-m", "aeromap.cli.main"]
-
-
-@pytest.fixture
-def rig_file(tmp_path):
-    rig = Rig()
-    rig.lidar.data_port, rig.lidar.position_port = _free_ports(2)
-    rig.imu.port, rig.gnss.port = str(tmp_path / "imu-link"), str(tmp_path / "gnss-link")
-    path = tmp_path / "rig.toml"
-    path.write_text(dump_flight_toml(rig, {}))
-    return path
 
 
 def _busy_udp(port: int) -> socket.socket:

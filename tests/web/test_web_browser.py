@@ -16,7 +16,6 @@ from aeromap.field.recorder import Recorder
 from aeromap.rig import load_flight_toml
 from aeromap.web.app import create_app
 
-from test_field import rig_file  # noqa: F401 (the recorder tests' rig: loopback ports, pty links in tmp_path)
 from webtools import FLIGHT, LiveServer, free_tcp_port
 
 CHROMIUM = Path("/usr/bin/chromium")
