@@ -433,15 +433,18 @@ def gnss_velocity(P, dx, vel, C, omega_body, omega_var, accel_ned, z_vel, var, d
     nu = z_vel - (vel + lever_vel - accel_ned * dtau) - H @ dx
     L = C @ skew(lever)  # C (ω × l) = −C [l]× ω: the noise of ω maps through C [l]×
     R = np.diag(var) + L @ np.diag(omega_var) @ L.T
-    S = H @ P @ H.T + R
+    PHt = P @ H.T
+    S = H @ PHt + R
     nis, logdet = _nis_logdet(S, nu)
     flag = gate_decision(nis, t, 1.0, gate, reset_after, run)
     if flag == RESET:
         for a in range(3):
             jump[a] += nu[a] ** 2 + var[a]
             P[VEL + a, VEL + a] += nu[a] ** 2 + var[a]
+        PHt = P @ H.T
+        S = H @ PHt + R
     if flag == ACCEPTED or flag == RESET:
-        kf_update(P, dx, nu, H, R)
+        _apply_gain(P, dx, nu, PHt, S)
     return nis, logdet, flag
 
 
