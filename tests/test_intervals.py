@@ -31,3 +31,12 @@ def test_intersection_matches_a_dense_grid(a, b):
     both = member(iv.intersect(a, b))
     assert (both == (member(a) & member(b))).mean() > 0.995
     assert iv.total(iv.intersect(a, b)) <= min(iv.total(a), iv.total(b)) + 1e-9
+
+
+def test_gap_steps_are_the_steps_over_twice_the_median():
+    t = [0.0, 0.1, 0.2, 0.45, 0.55, 0.65, 0.86]  # steps 0.1 0.1 0.25 0.1 0.1 0.21; median 0.1
+    dt, gap, step = iv.gap_steps(t)
+    assert abs(step - 0.1) < 1e-12 and np.allclose(dt, np.diff(t))
+    assert gap.tolist() == [False, False, True, False, False, True]
+    assert iv.gap_steps([5.0])[1].size == 0 and iv.gap_steps([5.0])[2] == 0.0
+    assert not iv.gap_steps([0.0, 0.0, 0.0])[1].any()  # a median step of 0: no gaps

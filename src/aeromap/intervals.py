@@ -19,6 +19,14 @@ def from_samples(t, max_gap: float) -> np.ndarray:
     return np.stack([starts[keep], ends[keep]], axis=1)
 
 
+def gap_steps(t) -> tuple[np.ndarray, np.ndarray, float]:
+    """Steps of sample times ``t`` (s), which of them are gaps (longer than twice the median
+    step), and that median step (0 with fewer than two samples: no gaps)."""
+    dt = np.diff(np.asarray(t, np.float64))
+    step = float(np.median(dt)) if len(dt) else 0.0
+    return dt, (dt > 2.0 * step) if step > 0 else np.zeros(len(dt), bool), step
+
+
 def merge(iv) -> np.ndarray:
     """Sorted, disjoint union of possibly overlapping or touching intervals."""
     iv = np.asarray(iv, np.float64).reshape(-1, 2)

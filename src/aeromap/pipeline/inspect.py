@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-from aeromap import timebase
+from aeromap import intervals, timebase
 from aeromap.errors import Vlp16Error, in_file
 from aeromap.formats import mip, nmea, novatel, rtklib_pos, vlp16
 from aeromap.pipeline.detect import detect
@@ -21,9 +21,7 @@ def time_stats(t) -> dict:
     if len(t) == 0:
         return {"t_start_gps": None, "t_end_gps": None, "duration_s": 0.0, "rate_hz": None, "gaps": 0,
                 "max_gap_s": None}
-    dt = np.diff(t)
-    step = float(np.median(dt)) if len(dt) else 0.0
-    gaps = dt > 2 * step if step > 0 else np.zeros(len(dt), bool)
+    dt, gaps, step = intervals.gap_steps(t)
     return {"t_start_gps": float(t.min()), "t_end_gps": float(t.max()), "duration_s": float(t.max() - t.min()),
             "rate_hz": (1.0 / step) if step > 0 else None, "gaps": int(gaps.sum()),
             "max_gap_s": float(dt.max()) if len(dt) else None,

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from aeromap import frames
+from aeromap import frames, intervals
 from aeromap.errors import ConfigError
 from aeromap.formats.skips import SkipCounts
 from aeromap.robust import robust_sd
@@ -216,9 +216,8 @@ def series_gaps(t, t0: float) -> dict:
     """A series' gaps: the steps over twice its median step (as ``aeromap inspect`` counts a
     table's), in the schema of a ULog's dropouts: how many, their total and the longest (s, the
     whole step), and where the longest starts (s after ``t0``)."""
-    dt = np.diff(np.asarray(t, np.float64))
-    step = float(np.median(dt)) if len(dt) else 0.0
-    gap = np.flatnonzero(dt > 2.0 * step) if step > 0 else np.zeros(0, np.int64)
+    dt, is_gap, _ = intervals.gap_steps(t)
+    gap = np.flatnonzero(is_gap)
     if len(gap) == 0:
         return {"count": 0, "total_s": 0.0, "max_s": 0.0}
     k = gap[np.argmax(dt[gap])]
